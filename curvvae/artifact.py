@@ -1,0 +1,184 @@
+"""Self-describing model artifacts: a folder with weights, metadata and a loss-curve plot.
+
+    ARTIFACT/
+      model.safetensors   weights (safetensors: plain tensors, never executable code)
+      model.json          format, family, architecture, normalisation, training config,
+                          data fingerprint and split, metrics, latent statistics, loss curve,
+                          and the sha256 of model.safetensors
+      loss_curve.png      the training loss terms
+
+Loading checks everything before building a model: the format tag, the
+weights' checksum (a truncated or corrupted file fails here), every tensor's
+name, shape, dtype and finiteness against the architecture. Any failure is an
+`ArtifactError` naming the file and the problem. Saving writes a sibling temp
+folder and renames it into place, so a reader never sees a half-written
+artifact and a failed save leaves the old one untouched.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from curvvae import __version__
+from curvvae.data.demos import DataError, Normaliser
+from curvvae.model import FAMILIES, LatentModel
+from curvvae.models.pca import PCA, PCAConfig
+from curvvae.models.vae import VAE, VAEConfig
+
+FORMAT = "curvvae.artifact/1"
+WEIGHTS = "model.safetensors"
+META = "model.json"
+CURVE_PNG = "loss_curve.png"
+
+
+class ArtifactError(ValueError):
+    """An artifact that cannot be loaded or written; the message names the file and the problem."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _tensors(model: LatentModel) -> dict[str, torch.Tensor]:
+    if model.family == "pca":
+        return {k: torch.as_tensor(v, dtype=torch.float64).contiguous() for k, v in model.net.state().items()}
+    return {k: v.detach().to(torch.float32).contiguous() for k, v in model.net.state_dict().items()}
+
+
+def _expected(family: str, config) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    if family == "pca":
+        return {k: (tuple(v.shape), torch.float64) for k, v in
+                PCA(config, np.zeros(config.vector_dim), np.zeros((config.latent_dim, config.vector_dim)),
+                    np.ones(config.latent_dim)).state().items()}
+    return {k: (tuple(v.shape), torch.float32) for k, v in VAE(config).state_dict().items()}
+
+
+def save(model: LatentModel, out_dir: str | os.PathLike, meta: dict, curve: dict | None = None) -> Path:
+    """Write model + metadata (+ loss curve) as an artifact folder; returns its path."""
+    out = Path(out_dir)
+    if out.exists() and not (out.is_dir() and (not any(out.iterdir()) or (out / META).exists())):
+        raise ArtifactError(f"{out}: exists and is not an artifact folder; refusing to overwrite it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        save_file(_tensors(model), str(tmp / WEIGHTS), metadata={"format": FORMAT, "family": model.family})
+        full = {
+            "format": FORMAT,
+            "library_version": __version__,
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "family": model.family,
+            "setting": "trajectory" if model.is_trajectory_model else "pose",
+            "architecture": model.config.to_dict(),
+            "normalisation": model.normaliser.to_dict(),
+            "pose_names": list(model.names),
+            "pose_kinds": list(model.kinds),
+            **meta,
+            "loss_curve": curve or {},
+            "weights_sha256": _sha256(tmp / WEIGHTS),
+        }
+        (tmp / META).write_text(json.dumps(full, indent=1, allow_nan=False))
+        if curve and curve.get("batch"):
+            plot_loss_curve(curve, tmp / CURVE_PNG, title=f"{model.family} training")
+        # Swap into place: old -> backup, new -> out, drop backup.
+        backup = None
+        if out.exists():
+            backup = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.replace(out, backup)
+        os.replace(tmp, out)
+        if backup is not None:
+            shutil.rmtree(backup, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def load(path: str | os.PathLike) -> LatentModel:
+    """Load and fully check an artifact folder (or its model.json)."""
+    path = Path(path)
+    root = path.parent if path.name == META else path
+    meta_path, weights_path = root / META, root / WEIGHTS
+    if not root.is_dir():
+        raise ArtifactError(f"{root}: no such artifact folder")
+    for p in (meta_path, weights_path):
+        if not p.is_file():
+            raise ArtifactError(f"{p}: missing (an artifact needs {META} and {WEIGHTS})")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ArtifactError(f"{meta_path}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise ArtifactError(f"{meta_path}: format {found!r}, expected {FORMAT!r} (not a curvvae artifact?)")
+    family = meta.get("family")
+    if family not in FAMILIES:
+        raise ArtifactError(f"{meta_path}: unknown family {family!r}; expected one of {FAMILIES}")
+    digest = _sha256(weights_path)
+    if digest != meta.get("weights_sha256"):
+        raise ArtifactError(f"{weights_path}: checksum {digest[:12]}… does not match the metadata's "
+                            f"{str(meta.get('weights_sha256'))[:12]}… (truncated, corrupted or replaced file)")
+    try:
+        config = (PCAConfig if family == "pca" else VAEConfig).from_dict(dict(meta["architecture"]))
+        normaliser = Normaliser.from_dict(meta["normalisation"])
+        names, kinds = tuple(meta["pose_names"]), tuple(meta["pose_kinds"])
+    except (KeyError, TypeError, ValueError, DataError) as e:
+        raise ArtifactError(f"{meta_path}: bad metadata ({type(e).__name__}: {e})") from None
+    if normaliser.mean.shape != (config.data_dim,) or len(names) != config.data_dim or len(kinds) != config.data_dim:
+        raise ArtifactError(f"{meta_path}: normalisation/pose layout does not match data_dim {config.data_dim}")
+    try:
+        tensors = load_file(str(weights_path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise ArtifactError(f"{weights_path}: not a readable safetensors file ({e})") from None
+    expected = _expected(family, config)
+    if set(tensors) != set(expected):
+        raise ArtifactError(f"{weights_path}: tensors {sorted(tensors)} do not match the architecture's "
+                            f"{sorted(expected)}")
+    for name, (shape, dtype) in expected.items():
+        t = tensors[name]
+        if tuple(t.shape) != shape or t.dtype != dtype:
+            raise ArtifactError(f"{weights_path}: tensor {name} is {t.dtype} {tuple(t.shape)}, expected {dtype} {shape}")
+        if not torch.isfinite(t).all():
+            raise ArtifactError(f"{weights_path}: tensor {name} contains NaN or inf")
+    if family == "pca":
+        net = PCA(config, *(tensors[k].numpy() for k in ("mean", "components", "scales")))
+    else:
+        net = VAE(config)
+        net.load_state_dict(tensors)
+        net.eval()
+    return LatentModel(family=family, net=net, normaliser=normaliser, names=names, kinds=kinds, meta=meta)
+
+
+def plot_loss_curve(curve: dict, path: Path, title: str = "training") -> None:
+    """Loss terms against batch, log scale, one panel per term."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    terms = [k for k in ("total", "recon", "kl", "curvature") if any(v > 0 for v in curve.get(k, []))]
+    fig, axes = plt.subplots(1, len(terms), figsize=(3.2 * len(terms), 2.8), squeeze=False)
+    for ax, k in zip(axes[0], terms):
+        ax.plot(curve["batch"], curve[k], lw=1.2)
+        ax.set_yscale("log")
+        ax.set_title(k)
+        ax.set_xlabel("batch")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,206 @@
+"""The `curvvae` command: data, train, evaluate, and the end-to-end pipeline.
+
+  curvvae data synth OUT_DIR [--subjects 12 --seed N]
+  curvvae data clean RAW_DIR -o clean.npz
+  curvvae train --data clean.npz --model curvvae|betavae|pca [...] -o ARTIFACT_DIR
+  curvvae evaluate ARTIFACT --data clean.npz
+  curvvae pipeline [--out runs/pipeline]        synthesise -> clean -> train -> evaluate
+
+Every command accepts --json and then prints a one-line JSON summary last.
+Bad input exits 2 with `error: <what was wrong>` on stderr and no traceback;
+nothing is written unless the whole step succeeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from curvvae import __version__, artifact
+from curvvae.artifact import ArtifactError
+from curvvae.data.cli import add_data_commands
+from curvvae.data.demos import DataError, DemoSet
+from curvvae.evaluate import Split, evaluate
+from curvvae.fit import fit, save_fit
+from curvvae.train import TrainConfig
+
+EXIT_USAGE = 2
+USER_ERRORS = (DataError, ArtifactError, ValueError, OSError)
+
+
+def _error(e: BaseException) -> int:
+    print(f"error: {e}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _hidden(text: str) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"hidden widths must be integers like 1000 or 500,500, got {text!r}")
+    if not widths or min(widths) < 1:
+        raise argparse.ArgumentTypeError(f"hidden widths must be >= 1, got {text!r}")
+    return widths
+
+
+def _add_model_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--setting", choices=("trajectory", "pose"), default="trajectory",
+                   help="trajectory model g(z, t) (default) or the pose model of Fig. 4")
+    p.add_argument("--beta", type=float, default=None, help="KL weight (default 1e-3)")
+    p.add_argument("--gamma", type=float, default=None, help="curvature weight, curvvae only (default 1e-3)")
+    p.add_argument("--latent-dim", type=int, default=3)
+    p.add_argument("--hidden", type=_hidden, default=(1000,), help="hidden widths, e.g. 1000 or 500,500")
+    p.add_argument("--batches", type=int, default=3000)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--test-fraction", type=float, default=0.2,
+                   help="trajectory setting: share of demonstrations held out for testing")
+    p.add_argument("--train-points", type=int, default=200, help="pose setting: poses drawn for training")
+    p.add_argument("--fused", choices=("auto", "on", "off"), default="auto",
+                   help="fused C training kernels (auto: when a C compiler is available)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="curvvae", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--version", action="version", version=f"curvvae {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_data_commands(sub)
+
+    tr = sub.add_parser("train", help="train a CurvVAE, beta-VAE or PCA model into an artifact folder")
+    tr.add_argument("--data", type=Path, required=True, help="clean demonstrations (.npz from `data clean`)")
+    tr.add_argument("--model", choices=("curvvae", "betavae", "pca"), required=True)
+    _add_model_args(tr)
+    tr.add_argument("-o", "--output", type=Path, required=True, help="artifact folder to write")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.add_argument("--json", action="store_true")
+    tr.set_defaults(func=run_train)
+
+    ev = sub.add_parser("evaluate", help="train/test RMSE of an artifact (normalised units, noiseless embedding)")
+    ev.add_argument("artifact", type=Path)
+    ev.add_argument("--data", type=Path, required=True)
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=run_evaluate)
+
+    pl = sub.add_parser("pipeline", help="synthesise -> clean -> train curvvae, betavae, pca -> evaluate")
+    pl.add_argument("--out", type=Path, default=Path("runs/pipeline"))
+    pl.add_argument("--subjects", type=int, default=12)
+    pl.add_argument("--data-seed", type=int, default=0)
+    pl.add_argument("--batches", type=int, default=3000)
+    pl.add_argument("--seed", type=int, default=0)
+    pl.add_argument("--quiet", action="store_true")
+    pl.add_argument("--json", action="store_true")
+    pl.set_defaults(func=run_pipeline)
+    return parser
+
+
+def _train_config(args) -> TrainConfig:
+    return TrainConfig(batches=args.batches, batch_size=args.batch_size, lr=args.lr, seed=args.seed, fused=args.fused)
+
+
+def _fmt(v) -> str:
+    return "—" if v is None else f"{v:.4f}"
+
+
+def run_train(args) -> int:
+    try:
+        demos = DemoSet.load(args.data)
+        tc = _train_config(args)
+        result = fit(demos, args.model, args.setting, latent_dim=args.latent_dim, beta=args.beta, gamma=args.gamma,
+                     hidden=args.hidden, train=tc, test_fraction=args.test_fraction,
+                     train_points=args.train_points, progress=not args.quiet)
+        path = save_fit(result, demos, args.output, tc, data_path=str(args.data))
+    except USER_ERRORS as e:
+        return _error(e)
+    m = result.metrics
+    speed = f", {1000 * result.seconds / tc.batches:.2f} ms/batch" if args.model != "pca" else ""
+    print(f"trained {args.model} ({args.setting}) in {result.seconds:.1f} s{speed}"
+          f"{' [fused kernels]' if result.fused else ''}")
+    print(f"train RMSE {_fmt(m['train_rmse'])}  test RMSE {_fmt(m['test_rmse'])}  (normalised units)")
+    print(f"wrote {path}")
+    if args.json:
+        print(json.dumps({"artifact": str(path), "family": args.model, "setting": args.setting,
+                          "train_rmse": m["train_rmse"], "test_rmse": m["test_rmse"],
+                          "seconds": result.seconds, "fused": result.fused}))
+    return 0
+
+
+def run_evaluate(args) -> int:
+    try:
+        model = artifact.load(args.artifact)
+        demos = DemoSet.load(args.data)
+        same = model.meta.get("data", {}).get("fingerprint") == demos.fingerprint()
+        split = Split.from_dict(model.meta["split"]) if same else None
+        m = evaluate(model, demos, split)
+    except USER_ERRORS as e:
+        return _error(e)
+    if not same:
+        print("note: this is not the data the model was trained on; all of it is treated as test data")
+    print(f"{model.family} ({'trajectory' if model.is_trajectory_model else 'pose'}): "
+          f"train RMSE {_fmt(m['train_rmse'])} ({m['n_train']})  test RMSE {_fmt(m['test_rmse'])} ({m['n_test']})")
+    if args.json:
+        print(json.dumps({"artifact": str(args.artifact), "family": model.family, "same_data": same, **m}))
+    return 0
+
+
+def run_pipeline(args) -> int:
+    """The README's main job until the robot services exist."""
+    from curvvae.data.clean import CleaningConfig, clean_dataset
+    from curvvae.data.synth import synthesize
+
+    out: Path = args.out
+    t0 = time.perf_counter()
+    try:
+        raw = out / "raw"
+        print(f"[1/4] synthesising {args.subjects} subjects into {raw}")
+        summary = synthesize(raw, subjects=args.subjects, seed=args.data_seed)
+        print(f"      {summary['recordings']} recordings, {summary['attempts']} attempts")
+        print("[2/4] cleaning")
+        cleaned = clean_dataset(raw, CleaningConfig())
+        data_path = out / "clean.npz"
+        cleaned.demos.save(data_path)
+        print("      " + cleaned.summary_line())
+        if cleaned.precision is not None:
+            print(f"      kept attempts vs truth: precision {cleaned.precision:.3f}, recall {cleaned.recall:.3f}")
+        demos = cleaned.demos
+        rows = []
+        for i, family in enumerate(("curvvae", "betavae", "pca")):
+            print(f"[3/4] training {family} ({i + 1}/3)")
+            tc = TrainConfig(batches=args.batches, seed=args.seed)
+            result = fit(demos, family, "trajectory", train=tc, progress=not args.quiet)
+            path = save_fit(result, demos, out / "models" / family, tc, data_path=str(data_path))
+            rows.append((family, result, path))
+    except USER_ERRORS as e:
+        return _error(e)
+    print("[4/4] evaluation (normalised units, noiseless embedding; trajectory setting)")
+    print(f"      {'model':<9}{'train RMSE':>12}{'test RMSE':>12}{'train s':>9}  artifact")
+    for family, r, path in rows:
+        print(f"      {family:<9}{_fmt(r.metrics['train_rmse']):>12}{_fmt(r.metrics['test_rmse']):>12}"
+              f"{r.seconds:>9.1f}  {path}")
+    seconds = time.perf_counter() - t0
+    print(f"done in {seconds:.0f} s; loss curves: {out}/models/*/loss_curve.png")
+    if args.json:
+        print(json.dumps({
+            "funnel": {s["step"]: s["count"] for s in cleaned.funnel},
+            "precision": cleaned.precision, "recall": cleaned.recall,
+            "models": {f: {"train_rmse": r.metrics["train_rmse"], "test_rmse": r.metrics["test_rmse"],
+                           "seconds": r.seconds, "artifact": str(p)} for f, r, p in rows},
+            "seconds": seconds}))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

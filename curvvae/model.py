@@ -1,0 +1,146 @@
+"""One interface over every model family: latents in, metric trajectories out.
+
+`LatentModel` is what an artifact loads into and what everything downstream
+uses (evaluation, plots, the model server): encode demonstrations to latents,
+decode a batch of latents to n waypoints in metric units with unit
+quaternions, after inverting the normalisation. Families: "curvvae",
+"betavae" (both `curvvae.models.vae.VAE`) and "pca".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from curvvae.data.demos import Normaliser
+from curvvae.models.pca import PCA, PCAConfig
+from curvvae.models.vae import VAE, VAEConfig
+
+FAMILIES = ("curvvae", "betavae", "pca")
+MAX_WAYPOINTS = 4096
+
+
+@dataclass
+class LatentModel:
+    family: str
+    net: VAE | PCA
+    normaliser: Normaliser
+    names: tuple[str, ...]
+    kinds: tuple[str, ...]
+    meta: dict = field(default_factory=dict)  # the artifact's JSON metadata (training, metrics, ...)
+
+    def __post_init__(self) -> None:
+        if self.family not in FAMILIES:
+            raise ValueError(f"unknown model family {self.family!r}; expected one of {FAMILIES}")
+
+    # --- description ---------------------------------------------------------------------------
+    @property
+    def config(self) -> VAEConfig | PCAConfig:
+        return self.net.config
+
+    @property
+    def latent_dim(self) -> int:
+        return self.config.latent_dim
+
+    @property
+    def data_dim(self) -> int:
+        return self.config.data_dim
+
+    @property
+    def is_trajectory_model(self) -> bool:
+        return self.config.time_input
+
+    @property
+    def quat_slice(self) -> slice | None:
+        if "quaternion" not in self.kinds:
+            return None
+        i = self.kinds.index("quaternion")
+        return slice(i, i + 4)
+
+    # --- normalised space ----------------------------------------------------------------------
+    def encode_normalised(self, data: np.ndarray, times: np.ndarray | None = None) -> np.ndarray:
+        """Noiseless embedding f(x) (the mean) of normalised data.
+
+        Trajectory models: data (N, T, D) with times (T,) -> (N, T, L), one latent per sample
+        (PCA gives one per trajectory, repeated over T). Pose models: (P, D) -> (P, L).
+        """
+        data = np.asarray(data, dtype=np.float64)
+        if self.family == "pca":
+            z = self.net.encode(data)
+            return np.repeat(z[:, None, :], data.shape[1], axis=1) if self.is_trajectory_model else z
+        with torch.no_grad():
+            if self.is_trajectory_model:
+                if times is None:
+                    raise ValueError("a trajectory model needs the sample times to encode")
+                N, T, D = data.shape
+                x = torch.as_tensor(data.reshape(-1, D), dtype=torch.float32)
+                t = torch.as_tensor(np.tile(np.asarray(times, dtype=np.float64), N), dtype=torch.float32)
+                mu, _ = self.net.encode(x, t)
+                return mu.numpy().astype(np.float64).reshape(N, T, -1)
+            mu, _ = self.net.encode(torch.as_tensor(data, dtype=torch.float32))
+            return mu.numpy().astype(np.float64)
+
+    def trajectory_latents(self, data: np.ndarray, times: np.ndarray) -> np.ndarray:
+        """One latent per demonstration (N, L): the mean embedding over its samples."""
+        return self.encode_normalised(data, times).mean(axis=1)
+
+    def decode_normalised(self, z: np.ndarray, n: int = 64, times: np.ndarray | None = None) -> np.ndarray:
+        """Latents (K, L) -> (K, n, D) trajectories (trajectory models) or (K, D) poses, normalised."""
+        z = self._check_latents(z)
+        if not self.is_trajectory_model:
+            if self.family == "pca":
+                return self.net.decode(z)
+            with torch.no_grad():
+                return self.net.decode(torch.as_tensor(z, dtype=torch.float32)).numpy().astype(np.float64)
+        t = self._waypoint_times(n) if times is None else np.asarray(times, dtype=np.float64)
+        if self.family == "pca":
+            traj = self.net.decode(z)  # (K, T, D) on the training time grid
+            grid = np.linspace(0.0, 1.0, self.config.n_times)
+            out = np.empty((z.shape[0], len(t), self.data_dim))
+            for d in range(self.data_dim):  # linear in time between the grid samples
+                out[:, :, d] = np.stack([np.interp(t, grid, traj[k, :, d]) for k in range(z.shape[0])])
+            return out
+        K, L = z.shape
+        with torch.no_grad():
+            zz = torch.as_tensor(np.repeat(z, len(t), axis=0), dtype=torch.float32)
+            tt = torch.as_tensor(np.tile(t, K), dtype=torch.float32)
+            y = self.net.decode(zz, tt).numpy().astype(np.float64)
+        return y.reshape(K, len(t), self.data_dim)
+
+    # --- metric space --------------------------------------------------------------------------
+    def to_metric(self, x_norm: np.ndarray) -> np.ndarray:
+        """Invert the normalisation; quaternions renormalised to unit length, one hemisphere."""
+        x = self.normaliser.inverse(x_norm)
+        q = self.quat_slice
+        if q is not None:
+            quat = x[..., q]
+            norm = np.linalg.norm(quat, axis=-1, keepdims=True)
+            quat = quat / np.where(norm > 0, norm, 1.0)
+            # the hemisphere of the training data's mean quaternion
+            ref = self.normaliser.mean[q]
+            sign = np.where((quat * ref).sum(axis=-1, keepdims=True) < 0, -1.0, 1.0)
+            x[..., q] = quat * sign
+        return x
+
+    def decode(self, z: np.ndarray, n: int = 64) -> np.ndarray:
+        """Latents (K, L) -> (K, n, D) metric trajectories (or (K, D) poses for pose models)."""
+        return self.to_metric(self.decode_normalised(z, n))
+
+    # --- checks --------------------------------------------------------------------------------
+    def _check_latents(self, z) -> np.ndarray:
+        z = np.asarray(z, dtype=np.float64)
+        if z.ndim == 1:
+            z = z[None, :]
+        if z.ndim != 2 or z.shape[1] != self.latent_dim:
+            raise ValueError(f"latents must have shape (K, {self.latent_dim}), got {z.shape}")
+        if not np.all(np.isfinite(z)):
+            raise ValueError("latents must be finite (got NaN or inf)")
+        return z
+
+    @staticmethod
+    def _waypoint_times(n: int) -> np.ndarray:
+        if not isinstance(n, (int, np.integer)) or not (2 <= n <= MAX_WAYPOINTS):
+            raise ValueError(f"number of waypoints must be an integer in [2, {MAX_WAYPOINTS}], got {n!r}")
+        return np.linspace(0.0, 1.0, int(n))
