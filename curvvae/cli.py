@@ -175,20 +175,23 @@ def run_pipeline(args) -> int:
             rows.append((family, result, path))
     except USER_ERRORS as e:
         return _error(e)
+    from curvvae.plots import pipeline_summary
+
+    figure = pipeline_summary(demos, {f: (r.model, r.metrics, r.curve) for f, r, _ in rows}, out / "summary.png")
     print("[4/4] evaluation (normalised units, noiseless embedding; trajectory setting)")
     print(f"      {'model':<9}{'train RMSE':>12}{'test RMSE':>12}{'train s':>9}  artifact")
     for family, r, path in rows:
         print(f"      {family:<9}{_fmt(r.metrics['train_rmse']):>12}{_fmt(r.metrics['test_rmse']):>12}"
               f"{r.seconds:>9.1f}  {path}")
     seconds = time.perf_counter() - t0
-    print(f"done in {seconds:.0f} s; loss curves: {out}/models/*/loss_curve.png")
+    print(f"done in {seconds:.0f} s; figure: {figure}; loss curves: {out}/models/*/loss_curve.png")
     if args.json:
         print(json.dumps({
             "funnel": {s["step"]: s["count"] for s in cleaned.funnel},
             "precision": cleaned.precision, "recall": cleaned.recall,
             "models": {f: {"train_rmse": r.metrics["train_rmse"], "test_rmse": r.metrics["test_rmse"],
                            "seconds": r.seconds, "artifact": str(p)} for f, r, p in rows},
-            "seconds": seconds}))
+            "figure": str(figure), "seconds": seconds}))
     return 0
 
 

@@ -5,8 +5,9 @@ The two data settings of the paper:
     (x_a, t_a), decode the noisy embedding at t_b, compare with x_b;
   * "pose": all poses of all demonstrations as a point cloud (Fig. 4).
 
-Every random draw comes from one seeded torch.Generator, so the same seed on
-the same machine gives the same weights. The curvature term runs in the fused
+Every random draw comes from one seeded numpy Generator (`BatchSampler`), so
+the same seed on the same machine gives the same weights, and the fused and
+autograd steps see identical batches. The curvature term runs in the fused
 kernel (`curvvae.models.fused`) when the decoder has the paper's single hidden
 layer and a C compiler exists, and through autograd otherwise; both compute
 the same loss (tested).
@@ -23,8 +24,7 @@ import numpy as np
 import torch
 
 from curvvae.models.fused import FusedVAEStep
-from curvvae.models.vae import (VAE, VAEConfig, curvature_penalty, fitted_gaussian_samples, kl_term,
-                                reconstruction_loss, sphere_steps)
+from curvvae.models.vae import VAE, VAEConfig, curvature_penalty, kl_term, reconstruction_loss
 
 
 @dataclass
@@ -54,32 +54,80 @@ class TrainConfig:
         return asdict(self)
 
 
-class PairSampler:
-    """Draws (x_a, t_a, x_b, t_b) batches from normalised demonstrations.
+class BatchSampler:
+    """Every random draw of a training step, into preallocated float32 buffers (numpy).
 
-    trajectories: (N, T, D) with times (T,) gives the trajectory setting;
-    a (P, D) array with times None gives the pose setting (x_a = x_b, no time).
+    Trajectory setting: data (N, T, D) with times (T,); pose setting: (P, D)
+    with times None (x_a = x_b, no time). One seeded numpy Generator drives
+    everything, so both the fused and the autograd step see identical batches.
+
+    Buffers per batch: xin (B, D[+1]) = (x_a, t_a), xb (B, D), tb (B, 0|1), eps (B, L);
+    per curvature estimate: points (M, L[+1]) and steps (M, L).
     """
 
-    def __init__(self, data: np.ndarray, times: np.ndarray | None, generator: torch.Generator):
-        self.x = torch.as_tensor(np.asarray(data), dtype=torch.float32)
-        self.t = None if times is None else torch.as_tensor(np.asarray(times), dtype=torch.float32)
-        self.gen = generator
-        if self.t is not None and (self.x.ndim != 3 or self.x.shape[1] != self.t.shape[0]):
-            raise ValueError(f"trajectories {tuple(self.x.shape)} do not match {self.t.shape[0]} times")
-        if self.t is None and self.x.ndim != 2:
-            raise ValueError(f"pose data must be (P, D), got {tuple(self.x.shape)}")
+    def __init__(self, data: np.ndarray, times: np.ndarray | None, batch: int, latent_dim: int,
+                 curv_samples: int, seed: int):
+        data = np.asarray(data, dtype=np.float64)
+        self.rng = np.random.default_rng(seed)
+        self.batch, self.latent_dim, self.m = batch, latent_dim, curv_samples
+        if times is None:
+            if data.ndim != 2:
+                raise ValueError(f"pose data must be (P, D), got {data.shape}")
+            self.table = data.astype(np.float32)  # (P, D)
+            self.n_t, self.T = 0, 1
+        else:
+            times = np.asarray(times, dtype=np.float64)
+            if data.ndim != 3 or data.shape[1] != times.shape[0]:
+                raise ValueError(f"trajectories {data.shape} do not match {times.shape[0]} times")
+            N, T, D = data.shape
+            # One row per sample with its time appended: a batch's encoder input is then one gather.
+            self.table = np.concatenate([data.reshape(N * T, D), np.tile(times, N)[:, None]], 1).astype(np.float32)
+            self.times = times.astype(np.float32)
+            self.n_t, self.T = 1, T
+        self.n_rows = self.table.shape[0]
+        self.dim = self.table.shape[1] - self.n_t
+        f32 = np.float32
+        self.xin = np.zeros((batch, self.dim + self.n_t), f32)
+        self.xb = np.zeros((batch, self.dim), f32)
+        self.tb = np.zeros((batch, self.n_t), f32)
+        self.eps = np.zeros((batch, latent_dim), f32)
+        self.points = np.zeros((curv_samples, latent_dim + self.n_t), f32)
+        self.steps = np.zeros((curv_samples, latent_dim), f32)
 
-    def sample(self, batch: int):
-        if self.t is None:
-            idx = torch.randint(self.x.shape[0], (batch,), generator=self.gen)
-            x = self.x[idx]
-            return x, None, x, None
-        n, T, _ = self.x.shape
-        traj = torch.randint(n, (batch,), generator=self.gen)
-        a = torch.randint(T, (batch,), generator=self.gen)
-        b = torch.randint(T, (batch,), generator=self.gen)
-        return self.x[traj, a], self.t[a], self.x[traj, b], self.t[b]
+    def sample_batch(self) -> None:
+        rng, B = self.rng, self.batch
+        if self.n_t == 0:
+            idx = rng.integers(self.n_rows, size=B)
+            np.take(self.table, idx, axis=0, out=self.xin)
+            self.xb[:] = self.xin
+        else:
+            # a demonstration, and two of its time indices a (encode) and b (decode)
+            base = rng.integers(self.n_rows // self.T, size=B) * self.T
+            a, b = rng.integers(self.T, size=B), rng.integers(self.T, size=B)
+            np.take(self.table, base + a, axis=0, out=self.xin)
+            self.xb[:] = self.table[base + b, : self.dim]
+            self.tb[:, 0] = self.times[b]
+        rng.standard_normal(out=self.eps, dtype=np.float32)
+
+    def sample_curvature(self, z_noisy: np.ndarray, step: float, jitter: tuple[float, float],
+                         cov_jitter: float) -> None:
+        """Points from a Gaussian fitted to the batch's noisy embeddings (with their times, as
+        in the authors' code) and steps of length step * U(jitter) uniform on the sphere."""
+        emb = np.asarray(z_noisy, dtype=np.float64)
+        if self.n_t:
+            emb = np.concatenate([emb, self.xin[:, -1:].astype(np.float64)], 1)
+        mean = emb.mean(0)
+        centred = emb - mean
+        cov = centred.T @ centred / max(len(emb) - 1, 1) + cov_jitter * np.eye(emb.shape[1])
+        chol = np.linalg.cholesky(cov)
+        self.points[:] = mean + self.rng.standard_normal(self.points.shape) @ chol.T
+        radius = step * self.rng.uniform(*jitter)
+        while True:
+            raw = self.rng.standard_normal(self.steps.shape)
+            norm = np.linalg.norm(raw, axis=1, keepdims=True)
+            if np.all(norm > 0):  # an exact zero has no direction: draw again, as the authors do
+                break
+        self.steps[:] = raw / norm * radius
 
 
 @dataclass
@@ -121,6 +169,24 @@ class Progress:
         self.stream.flush()
 
 
+def _autograd_recon(model: VAE, s: BatchSampler):
+    """recon and KL terms through autograd for the sampler's current batch; z_noisy as numpy."""
+    xin = torch.from_numpy(s.xin)
+    x_a, t_a = (xin, None) if s.n_t == 0 else (xin[:, :-1], xin[:, -1])
+    t_b = None if s.n_t == 0 else torch.from_numpy(s.tb[:, 0])
+    mu, logvar = model.encode(x_a, t_a)
+    z = mu + (0.5 * logvar).exp() * torch.from_numpy(s.eps)
+    recon = reconstruction_loss(model.decode(z, t_b), torch.from_numpy(s.xb))
+    return recon, kl_term(mu, logvar), z.detach().numpy()
+
+
+def _autograd_curvature(model: VAE, s: BatchSampler) -> torch.Tensor:
+    pts = torch.from_numpy(s.points)
+    L = s.latent_dim
+    return curvature_penalty(model.decode, pts[:, :L], torch.from_numpy(s.steps),
+                             pts[:, L:] if s.n_t else None, model.config.curv_div_eps)
+
+
 def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarray, times: np.ndarray | None,
               progress: bool = True) -> TrainResult:
     """Train a CurvVAE (gamma > 0) or beta-VAE (gamma = 0) on normalised data.
@@ -132,26 +198,25 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
         raise ValueError("time_input=True needs trajectories with times; the pose model takes (P, D) points")
     if data.shape[-1] != mc.data_dim:
         raise ValueError(f"data has {data.shape[-1]} pose dimensions, the model expects {mc.data_dim}")
-    gen = torch.Generator().manual_seed(tc.seed)
     torch.manual_seed(tc.seed)  # parameter initialisation
     model = VAE(mc)
-    sampler = PairSampler(data, times, gen)
+    sampler = BatchSampler(data, times, tc.batch_size, mc.latent_dim, mc.curv_samples, tc.seed)
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr, fused=True)  # fused: one kernel for all tensors
 
     fused = None
     if tc.fused != "off":
         if FusedVAEStep.supports(model) and FusedVAEStep.available():
-            fused = FusedVAEStep(model)
+            fused = FusedVAEStep(model, sampler)
         elif tc.fused == "on":
             raise RuntimeError("fused training step requested but unusable: "
-                               + (FusedVAEStep.unavailable_reason() or "encoder/decoder are not Linear-ReLU-Linear"))
+                               + (FusedVAEStep.unavailable_reason() or "encoder/decoder are not Linear-ReLU-Linear "
+                                  "with a hidden width that is a multiple of 8"))
 
     names = ("total", "recon", "kl", "curvature")
     curve = {"batch": [], **{k: [] for k in names}}
     window = np.zeros(4)
     n_window = 0
     bar = Progress(tc.batches, enabled=progress)
-    lo, hi = mc.curv_step_jitter
     # The fused kernels bring their own threads; torch's idle OpenMP workers would spin
     # against them on a small machine, and the remaining torch ops are tiny anyway.
     torch_threads = torch.get_num_threads()
@@ -160,39 +225,30 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
     t0 = time.perf_counter()
     try:
         for step in range(1, tc.batches + 1):
-            x_a, t_a, x_b, t_b = sampler.sample(tc.batch_size)
-            eps = torch.randn(tc.batch_size, mc.latent_dim, generator=gen)
+            sampler.sample_batch()
             if fused is None:
                 opt.zero_grad(set_to_none=False)
-                mu, logvar = model.encode(x_a, t_a)
-                z_grad = mu + (0.5 * logvar).exp() * eps
-                recon = reconstruction_loss(model.decode(z_grad, t_b), x_b)
-                kl = kl_term(mu, logvar)
+                recon, kl, z_noisy = _autograd_recon(model, sampler)
                 main = recon + mc.beta * kl
-                recon_v, kl_v, z_noisy = float(recon.detach()), float(kl.detach()), z_grad.detach()
+                recon_v, kl_v = float(recon.detach()), float(kl.detach())
             else:
-                fused.zero_grads()
-                recon_v, kl_v, z_noisy = fused.recon(x_a, t_a, x_b, t_b, eps, mc.beta)
+                recon_v, kl_v, z_noisy = fused.recon(mc.beta)
             curv_value = 0.0
             if mc.gamma > 0:
-                # Where to measure curvature: a Gaussian fitted to this batch's noisy embeddings
-                # (with their times, as in the authors' code); a fresh U(lo, hi) step radius.
-                emb = z_noisy if t_a is None else torch.cat([z_noisy, t_a[:, None]], 1)
-                points = fitted_gaussian_samples(emb, mc.curv_samples, mc.cov_jitter, gen)
-                radius = mc.curv_step * (lo + (hi - lo) * float(torch.rand((), generator=gen)))
-                h = sphere_steps(mc.curv_samples, mc.latent_dim, radius, gen)
+                sampler.sample_curvature(z_noisy, mc.curv_step, mc.curv_step_jitter, mc.cov_jitter)
                 if fused is None:
-                    tc_points = points[:, mc.latent_dim:] if mc.time_input else None
-                    curv = curvature_penalty(model.decode, points[:, :mc.latent_dim], h, tc_points, mc.curv_div_eps)
+                    curv = _autograd_curvature(model, sampler)
                     main = main + mc.gamma * curv
                     curv_value = float(curv.detach())
                 else:
-                    curv_value = fused.curvature(points, h, mc.gamma, mc.curv_div_eps) / mc.gamma
+                    curv_value = fused.curvature(mc.gamma) / mc.gamma
             if fused is None:
                 main.backward()
             else:
                 fused.write_grads()
             opt.step()
+            if fused is not None:
+                fused.refresh_weights()
 
             total_v = recon_v + mc.beta * kl_v + mc.gamma * curv_value
             if not math.isfinite(total_v):

@@ -32,6 +32,7 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -105,40 +106,72 @@ def _one_hidden_layer(seq: nn.Module) -> bool:
 class FusedVAEStep:
     """Loss terms and gradients of one training batch for a one-hidden-layer VAE.
 
-    Usage per batch: zero_grads(); recon(...) -> (sse_mean, kl_mean, z_noisy);
-    curvature(...) -> gamma * penalty; write_grads() adds everything to .grad.
+    Reads the batch from a `curvvae.train.BatchSampler`'s buffers. Per batch:
+    recon(beta) -> (sse_mean, kl_mean, z_noisy); curvature(gamma) -> gamma * penalty
+    (after the sampler drew its points); write_grads() sets every .grad;
+    refresh_weights() after the optimizer step. All pointers are fixed at
+    construction, so a call costs one ctypes dispatch per thread.
     """
 
-    def __init__(self, model, threads: int | None = None):
+    def __init__(self, model, sampler, threads: int | None = None):
         if not self.supports(model):
-            raise ValueError("the fused step needs encoder and decoder of the form Linear -> ReLU -> Linear "
-                             f"with at most {MAX_DIM} inputs/outputs")
+            raise ValueError("the fused step needs encoder and decoder of the form Linear -> ReLU -> Linear, "
+                             f"a hidden width that is a multiple of {VECTOR_WIDTH} and at most {MAX_DIM} "
+                             "inputs/outputs")
         lib = _load()
         if lib is None:
             raise RuntimeError(f"fused kernels unavailable: {_lib_error}")
-        self._lib = lib
         c = model.config
-        self.enc0, self.enc1 = model.encoder[0], model.encoder[2]
-        self.dec0, self.dec1 = model.decoder[0], model.decoder[2]
-        self.params = [self.enc0.weight, self.enc0.bias, self.enc1.weight, self.enc1.bias,
-                       self.dec0.weight, self.dec0.bias, self.dec1.weight, self.dec1.bias]
-        self.n_lat, self.n_t, self.hidden = c.latent_dim, c.time_dim, c.hidden[0]
-        self.n_ein = self.enc0.in_features
-        self.out_dim = self.dec1.out_features
-        self.threads = max(1, threads or len(os.sched_getaffinity(0)))
-        self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 else None
-        # One flat gradient buffer per thread, viewed per parameter; first-layer weights are
-        # kept transposed (inputs x hidden) because the kernels stream over the hidden units.
-        shapes = [tuple(reversed(p.shape)) if i in (0, 4) else tuple(p.shape) for i, p in enumerate(self.params)]
-        sizes = [int(torch.Size(s).numel()) for s in shapes]
-        self._acc = torch.zeros(self.threads, sum(sizes), dtype=torch.float32)
-        offs = [0]
-        for s in sizes:
-            offs.append(offs[-1] + s)
-        self._views = [[self._acc[t, offs[i]:offs[i + 1]].view(shapes[i]) for i in range(len(shapes))]
-                       for t in range(self.threads)]
-        self._scratch = torch.zeros(self.threads, 4, self.hidden, dtype=torch.float32)
-        self._kl = (ctypes.c_double * self.threads)()
+        enc0, enc1, dec0, dec1 = model.encoder[0], model.encoder[2], model.decoder[0], model.decoder[2]
+        self.params = [enc0.weight, enc0.bias, enc1.weight, enc1.bias, dec0.weight, dec0.bias, dec1.weight, dec1.bias]
+        self.sampler = s = sampler
+        n_lat, n_t, hidden = c.latent_dim, c.time_dim, c.hidden[0]
+        n_ein, out_dim = enc0.in_features, dec1.out_features
+        B, M = s.batch, s.m
+        if s.xin.shape != (B, n_ein) or s.points.shape != (M, n_lat + n_t):
+            raise ValueError("sampler buffers do not fit the model")
+        self.threads = T = max(1, threads or len(os.sched_getaffinity(0)))
+        self._pool = ThreadPoolExecutor(T - 1) if T > 1 else None
+
+        # First-layer weights are read transposed (inputs x hidden): the kernels stream over hidden units.
+        self._enc0_t = enc0.weight.detach().t().contiguous()
+        self._dec0_t = dec0.weight.detach().t().contiguous()
+        # One flat gradient buffer per thread, in the kernels' layout.
+        self._shapes = [tuple(reversed(p.shape)) if i in (0, 4) else tuple(p.shape) for i, p in enumerate(self.params)]
+        sizes = [int(torch.Size(sh).numel()) for sh in self._shapes]
+        self._offs = [0]
+        for n in sizes:
+            self._offs.append(self._offs[-1] + n)
+        self._acc = torch.zeros(T, self._offs[-1], dtype=torch.float32)
+        self._total = torch.zeros(self._offs[-1], dtype=torch.float32)
+        scratch = torch.zeros(T, 4, hidden, dtype=torch.float32)
+        self._z = np.zeros((B, n_lat), np.float32)
+        self._kl = (ctypes.c_double * T)()
+        self._keep = [scratch]  # buffers whose addresses are baked into the argument lists
+
+        def ptr(a, row=0):
+            return a.data_ptr() + row * a.stride(0) * a.element_size() if isinstance(a, torch.Tensor) \
+                else a.ctypes.data + row * a.strides[0]
+
+        def grads(t):
+            return [self._acc[t].data_ptr() + 4 * o for o in self._offs[:-1]]
+
+        w = [ptr(self._enc0_t), ptr(enc0.bias), ptr(enc1.weight), ptr(enc1.bias),
+             ptr(self._dec0_t), ptr(dec0.bias), ptr(dec1.weight), ptr(dec1.bias)]
+        rb = [B * i // T for i in range(T + 1)]
+        rm = [M * i // T for i in range(T + 1)]
+        self._recon_args, self._curv_args = [], []
+        for t in range(T):
+            g = grads(t)
+            self._recon_args.append([rb[t + 1] - rb[t], B, n_ein, n_lat, n_t, hidden, out_dim, *w,
+                                     ptr(s.xin, rb[t]), ptr(s.tb, rb[t]), ptr(s.xb, rb[t]), ptr(s.eps, rb[t]),
+                                     0.0, ptr(self._z, rb[t]), *g, ptr(scratch[t]),
+                                     ctypes.byref(self._kl, t * ctypes.sizeof(ctypes.c_double))])
+            self._curv_args.append([rm[t + 1] - rm[t], n_lat + n_t, n_lat, hidden, out_dim, w[4], w[5], w[6],
+                                    ptr(s.points, rm[t]), ptr(s.steps, rm[t]), 0.0, float(c.curv_div_eps),
+                                    g[4], g[5], g[6], ptr(scratch[t])])
+        self._recon_fn, self._curv_fn = lib.recon_fused, lib.curv_fused
+        self._batch, self._m = B, M
 
     @staticmethod
     def supports(model) -> bool:
@@ -161,88 +194,44 @@ class FusedVAEStep:
             self._pool.shutdown()
             self._pool = None
 
-    def _map(self, fn, rows: int) -> list:
-        bounds = [rows * i // self.threads for i in range(self.threads + 1)]
-        spans = [(i, bounds[i], bounds[i + 1]) for i in range(self.threads)]
-        if self._pool is None:
-            return [fn(*spans[0])]
-        # The calling thread takes the first span itself: one thread wake-up fewer per call.
-        futures = [self._pool.submit(fn, *s) for s in spans[1:]]
-        first = fn(*spans[0])
-        return [first] + [f.result() for f in futures]
+    def _run(self, fn, arg_lists) -> list[float]:
+        # The calling thread takes the first block itself: one thread wake-up fewer per call.
+        futures = [self._pool.submit(fn, *args) for args in arg_lists[1:]] if self._pool else []
+        return [fn(*arg_lists[0])] + [f.result() for f in futures]
 
-    def zero_grads(self) -> None:
+    def recon(self, beta: float) -> tuple[float, float, np.ndarray]:
+        """Mean squared error and mean KL of the sampler's batch; zeroes, then fills, the accumulators."""
         self._acc.zero_()
+        for args in self._recon_args:
+            args[19] = beta
+        sse = sum(self._run(self._recon_fn, self._recon_args))
+        return sse / self._batch, sum(self._kl[: self.threads]) / self._batch, self._z
 
-    @torch.no_grad()
-    def recon(self, x_a, t_a, x_b, t_b, eps, beta: float):
-        """Mean squared error and mean KL of the batch; returns (sse_mean, kl_mean, z_noisy)."""
-        B = x_a.shape[0]
-        xin = (x_a if t_a is None else torch.cat([x_a, t_a[:, None]], 1)).to(torch.float32).contiguous()
-        tb = (torch.zeros(B, 0) if t_b is None else t_b[:, None]).to(torch.float32).contiguous()
-        xb = x_b.to(torch.float32).contiguous()
-        eps = eps.to(torch.float32).contiguous()
-        z = torch.empty(B, self.n_lat, dtype=torch.float32)
-        w = [self.enc0.weight.detach().t().contiguous(), self.enc0.bias.detach(), self.enc1.weight.detach(),
-             self.enc1.bias.detach(), self.dec0.weight.detach().t().contiguous(), self.dec0.bias.detach(),
-             self.dec1.weight.detach(), self.dec1.bias.detach()]
-        w = [t.contiguous() for t in w]
-        kl = self._kl
-
-        def run(i, lo, hi):
-            if hi <= lo:
-                kl[i] = 0.0
-                return 0.0
-            g = self._views[i]
-            return self._lib.recon_fused(
-                hi - lo, B, self.n_ein, self.n_lat, self.n_t, self.hidden, self.out_dim,
-                *[t.data_ptr() for t in w],
-                xin[lo].data_ptr(), tb[lo].data_ptr() if self.n_t else tb.data_ptr(), xb[lo].data_ptr(),
-                eps[lo].data_ptr(), float(beta), z[lo].data_ptr(),
-                *[t.data_ptr() for t in g], self._scratch[i].data_ptr(),
-                ctypes.byref(kl, i * ctypes.sizeof(ctypes.c_double)))
-
-        sse = sum(self._map(run, B))
-        return sse / B, sum(kl[: self.threads]) / B, z
-
-    @torch.no_grad()
-    def curvature(self, points, steps, gamma: float, div_eps: float) -> float:
-        """gamma * mean_m |c_m|^2 at points (M, L[+1]) with steps h (M, L)."""
-        pts = points.detach().to(torch.float32).contiguous()
-        h = steps.detach().to(torch.float32).contiguous()
-        rows = pts.shape[0]
-        if pts.shape[1] != self.n_lat + self.n_t or h.shape != (rows, self.n_lat):
-            raise ValueError(f"points {tuple(pts.shape)} / steps {tuple(h.shape)} do not fit "
-                             f"{self.n_lat} latents + {self.n_t} time inputs")
-        w1t = self.dec0.weight.detach().t().contiguous()
-        b1 = self.dec0.bias.detach().contiguous()
-        w2 = self.dec1.weight.detach().contiguous()
-        coef = float(gamma) / rows
-
-        def run(i, lo, hi):
-            if hi <= lo:
-                return 0.0
-            g = self._views[i]
-            return self._lib.curv_fused(hi - lo, self.n_lat + self.n_t, self.n_lat, self.hidden, self.out_dim,
-                                        w1t.data_ptr(), b1.data_ptr(), w2.data_ptr(), pts[lo].data_ptr(),
-                                        h[lo].data_ptr(), coef, float(div_eps),
-                                        g[4].data_ptr(), g[5].data_ptr(), g[6].data_ptr(),
-                                        self._scratch[i].data_ptr())
-
-        return float(sum(self._map(run, rows)))
+    def curvature(self, gamma: float) -> float:
+        """gamma * mean |c|^2 at the sampler's curvature points; adds to the accumulators."""
+        for args in self._curv_args:
+            args[10] = float(gamma) / self._m
+        return float(sum(self._run(self._curv_fn, self._curv_args)))
 
     @torch.no_grad()
     def write_grads(self) -> None:
-        """Set each parameter's .grad to the sum of the threads' accumulators."""
-        total = self._acc.sum(0) if self.threads > 1 else self._acc[0]
-        views = self._views[0] if self.threads == 1 else None
-        offs = 0
+        """Set each parameter's .grad to the sum of the threads' accumulators.
+
+        The .grad of every parameter but the two transposed ones is a view of the summed
+        buffer, so this is one sum and two transposing copies.
+        """
+        torch.sum(self._acc, 0, out=self._total)
         for i, p in enumerate(self.params):
-            n = p.numel()
-            g = (views[i] if views is not None else total[offs:offs + n].view(self._views[0][i].shape))
-            offs += n
-            g = g.t() if i in (0, 4) else g
-            if p.grad is None:
-                p.grad = g.contiguous().clone()
-            else:
-                p.grad.copy_(g)
+            g = self._total[self._offs[i]:self._offs[i + 1]].view(self._shapes[i])
+            if i in (0, 4):
+                if p.grad is None or p.grad.data_ptr() == g.data_ptr():
+                    p.grad = torch.empty_like(p)
+                p.grad.copy_(g.t())
+            elif p.grad is None or p.grad.data_ptr() != g.data_ptr():
+                p.grad = g
+
+    @torch.no_grad()
+    def refresh_weights(self) -> None:
+        """Copy the updated first-layer weights into the kernels' transposed buffers."""
+        self._enc0_t.copy_(self.params[0].t())
+        self._dec0_t.copy_(self.params[4].t())

@@ -91,7 +91,11 @@ class PCA:
 
     def decode(self, z: np.ndarray) -> np.ndarray:
         """(K, L) -> (K, T, D) trajectories or (K, D) poses, normalised units."""
-        z = np.asarray(z, dtype=np.float64).reshape(-1, self.config.latent_dim)
+        L = self.config.latent_dim
+        z = np.asarray(z, dtype=np.float64)
+        # (K, L), or flat; reshape(-1, 0) is undefined, so the 0-D model counts rows itself
+        K = z.shape[0] if z.ndim == 2 else (z.size // L if L else 1)
+        z = z.reshape(K, L)
         X = self.mean + (z * self.scales) @ self.components
         if self.config.time_input:
             return X.reshape(-1, self.config.n_times, self.config.data_dim)

@@ -1,0 +1,179 @@
+"""Artifacts: exact round trips; every damaged, foreign or unsafe file is an ArtifactError, never code run."""
+
+import json
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+
+from curvvae import artifact
+from curvvae.artifact import META, WEIGHTS, ArtifactError
+from curvvae.fit import save_fit
+from curvvae.train import TrainConfig
+
+FAMILIES = ["curvvae", "betavae", "pca"]
+
+
+@pytest.fixture(scope="module")
+def saved(tiny_fits, small_demos, tmp_path_factory):
+    """One saved trajectory artifact per family: {family: path}."""
+    root = tmp_path_factory.mktemp("artifacts")
+    return {f: save_fit(tiny_fits[f, "trajectory"], small_demos, root / f, TrainConfig(batches=40))
+            for f in FAMILIES}
+
+
+@pytest.fixture
+def copy(saved, tmp_path):
+    """A private copy of the curvvae artifact to damage."""
+    return shutil.copytree(saved["curvvae"], tmp_path / "a")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_save_then_load_decodes_identically(saved, tiny_fits, family):
+    original = tiny_fits[family, "trajectory"].model
+    loaded = artifact.load(saved[family])
+    z = np.random.default_rng(0).normal(size=(4, 3))
+    assert loaded.family == family and loaded.names == original.names and loaded.kinds == original.kinds
+    assert np.array_equal(loaded.decode(z, n=33), original.decode(z, n=33))
+    assert np.array_equal(loaded.normaliser.scale, original.normaliser.scale)
+    assert loaded.config == original.config
+
+
+def test_pose_artifacts_round_trip_too(tiny_fits, small_demos, tmp_path):
+    fitres = tiny_fits["curvvae", "pose"]
+    loaded = artifact.load(save_fit(fitres, small_demos, tmp_path / "p", TrainConfig(batches=40)) / META)
+    z = np.zeros((2, 3))
+    assert loaded.meta["setting"] == "pose" and np.array_equal(loaded.decode(z), fitres.model.decode(z))
+
+
+def test_metadata_describes_the_model_and_its_data(saved, small_demos):
+    meta = json.loads((saved["curvvae"] / META).read_text())
+    assert meta["format"] == artifact.FORMAT and meta["family"] == "curvvae" and meta["setting"] == "trajectory"
+    assert meta["architecture"]["hidden"] == [32]
+    assert meta["data"]["fingerprint"] == small_demos.fingerprint()
+    assert set(meta["split"]["train"]).isdisjoint(meta["split"]["test"])
+    assert meta["metrics"]["train_rmse"] > 0 and meta["training"]["batches"] == 40
+    assert meta["loss_curve"]["batch"] and (saved["curvvae"] / artifact.CURVE_PNG).is_file()
+    assert len(meta["latent_stats"]["mean"]) == 3
+
+
+def _load_error(path, *words):
+    with pytest.raises(ArtifactError) as info:
+        artifact.load(path)
+    msg = str(info.value)
+    for w in words:
+        assert w in msg, msg
+    return msg
+
+
+def test_truncated_weights_fail_the_checksum(copy):
+    w = copy / WEIGHTS
+    w.write_bytes(w.read_bytes()[:-100])
+    _load_error(copy, str(w), "checksum", "truncated")
+
+
+def test_one_corrupted_byte_fails_the_checksum(copy):
+    w = copy / WEIGHTS
+    data = bytearray(w.read_bytes())
+    data[-5] ^= 0x01
+    w.write_bytes(bytes(data))
+    _load_error(copy, str(w), "checksum")
+
+
+def test_foreign_json_is_not_an_artifact(copy):
+    (copy / META).write_text(json.dumps({"format": "other.tool/3", "family": "curvvae"}))
+    _load_error(copy, str(copy / META), "format 'other.tool/3'", artifact.FORMAT)
+
+
+def test_json_that_is_not_json_or_not_an_object(copy):
+    (copy / META).write_text("{not json")
+    _load_error(copy, "not valid JSON")
+    (copy / META).write_text("[1, 2]")
+    _load_error(copy, "format 'list'")
+
+
+@pytest.mark.parametrize("name", [META, WEIGHTS])
+def test_a_missing_file_is_named(copy, name):
+    (copy / name).unlink()
+    _load_error(copy, str(copy / name), "missing")
+
+
+def test_a_missing_folder_is_named(tmp_path):
+    _load_error(tmp_path / "nowhere", "no such artifact folder")
+
+
+def _edit_meta(path, **changes):
+    meta = json.loads((path / META).read_text())
+    for k, v in changes.items():
+        meta[k] = v(meta[k]) if callable(v) else v
+    (path / META).write_text(json.dumps(meta))
+
+
+def test_architecture_that_does_not_match_the_weights_is_a_shape_error(copy):
+    _edit_meta(copy, architecture=lambda a: {**a, "hidden": [16]})  # the checksum covers only the weights
+    _load_error(copy, str(copy / WEIGHTS), "tensor", "expected", "(16,")
+
+
+def test_unknown_family_and_bad_architecture_fields(copy):
+    _edit_meta(copy, family="gan")
+    _load_error(copy, "unknown family 'gan'")
+    _edit_meta(copy, family="curvvae", architecture=lambda a: {**a, "widths": 3})
+    _load_error(copy, "bad metadata", "widths")
+
+
+def test_normalisation_for_another_pose_layout_is_refused(copy):
+    _edit_meta(copy, normalisation=lambda n: {**n, "mean": n["mean"][:3], "scale": n["scale"][:3]})
+    _load_error(copy, "does not match data_dim 7")
+
+
+class _Bomb:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (str(self.marker), "w"))
+
+
+def test_a_pickle_renamed_to_safetensors_is_never_executed(copy, tmp_path):
+    marker = tmp_path / "pwned"
+    w = copy / WEIGHTS
+    w.write_bytes(pickle.dumps({"encoder.0.weight": _Bomb(marker)}))
+    _edit_meta(copy, weights_sha256=artifact._sha256(w))  # a matching checksum: only the format check is left
+    _load_error(copy, str(w), "not a readable safetensors file")
+    assert not marker.exists()
+
+
+def test_non_finite_weights_are_refused(copy):
+    from safetensors.torch import load_file, save_file
+    w = copy / WEIGHTS
+    tensors = load_file(str(w))
+    tensors["decoder.0.bias"][0] = float("nan")
+    save_file(tensors, str(w))
+    _edit_meta(copy, weights_sha256=artifact._sha256(w))
+    _load_error(copy, "decoder.0.bias", "NaN or inf")
+
+
+def test_saving_over_a_folder_that_is_not_an_artifact_is_refused(tiny_fits, tmp_path):
+    target = tmp_path / "mine"
+    target.mkdir()
+    (target / "notes.txt").write_text("keep me")
+    with pytest.raises(ArtifactError, match="not an artifact folder"):
+        artifact.save(tiny_fits["pca", "trajectory"].model, target, {})
+    assert [p.name for p in target.iterdir()] == ["notes.txt"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_saving_over_an_artifact_replaces_it(copy, tiny_fits):
+    artifact.save(tiny_fits["pca", "trajectory"].model, copy, {})
+    assert artifact.load(copy).family == "pca"
+    assert not [p for p in copy.parent.iterdir() if p.name.startswith(".")]  # no temp or backup folders left
+
+
+def test_a_failed_save_leaves_the_previous_artifact_intact(copy, tiny_fits):
+    before = {p.name: p.read_bytes() for p in copy.iterdir()}
+    with pytest.raises(ValueError):  # NaN is not JSON: fails after the weights were written to the temp folder
+        artifact.save(tiny_fits["pca", "trajectory"].model, copy, {"metrics": {"rmse": float("nan")}})
+    assert {p.name: p.read_bytes() for p in copy.iterdir()} == before
+    assert artifact.load(copy).family == "curvvae"
+    assert not [p for p in copy.parent.iterdir() if p.name.startswith(".")]

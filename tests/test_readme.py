@@ -1,0 +1,46 @@
+"""The README's two commands stay true: they name scripts that exist, CI runs the test one verbatim,
+and the main job runs end to end (here on a small budget)."""
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _readme_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"## Two commands on a fresh machine\s+```bash\n(.*?)```", text, re.S)
+    assert block, "README must have a 'Two commands on a fresh machine' bash block"
+    return [line.split("#")[0].strip() for line in block.group(1).strip().splitlines()]
+
+
+def test_readme_has_a_setup_plus_main_job_and_a_setup_plus_tests_command():
+    main_job, tests = _readme_commands()
+    assert main_job.startswith("bash scripts/setup.sh && ") and "curvvae pipeline" in main_job
+    assert tests.startswith("bash scripts/setup.sh && ") and "pytest" in tests
+    assert (ROOT / "scripts/setup.sh").is_file()
+
+
+def test_ci_runs_exactly_the_readme_test_command():
+    _, tests = _readme_commands()
+    ci = (ROOT / ".ci/run").read_text()
+    assert tests in ci.splitlines()
+
+
+def test_main_job_runs_end_to_end_on_a_small_budget(tmp_path):
+    out = tmp_path / "run"
+    script = Path(sys.executable).with_name("curvvae")
+    proc = subprocess.run([str(script), "pipeline", "--out", str(out), "--subjects", "3", "--batches", "40",
+                           "--quiet", "--json"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert set(summary["models"]) == {"curvvae", "betavae", "pca"}
+    assert 0 < summary["precision"] <= 1 and 0 < summary["recall"] <= 1  # >= 0.95 on the full set: tests/data
+    for family, m in summary["models"].items():
+        assert m["test_rmse"] > 0
+        assert (Path(m["artifact"]) / "model.safetensors").is_file()
+    assert (out / "summary.png").stat().st_size > 10_000
+    assert "attempts" in proc.stdout and "test RMSE" in proc.stdout
