@@ -28,7 +28,7 @@ from curvvae.fit import fit, save_fit
 from curvvae.train import TrainConfig
 
 EXIT_USAGE = 2
-USER_ERRORS = (DataError, ArtifactError, ValueError, OSError)
+USER_ERRORS = (DataError, ArtifactError, ValueError, OSError, FloatingPointError)
 
 
 def _error(e: BaseException) -> int:

@@ -93,6 +93,7 @@ class BatchSampler:
         self.eps = np.zeros((batch, latent_dim), f32)
         self.points = np.zeros((curv_samples, latent_dim + self.n_t), f32)
         self.steps = np.zeros((curv_samples, latent_dim), f32)
+        self._normals = np.zeros_like(self.points)
 
     def sample_batch(self) -> None:
         rng, B = self.rng, self.batch
@@ -119,15 +120,17 @@ class BatchSampler:
         mean = emb.mean(0)
         centred = emb - mean
         cov = centred.T @ centred / max(len(emb) - 1, 1) + cov_jitter * np.eye(emb.shape[1])
-        chol = np.linalg.cholesky(cov)
-        self.points[:] = mean + self.rng.standard_normal(self.points.shape) @ chol.T
+        chol_t = np.linalg.cholesky(cov).T.astype(np.float32)
+        self.rng.standard_normal(out=self._normals, dtype=np.float32)
+        np.matmul(self._normals, chol_t, out=self.points)
+        self.points += mean.astype(np.float32)
         radius = step * self.rng.uniform(*jitter)
         while True:
-            raw = self.rng.standard_normal(self.steps.shape)
-            norm = np.linalg.norm(raw, axis=1, keepdims=True)
+            self.rng.standard_normal(out=self.steps, dtype=np.float32)
+            norm = np.sqrt(np.einsum("ij,ij->i", self.steps, self.steps))[:, None]
             if np.all(norm > 0):  # an exact zero has no direction: draw again, as the authors do
                 break
-        self.steps[:] = raw / norm * radius
+        self.steps *= radius / norm
 
 
 @dataclass
@@ -191,7 +194,7 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
               progress: bool = True) -> TrainResult:
     """Train a CurvVAE (gamma > 0) or beta-VAE (gamma = 0) on normalised data.
 
-    data/times as in PairSampler; model_config.time_input must match the setting.
+    data/times as in BatchSampler; model_config.time_input must match the setting.
     """
     mc, tc = model_config, train_config
     if mc.time_input != (times is not None):
@@ -208,7 +211,7 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
         if FusedVAEStep.supports(model) and FusedVAEStep.available():
             fused = FusedVAEStep(model, sampler)
         elif tc.fused == "on":
-            raise RuntimeError("fused training step requested but unusable: "
+            raise ValueError("fused training step requested (fused='on') but unusable: "
                                + (FusedVAEStep.unavailable_reason() or "encoder/decoder are not Linear-ReLU-Linear "
                                   "with a hidden width that is a multiple of 8"))
 

@@ -1,0 +1,147 @@
+"""The `curvvae` command end to end, in-process; user errors exit 2 with one line and write nothing.
+
+Scenario: synthesise a small raw set, clean it, train PCA and a tiny CurvVAE, evaluate
+both, each step with --json; then every kind of bad input, each leaving the folder as it was.
+"""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from curvvae.cli import main
+from curvvae.data.demos import FORK_POSE_KINDS
+
+TINY = ["--hidden", "32", "--batches", "50", "--batch-size", "32", "--quiet"]
+
+
+def _run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _last_json(out):
+    return json.loads(out.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    return tmp_path_factory.mktemp("cli")
+
+
+@pytest.fixture(scope="module")
+def clean_npz(small_demos, workdir):
+    path = workdir / "clean.npz"
+    small_demos.save(path)
+    return path
+
+
+def test_synth_clean_train_evaluate_end_to_end(tmp_path, capsys):
+    code, out, _ = _run(capsys, "data", "synth", tmp_path / "raw", "--subjects", "4", "--seed", "7", "--json")
+    assert code == 0 and _last_json(out)["recordings"] > 0
+    npz = tmp_path / "clean.npz"
+    code, out, _ = _run(capsys, "data", "clean", tmp_path / "raw", "-o", npz, "--json")
+    assert code == 0 and _last_json(out)["output"] == str(npz)
+    for family in ("pca", "curvvae"):
+        art = tmp_path / family
+        code, out, err = _run(capsys, "train", "--data", npz, "--model", family, "-o", art, "--json", *TINY)
+        assert code == 0, err
+        summary = _last_json(out)
+        assert summary["artifact"] == str(art) and summary["family"] == family and summary["setting"] == "trajectory"
+        assert summary["train_rmse"] > 0 and (art / "model.json").is_file()
+        assert err == ""  # --quiet: no progress bar
+        code, out, err = _run(capsys, "evaluate", art, "--data", npz, "--json")
+        assert code == 0, err
+        ev = _last_json(out)
+        assert ev["same_data"] and ev["train_rmse"] == pytest.approx(summary["train_rmse"], rel=1e-6)
+        split = json.loads((art / "model.json").read_text())["split"]
+        assert (ev["n_train"], ev["n_test"]) == (len(split["train"]), len(split["test"]))
+
+
+def test_pose_setting_and_progress_bar(clean_npz, tmp_path, capsys):
+    code, out, err = _run(capsys, "train", "--data", clean_npz, "--model", "betavae", "--setting", "pose",
+                          "--hidden", "32", "--batches", "20", "--batch-size", "16", "-o", tmp_path / "b")
+    assert code == 0 and "train RMSE" in out and "20/20" in err
+
+
+def test_evaluate_on_other_data_treats_all_of_it_as_test(clean_npz, make_demos, tmp_path, capsys):
+    assert _run(capsys, "train", "--data", clean_npz, "--model", "pca", "-o", tmp_path / "p")[0] == 0
+    other = tmp_path / "other.npz"
+    make_demos(FORK_POSE_KINDS, n=5, T=64).save(other)
+    code, out, _ = _run(capsys, "evaluate", tmp_path / "p", "--data", other, "--json")
+    assert code == 0 and "not the data the model was trained on" in out
+    assert _last_json(out)["same_data"] is False and _last_json(out)["n_test"] == 5
+
+
+def _assert_user_error(code, out, err, *words):
+    assert code == 2
+    assert err.startswith("error: ") and "Traceback" not in err, err
+    for w in words:
+        assert w in err, err
+
+
+def _listing(folder: Path):
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*"))
+
+
+def test_missing_data_file(tmp_path, capsys):
+    _assert_user_error(*_run(capsys, "train", "--data", tmp_path / "none.npz", "--model", "pca",
+                             "-o", tmp_path / "a"), "no such file")
+    assert _listing(tmp_path) == []
+
+
+def test_data_file_that_is_not_an_npz(tmp_path, capsys):
+    bad = tmp_path / "bad.npz"
+    bad.write_text("hello")
+    _assert_user_error(*_run(capsys, "train", "--data", bad, "--model", "pca", "-o", tmp_path / "a"),
+                       str(bad), "not a readable")
+    assert _listing(tmp_path) == ["bad.npz"]
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--model", "betavae", "--gamma", "0.1"], ["gamma must be 0"]),
+    (["--model", "curvvae", "--latent-dim", "0"], ["latent_dim must be >= 1"]),
+    (["--model", "curvvae", "--batches", "0"], ["batches must be >= 1"]),
+    (["--model", "pca", "--setting", "pose", "--train-points", "0"], ["train_points"]),
+])
+def test_bad_model_settings_exit_2_and_write_nothing(clean_npz, tmp_path, capsys, args, words):
+    _assert_user_error(*_run(capsys, "train", "--data", clean_npz, "-o", tmp_path / "a", *TINY, *args), *words)
+    assert _listing(tmp_path) == []
+
+
+def test_evaluate_on_a_corrupted_artifact(clean_npz, tmp_path, capsys):
+    assert _run(capsys, "train", "--data", clean_npz, "--model", "pca", "-o", tmp_path / "a")[0] == 0
+    w = tmp_path / "a" / "model.safetensors"
+    w.write_bytes(w.read_bytes()[:-8])
+    before = _listing(tmp_path)
+    _assert_user_error(*_run(capsys, "evaluate", tmp_path / "a", "--data", clean_npz, "--json"), "checksum")
+    assert _listing(tmp_path) == before
+
+
+def test_training_into_a_folder_that_is_not_an_artifact_is_refused(clean_npz, tmp_path, capsys):
+    (tmp_path / "keep.txt").write_text("mine")
+    _assert_user_error(*_run(capsys, "train", "--data", clean_npz, "--model", "pca", "-o", tmp_path),
+                       "not an artifact folder")
+    assert _listing(tmp_path) == ["keep.txt"]
+
+
+@pytest.mark.parametrize("hidden", ["abc", "0", "32,-1"])
+def test_bad_hidden_widths_are_a_usage_error(clean_npz, tmp_path, capsys, hidden):
+    with pytest.raises(SystemExit) as info:
+        main(["train", "--data", str(clean_npz), "--model", "curvvae", "--hidden", hidden, "-o", str(tmp_path / "a")])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "error: " in err and "hidden widths" in err and "Traceback" not in err
+    assert _listing(tmp_path) == []
+
+
+def test_installed_console_script_prints_help():
+    exe = Path(sys.executable).with_name("curvvae")
+    if not exe.exists():
+        exe = shutil.which("curvvae")
+    assert exe, "the curvvae console script is not installed in this environment"
+    r = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "train" in r.stdout and "evaluate" in r.stdout and r.stderr == ""

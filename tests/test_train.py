@@ -1,0 +1,100 @@
+"""Training: the loss falls, seeds repeat bitwise, the fused kernels agree with autograd, configs are checked."""
+
+import pytest
+import torch
+
+from curvvae.models.fused import FusedVAEStep
+from curvvae.models.vae import VAEConfig
+from curvvae.train import TrainConfig, train_vae
+
+needs_fused = pytest.mark.skipif(not FusedVAEStep.available(), reason="no C compiler for the fused kernels")
+FUSED = ["off", pytest.param("on", marks=needs_fused)]
+
+
+def _cfg(**kw):
+    return VAEConfig(**{"data_dim": 7, "latent_dim": 3, "hidden": (32,), **kw})
+
+
+def _train(x, times, fused="off", batches=30, seed=0, **kw):
+    tc = TrainConfig(batches=batches, batch_size=32, lr=3e-3, seed=seed, fused=fused, log_every=10)
+    return train_vae(_cfg(time_input=times is not None, **kw), tc, x, times, progress=False)
+
+
+@pytest.mark.parametrize("fused", FUSED)
+def test_a_short_run_clearly_reduces_the_reconstruction_loss(small_demos, fused):
+    tc = TrainConfig(batches=300, batch_size=32, lr=1e-2, fused=fused, log_every=25)
+    r = train_vae(_cfg(hidden=(64,)), tc, small_demos.normalised(), small_demos.t, progress=False)
+    recon = r.curve["recon"]
+    assert r.curve["batch"][-1] == 300 and len(recon) == 12
+    assert recon[-1] < 0.5 * recon[0], recon
+    assert r.fused == (fused == "on") and r.final["recon"] == recon[-1]
+
+
+@pytest.mark.parametrize("fused", FUSED)
+def test_the_same_seed_gives_bitwise_identical_weights(small_demos, fused):
+    x, t = small_demos.normalised(), small_demos.t
+    a, b = _train(x, t, fused), _train(x, t, fused)
+    for (name, p), q in zip(a.model.state_dict().items(), b.model.state_dict().values()):
+        assert torch.equal(p, q), name
+    assert a.curve == b.curve
+    c = _train(x, t, fused, seed=1)
+    assert not torch.equal(a.model.decoder[0].weight, c.model.decoder[0].weight)
+
+
+@needs_fused
+@pytest.mark.parametrize("pose", [False, True])
+def test_fused_and_autograd_first_batch_losses_agree(small_demos, pose):
+    x = small_demos.normalised()
+    x, t = (x.reshape(-1, 7), None) if pose else (x, small_demos.t)
+    kw = dict(batches=1, gamma=0.5)
+    a, b = _train(x, t, "off", **kw), _train(x, t, "on", **kw)
+    assert b.fused and not a.fused
+    for k in ("recon", "kl"):
+        assert b.curve[k][0] == pytest.approx(a.curve[k][0], rel=1e-5), k
+    # Two float32 finite differences with steps of ~1e-3: each path is within 1e-3 of the float64
+    # value (tests/models/test_fused.py), so they are within 2e-3 of each other.
+    assert b.curve["curvature"][0] == pytest.approx(a.curve["curvature"][0], rel=2e-3)
+
+
+def test_the_pose_setting_trains(small_demos):
+    x = small_demos.normalised().reshape(-1, 7)
+    r = _train(x, None, batches=150, fused="auto")
+    assert not r.model.config.time_input
+    assert r.curve["recon"][-1] < 0.7 * r.curve["recon"][0]
+
+
+@pytest.mark.parametrize("fused", ["off", "auto"])
+def test_gamma_zero_records_zero_curvature(small_demos, fused):
+    r = _train(small_demos.normalised(), small_demos.t, fused, gamma=0.0)
+    assert all(c == 0.0 for c in r.curve["curvature"])
+    assert all(v > 0 for v in r.curve["recon"])
+
+
+def test_a_curvvae_records_a_positive_curvature(small_demos):
+    r = _train(small_demos.normalised(), small_demos.t, "off", gamma=1e-3)
+    assert all(c > 0 for c in r.curve["curvature"])
+
+
+def test_fused_on_is_refused_for_an_architecture_the_kernels_cannot_run(small_demos):
+    with pytest.raises(ValueError, match="fused training step requested"):
+        _train(small_demos.normalised(), small_demos.t, "on", hidden=(16, 16))
+
+
+def test_setting_and_layout_mismatches_are_rejected(small_demos):
+    tc = TrainConfig(batches=1)
+    with pytest.raises(ValueError, match="time_input=True needs trajectories"):
+        train_vae(_cfg(), tc, small_demos.normalised().reshape(-1, 7), None, progress=False)
+    with pytest.raises(ValueError, match="model expects 8"):
+        train_vae(_cfg(data_dim=8), tc, small_demos.normalised(), small_demos.t, progress=False)
+
+
+@pytest.mark.parametrize("field,value", [("batches", 0), ("batch_size", 1), ("lr", 0.0), ("lr", float("nan")),
+                                         ("lr", float("inf")), ("fused", "yes"), ("log_every", 0)])
+def test_train_config_rejects_bad_values_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        TrainConfig(**{field: value})
+
+
+def test_train_config_defaults_are_the_papers_trajectory_run():
+    tc = TrainConfig()
+    assert (tc.batches, tc.batch_size, tc.fused) == (3000, 256, "auto") and tc.to_dict()["seed"] == 0
