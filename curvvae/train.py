@@ -5,12 +5,13 @@ The two data settings of the paper:
     (x_a, t_a), decode the noisy embedding at t_b, compare with x_b;
   * "pose": all poses of all demonstrations as a point cloud (Fig. 4).
 
-Every random draw comes from one seeded numpy Generator (`BatchSampler`), so
-the same seed on the same machine gives the same weights, and the fused and
-autograd steps see identical batches. The curvature term runs in the fused
-kernel (`curvvae.models.fused`) when the decoder has the paper's single hidden
-layer and a C compiler exists, and through autograd otherwise; both compute
-the same loss (tested).
+Every random draw of a run comes from one seeded sampler, so the same seed on
+the same machine gives the same weights. The step runs in the fused C trainer
+(`curvvae.models.fused`) when the model has the paper's single hidden layer
+and a C compiler exists, and through autograd and torch's Adam otherwise;
+both compute the same losses (tested) from the same batches (the C sampler
+serves both whenever the library loads; `BatchSampler` is the numpy
+fallback).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from curvvae.models.fused import FusedVAEStep
+from curvvae.models import fused as fused_kernels
 from curvvae.models.vae import VAE, VAEConfig, curvature_penalty, kl_term, reconstruction_loss
 
 
@@ -35,7 +36,7 @@ class TrainConfig:
     batch_size: int = 256
     lr: float = 1e-3  # Adam; the paper does not state it for the trajectory model
     seed: int = 0
-    fused: str = "auto"  # "auto": fused curvature kernel when possible; "on": require it; "off": autograd
+    fused: str = "auto"  # "auto": fused C trainer when possible; "on": require it; "off": autograd
     log_every: int = 25  # loss-curve resolution, in batches
 
     def __post_init__(self) -> None:
@@ -54,12 +55,33 @@ class TrainConfig:
         return asdict(self)
 
 
+def sample_table(data: np.ndarray, times: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, int]:
+    """Every sample as one float32 row, its time appended in the trajectory setting.
+
+    A batch's encoder input is then one gather. Returns (table, times (T,), T);
+    the pose setting has T = 1 and a dummy time.
+    """
+    data = np.asarray(data, dtype=np.float64)
+    if times is None:
+        if data.ndim != 2:
+            raise ValueError(f"pose data must be (P, D), got {data.shape}")
+        return np.ascontiguousarray(data, dtype=np.float32), np.zeros(1, np.float32), 1
+    times = np.asarray(times, dtype=np.float64)
+    if data.ndim != 3 or data.shape[1] != times.shape[0]:
+        raise ValueError(f"trajectories {data.shape} do not match {times.shape[0]} times")
+    N, T, D = data.shape
+    table = np.concatenate([data.reshape(N * T, D), np.tile(times, N)[:, None]], 1)
+    return np.ascontiguousarray(table, dtype=np.float32), times.astype(np.float32), T
+
+
 class BatchSampler:
     """Every random draw of a training step, into preallocated float32 buffers (numpy).
 
     Trajectory setting: data (N, T, D) with times (T,); pose setting: (P, D)
     with times None (x_a = x_b, no time). One seeded numpy Generator drives
-    everything, so both the fused and the autograd step see identical batches.
+    everything. `curvvae.models.fused.CSampler` makes the same draws in C (its
+    own random stream) and is used whenever the C library loads; this is the
+    fallback where it cannot be built.
 
     Buffers per batch: xin (B, D[+1]) = (x_a, t_a), xb (B, D), tb (B, 0|1), eps (B, L);
     per curvature estimate: points (M, L[+1]) and steps (M, L).
@@ -67,23 +89,10 @@ class BatchSampler:
 
     def __init__(self, data: np.ndarray, times: np.ndarray | None, batch: int, latent_dim: int,
                  curv_samples: int, seed: int):
-        data = np.asarray(data, dtype=np.float64)
         self.rng = np.random.default_rng(seed)
         self.batch, self.latent_dim, self.m = batch, latent_dim, curv_samples
-        if times is None:
-            if data.ndim != 2:
-                raise ValueError(f"pose data must be (P, D), got {data.shape}")
-            self.table = data.astype(np.float32)  # (P, D)
-            self.n_t, self.T = 0, 1
-        else:
-            times = np.asarray(times, dtype=np.float64)
-            if data.ndim != 3 or data.shape[1] != times.shape[0]:
-                raise ValueError(f"trajectories {data.shape} do not match {times.shape[0]} times")
-            N, T, D = data.shape
-            # One row per sample with its time appended: a batch's encoder input is then one gather.
-            self.table = np.concatenate([data.reshape(N * T, D), np.tile(times, N)[:, None]], 1).astype(np.float32)
-            self.times = times.astype(np.float32)
-            self.n_t, self.T = 1, T
+        self.table, self.times, self.T = sample_table(data, times)
+        self.n_t = 0 if times is None else 1
         self.n_rows = self.table.shape[0]
         self.dim = self.table.shape[1] - self.n_t
         f32 = np.float32
@@ -190,6 +199,24 @@ def _autograd_curvature(model: VAE, s: BatchSampler) -> torch.Tensor:
                              pts[:, L:] if s.n_t else None, model.config.curv_div_eps)
 
 
+def _autograd_step(model: VAE, opt: torch.optim.Optimizer, sampler) -> tuple[float, float, float]:
+    """The straightforward step: the same losses through autograd, then torch's Adam."""
+    mc = model.config
+    sampler.sample_batch()
+    opt.zero_grad(set_to_none=False)
+    recon, kl, z_noisy = _autograd_recon(model, sampler)
+    loss = recon + mc.beta * kl
+    curv_value = 0.0
+    if mc.gamma > 0:
+        sampler.sample_curvature(z_noisy, mc.curv_step, mc.curv_step_jitter, mc.cov_jitter)
+        curv = _autograd_curvature(model, sampler)
+        loss = loss + mc.gamma * curv
+        curv_value = float(curv.detach())
+    loss.backward()
+    opt.step()
+    return float(recon.detach()), float(kl.detach()), curv_value
+
+
 def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarray, times: np.ndarray | None,
               progress: bool = True) -> TrainResult:
     """Train a CurvVAE (gamma > 0) or beta-VAE (gamma = 0) on normalised data.
@@ -203,55 +230,29 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
         raise ValueError(f"data has {data.shape[-1]} pose dimensions, the model expects {mc.data_dim}")
     torch.manual_seed(tc.seed)  # parameter initialisation
     model = VAE(mc)
-    sampler = BatchSampler(data, times, tc.batch_size, mc.latent_dim, mc.curv_samples, tc.seed)
-    opt = torch.optim.Adam(model.parameters(), lr=tc.lr, fused=True)  # fused: one kernel for all tensors
-
-    fused = None
-    if tc.fused != "off":
-        if FusedVAEStep.supports(model) and FusedVAEStep.available():
-            fused = FusedVAEStep(model, sampler)
-        elif tc.fused == "on":
-            raise ValueError("fused training step requested (fused='on') but unusable: "
-                               + (FusedVAEStep.unavailable_reason() or "encoder/decoder are not Linear-ReLU-Linear "
-                                  "with a hidden width that is a multiple of 8"))
+    use_fused = tc.fused != "off" and fused_kernels.supports(model) and fused_kernels.available()
+    if tc.fused == "on" and not use_fused:
+        raise ValueError("fused training requested (fused='on') but unusable: "
+                         + (fused_kernels.unavailable_reason() or "encoder/decoder are not Linear-ReLU-Linear "
+                            f"with a hidden width that is a multiple of {fused_kernels.VECTOR_WIDTH}"))
+    # The C sampler whenever the library loads, so fused and autograd runs draw the same batches.
+    Sampler = fused_kernels.CSampler if fused_kernels.available() else BatchSampler
+    sampler = Sampler(data, times, tc.batch_size, mc.latent_dim, mc.curv_samples, tc.seed)
+    fused = fused_kernels.FusedTrainer(model, sampler, tc.lr) if use_fused else None
+    opt = None if use_fused else torch.optim.Adam(model.parameters(), lr=tc.lr)
 
     names = ("total", "recon", "kl", "curvature")
     curve = {"batch": [], **{k: [] for k in names}}
     window = np.zeros(4)
     n_window = 0
     bar = Progress(tc.batches, enabled=progress)
-    # The fused kernels bring their own threads; torch's idle OpenMP workers would spin
-    # against them on a small machine, and the remaining torch ops are tiny anyway.
-    torch_threads = torch.get_num_threads()
-    if fused is not None:
-        torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
         for step in range(1, tc.batches + 1):
-            sampler.sample_batch()
-            if fused is None:
-                opt.zero_grad(set_to_none=False)
-                recon, kl, z_noisy = _autograd_recon(model, sampler)
-                main = recon + mc.beta * kl
-                recon_v, kl_v = float(recon.detach()), float(kl.detach())
-            else:
-                recon_v, kl_v, z_noisy = fused.recon(mc.beta)
-            curv_value = 0.0
-            if mc.gamma > 0:
-                sampler.sample_curvature(z_noisy, mc.curv_step, mc.curv_step_jitter, mc.cov_jitter)
-                if fused is None:
-                    curv = _autograd_curvature(model, sampler)
-                    main = main + mc.gamma * curv
-                    curv_value = float(curv.detach())
-                else:
-                    curv_value = fused.curvature(mc.gamma) / mc.gamma
-            if fused is None:
-                main.backward()
-            else:
-                fused.write_grads()
-            opt.step()
             if fused is not None:
-                fused.refresh_weights()
+                recon_v, kl_v, curv_value = fused.step()
+            else:
+                recon_v, kl_v, curv_value = _autograd_step(model, opt, sampler)
 
             total_v = recon_v + mc.beta * kl_v + mc.gamma * curv_value
             if not math.isfinite(total_v):
@@ -269,8 +270,8 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
                 n_window = 0
     finally:
         if fused is not None:
+            fused.export()
             fused.close()
-            torch.set_num_threads(torch_threads)
     seconds = time.perf_counter() - t0
     final = {k: curve[k][-1] for k in names}
     return TrainResult(model=model.eval(), curve=curve, seconds=seconds, fused=fused is not None, final=final)

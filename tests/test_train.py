@@ -3,11 +3,11 @@
 import pytest
 import torch
 
-from curvvae.models.fused import FusedVAEStep
+from curvvae.models import fused
 from curvvae.models.vae import VAEConfig
 from curvvae.train import TrainConfig, train_vae
 
-needs_fused = pytest.mark.skipif(not FusedVAEStep.available(), reason="no C compiler for the fused kernels")
+needs_fused = pytest.mark.skipif(not fused.available(), reason="no C compiler for the fused kernels")
 FUSED = ["off", pytest.param("on", marks=needs_fused)]
 
 
@@ -76,7 +76,7 @@ def test_a_curvvae_records_a_positive_curvature(small_demos):
 
 
 def test_fused_on_is_refused_for_an_architecture_the_kernels_cannot_run(small_demos):
-    with pytest.raises(ValueError, match="fused training step requested"):
+    with pytest.raises(ValueError, match="fused training requested"):
         _train(small_demos.normalised(), small_demos.t, "on", hidden=(16, 16))
 
 

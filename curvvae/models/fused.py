@@ -1,23 +1,29 @@
-"""The paper's training step (one-hidden-layer VAE) as two fused C kernels.
+"""The paper's training step (one-hidden-layer VAE) as one call into C.
 
 On a small CPU the step is memory- and overhead-bound, not FLOP-bound: the
 curvature term evaluates the decoder at z, z+h, z-h for 512 samples, and
 autograd writes and re-reads several (3 x 512) x 1000 activation tensors;
-the small reconstruction graph is dominated by per-op overhead. The kernels
-in `_fused_curvature.c` instead visit each sample's hidden units in L1
-scratch, forward then backward, and accumulate the exact gradients of
+the small reconstruction graph and the optimizer are dominated by per-op
+overhead. `_fused_vae.c` instead visits each sample's hidden units in
+registers, forward then backward, and accumulates the exact gradients of
 
   recon + beta * KL        (`recon_fused`)      and
   gamma * curvature        (`curv_fused`)
 
 as written in `curvvae.models.vae` (the tests compare both against autograd
-in float64).
+in float64), then sums them and takes torch.optim.Adam's step, with rows
+split across persistent worker threads. Python makes one call per batch.
+
+  CSampler      the batch and curvature-point draws (same interface as
+                curvvae.train.BatchSampler, its own generator)
+  FusedTrainer  weights, Adam state and the step; `export()` writes the
+                weights back into the torch model
 
 The C file is compiled once per machine with the system C compiler and cached
 (CURVVAE_CACHE_DIR, default ~/.cache/curvvae). Where that is impossible
-`available()` is False and training uses autograd. Rows are split across
-threads (ctypes releases the GIL); each thread owns its accumulators, summed
-in a fixed order, so results repeat exactly on the same machine.
+`available()` is False and training uses autograd and the numpy sampler.
+Each thread owns its accumulators, summed in a fixed order, so a seed
+repeats exactly on the same machine and thread count.
 """
 
 from __future__ import annotations
@@ -29,21 +35,21 @@ import platform
 import shutil
 import subprocess
 import tempfile
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-_SOURCE = Path(__file__).with_name("_fused_curvature.c")
+_SOURCE = Path(__file__).with_name("_fused_vae.c")
 _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fassociative-math", "-fno-signed-zeros",
-          "-fno-trapping-math", "-shared", "-fPIC"]
-MAX_DIM = 64  # the kernels keep per-row output vectors on the stack
+          "-fno-trapping-math", "-shared", "-fPIC", "-pthread"]
+MAX_DIM = 64  # the kernels keep per-row vectors on the stack
 VECTOR_WIDTH = 8  # VW in the C file: the hidden width must be a multiple of it
+MAX_THREADS = 64
 _lib = None
 _lib_error: str | None = None
-_F, _I, _P = ctypes.c_float, ctypes.c_int, ctypes.c_void_p
+_F, _I, _P, _D = ctypes.c_float, ctypes.c_int, ctypes.c_void_p, ctypes.c_double
 
 
 def _cache_dir() -> Path:
@@ -60,8 +66,30 @@ def _cpu_signature() -> str:
     return platform.machine() + flags
 
 
+def _declare(lib) -> None:
+    sig = {
+        "curv_fused": (_D, [_I] * 5 + [_P] * 5 + [_F] * 2 + [_P] * 4),
+        "recon_fused": (_D, [_I] * 7 + [_P] * 12 + [_F] + [_P] * 11),
+        "fused_vector_width": (_I, []),
+        "sampler_new": (_P, [_P, _P] + [_I] * 7 + [_P] * 6 + [ctypes.c_uint64]),
+        "sampler_free": (None, [_P]),
+        "sampler_batch": (None, [_P]),
+        "sampler_curvature": (_I, [_P, _P, _D, _D, _D, _D]),
+        "trainer_new": (_P, [_P] * 9),
+        "trainer_free": (None, [_P]),
+        "trainer_threads": (_I, [_P]),
+        "trainer_recon": (None, [_P, _P]),
+        "trainer_curvature": (_D, [_P]),
+        "trainer_gradients": (None, [_P, _P]),
+        "trainer_step": (_I, [_P, _P, _P]),
+    }
+    for name, (res, args) in sig.items():
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = res, args
+
+
 def _load():
-    """Compile (once, cached) and load the kernels; None, with _lib_error set, when impossible."""
+    """Compile (once, cached) and load the library; None, with _lib_error set, when impossible."""
     global _lib, _lib_error
     if _lib is not None or _lib_error is not None:
         return _lib
@@ -87,10 +115,7 @@ def _load():
             _lib_error = f"compiling {_SOURCE.name} failed: {detail.strip()[:500]}"
             return None
     lib = ctypes.CDLL(str(out))
-    lib.curv_fused.restype = ctypes.c_double
-    lib.curv_fused.argtypes = [_I] * 5 + [_P] * 5 + [_F] * 2 + [_P] * 4
-    lib.recon_fused.restype = ctypes.c_double
-    lib.recon_fused.argtypes = [_I] * 7 + [_P] * 12 + [_F] + [_P] * 11
+    _declare(lib)
     if lib.fused_vector_width() != VECTOR_WIDTH:
         _lib_error = f"kernel vector width {lib.fused_vector_width()} != {VECTOR_WIDTH}"
         return None
@@ -98,140 +123,176 @@ def _load():
     return lib
 
 
+def available() -> bool:
+    return _load() is not None
+
+
+def unavailable_reason() -> str | None:
+    _load()
+    return _lib_error
+
+
+def _ptr(a: np.ndarray) -> int:
+    assert a.flags.c_contiguous and a.dtype == np.float32
+    return a.ctypes.data
+
+
+class CSampler:
+    """The batch and curvature-point draws of `curvvae.train.BatchSampler`, in C.
+
+    Same buffers and methods; its own random stream (xoshiro256**).
+    """
+
+    def __init__(self, data: np.ndarray, times: np.ndarray | None, batch: int, latent_dim: int,
+                 curv_samples: int, seed: int):
+        lib = _load()
+        if lib is None:
+            raise RuntimeError(f"fused kernels unavailable: {_lib_error}")
+        from curvvae.train import sample_table  # the one place the (sample, time) table is laid out
+
+        self.table, self.times, self.T = sample_table(data, times)
+        self.n_t = 0 if times is None else 1
+        self.dim = self.table.shape[1] - self.n_t
+        self.batch, self.latent_dim, self.m = batch, latent_dim, curv_samples
+        f32 = np.float32
+        self.xin = np.zeros((batch, self.dim + self.n_t), f32)
+        self.xb = np.zeros((batch, self.dim), f32)
+        self.tb = np.zeros((batch, self.n_t), f32)
+        self.eps = np.zeros((batch, latent_dim), f32)
+        self.points = np.zeros((curv_samples, latent_dim + self.n_t), f32)
+        self.steps = np.zeros((curv_samples, latent_dim), f32)
+        self._lib = lib
+        self.handle = lib.sampler_new(
+            _ptr(self.table), _ptr(self.times), self.table.shape[0], self.T, self.dim, self.n_t, batch,
+            latent_dim, curv_samples, _ptr(self.xin), _ptr(self.xb), _ptr(self.tb), _ptr(self.eps),
+            _ptr(self.points), _ptr(self.steps), seed & (2**64 - 1))
+        if not self.handle:
+            raise ValueError(f"sampler: unsupported sizes (batch {batch}, latent {latent_dim}, "
+                             f"{self.table.shape[0]} samples)")
+
+    def sample_batch(self) -> None:
+        self._lib.sampler_batch(self.handle)
+
+    def sample_curvature(self, z_noisy: np.ndarray, step: float, jitter: tuple[float, float],
+                         cov_jitter: float) -> None:
+        z = np.ascontiguousarray(z_noisy, dtype=np.float32)
+        if self._lib.sampler_curvature(self.handle, _ptr(z), step, jitter[0], jitter[1], cov_jitter) != 0:
+            raise FloatingPointError("the batch's noisy embeddings have a degenerate covariance")
+
+    def close(self) -> None:
+        if self.handle:
+            self._lib.sampler_free(self.handle)
+            self.handle = None
+
+    def __del__(self):
+        self.close()
+
+
 def _one_hidden_layer(seq: nn.Module) -> bool:
     return (isinstance(seq, nn.Sequential) and len(seq) == 3 and isinstance(seq[0], nn.Linear)
             and isinstance(seq[1], nn.ReLU) and isinstance(seq[2], nn.Linear))
 
 
-class FusedVAEStep:
-    """Loss terms and gradients of one training batch for a one-hidden-layer VAE.
+def supports(model) -> bool:
+    """Whether the fused trainer can train this VAE (the paper's architecture and similar)."""
+    c = model.config
+    return (_one_hidden_layer(model.encoder) and _one_hidden_layer(model.decoder)
+            and c.hidden[0] % VECTOR_WIDTH == 0
+            and max(c.data_dim + c.time_dim, 2 * c.latent_dim, c.latent_dim + c.time_dim) <= MAX_DIM)
 
-    Reads the batch from a `curvvae.train.BatchSampler`'s buffers. Per batch:
-    recon(beta) -> (sse_mean, kl_mean, z_noisy); curvature(gamma) -> gamma * penalty
-    (after the sampler drew its points); write_grads() sets every .grad;
-    refresh_weights() after the optimizer step. All pointers are fixed at
-    construction, so a call costs one ctypes dispatch per thread.
+
+class FusedTrainer:
+    """Weights, Adam state and the whole training step of a one-hidden-layer VAE, in C.
+
+    The weights are copied in at construction and live here (first-layer
+    weights transposed, as the kernels stream over hidden units) until
+    `export()` writes them back into the torch model.
     """
 
-    def __init__(self, model, sampler, threads: int | None = None):
-        if not self.supports(model):
-            raise ValueError("the fused step needs encoder and decoder of the form Linear -> ReLU -> Linear, "
+    ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults, which the autograd path uses
+    ADAM_EPS = 1e-8
+
+    def __init__(self, model, sampler: CSampler, lr: float, threads: int | None = None):
+        if not supports(model):
+            raise ValueError("the fused trainer needs encoder and decoder of the form Linear -> ReLU -> Linear, "
                              f"a hidden width that is a multiple of {VECTOR_WIDTH} and at most {MAX_DIM} "
                              "inputs/outputs")
         lib = _load()
         if lib is None:
             raise RuntimeError(f"fused kernels unavailable: {_lib_error}")
         c = model.config
+        self.model, self.sampler, self._lib = model, sampler, lib
         enc0, enc1, dec0, dec1 = model.encoder[0], model.encoder[2], model.decoder[0], model.decoder[2]
         self.params = [enc0.weight, enc0.bias, enc1.weight, enc1.bias, dec0.weight, dec0.bias, dec1.weight, dec1.bias]
-        self.sampler = s = sampler
-        n_lat, n_t, hidden = c.latent_dim, c.time_dim, c.hidden[0]
-        n_ein, out_dim = enc0.in_features, dec1.out_features
-        B, M = s.batch, s.m
-        if s.xin.shape != (B, n_ein) or s.points.shape != (M, n_lat + n_t):
-            raise ValueError("sampler buffers do not fit the model")
-        self.threads = T = max(1, threads or len(os.sched_getaffinity(0)))
-        self._pool = ThreadPoolExecutor(T - 1) if T > 1 else None
+        self._transposed = (0, 4)
+        self._shapes = [tuple(reversed(p.shape)) if i in self._transposed else tuple(p.shape)
+                        for i, p in enumerate(self.params)]
+        sizes = [int(np.prod(sh)) for sh in self._shapes]
+        self._offs = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        n = int(self._offs[-1])
+        T = max(1, min(threads or len(os.sched_getaffinity(0)), MAX_THREADS))
+        self.w = np.zeros(n, np.float32)
+        self._m1, self._m2 = np.zeros(n, np.float32), np.zeros(n, np.float32)
+        self._acc = np.zeros((T, n), np.float32)
+        self._scratch = np.zeros((T, 4, c.hidden[0]), np.float32)
+        self.z = np.zeros((sampler.batch, c.latent_dim), np.float32)
+        self._out = np.zeros(3, np.float64)
+        self._curv_sampling = np.array([c.curv_step, *c.curv_step_jitter, c.cov_jitter], np.float64)
+        self.import_weights()
+        dims = np.array([enc0.in_features, c.latent_dim, c.time_dim, c.hidden[0], dec1.out_features, T], np.int32)
+        hyper = np.array([c.beta, c.gamma, c.curv_div_eps, lr, *self.ADAM_BETAS, self.ADAM_EPS], np.float32)
+        self.handle = lib.trainer_new(sampler.handle, dims.ctypes.data, hyper.ctypes.data, _ptr(self.w),
+                                      _ptr(self._m1), _ptr(self._m2), _ptr(self._acc), _ptr(self._scratch),
+                                      _ptr(self.z))
+        if not self.handle:
+            raise ValueError("fused trainer: model and sampler sizes do not fit together")
+        self.threads = lib.trainer_threads(self.handle)
 
-        # First-layer weights are read transposed (inputs x hidden): the kernels stream over hidden units.
-        self._enc0_t = enc0.weight.detach().t().contiguous()
-        self._dec0_t = dec0.weight.detach().t().contiguous()
-        # One flat gradient buffer per thread, in the kernels' layout.
-        self._shapes = [tuple(reversed(p.shape)) if i in (0, 4) else tuple(p.shape) for i, p in enumerate(self.params)]
-        sizes = [int(torch.Size(sh).numel()) for sh in self._shapes]
-        self._offs = [0]
-        for n in sizes:
-            self._offs.append(self._offs[-1] + n)
-        self._acc = torch.zeros(T, self._offs[-1], dtype=torch.float32)
-        self._total = torch.zeros(self._offs[-1], dtype=torch.float32)
-        scratch = torch.zeros(T, 4, hidden, dtype=torch.float32)
-        self._z = np.zeros((B, n_lat), np.float32)
-        self._kl = (ctypes.c_double * T)()
-        self._keep = [scratch]  # buffers whose addresses are baked into the argument lists
+    def _views(self, flat: np.ndarray) -> list[np.ndarray]:
+        return [flat[self._offs[i]:self._offs[i + 1]].reshape(self._shapes[i]) for i in range(len(self.params))]
 
-        def ptr(a, row=0):
-            return a.data_ptr() + row * a.stride(0) * a.element_size() if isinstance(a, torch.Tensor) \
-                else a.ctypes.data + row * a.strides[0]
+    @torch.no_grad()
+    def import_weights(self) -> None:
+        for i, (view, p) in enumerate(zip(self._views(self.w), self.params)):
+            src = p.detach().numpy()
+            view[...] = src.T if i in self._transposed else src
 
-        def grads(t):
-            return [self._acc[t].data_ptr() + 4 * o for o in self._offs[:-1]]
+    @torch.no_grad()
+    def export(self) -> None:
+        """Write the trained weights back into the torch model."""
+        for i, (view, p) in enumerate(zip(self._views(self.w), self.params)):
+            p.copy_(torch.from_numpy(view.T.copy() if i in self._transposed else view.copy()))
 
-        w = [ptr(self._enc0_t), ptr(enc0.bias), ptr(enc1.weight), ptr(enc1.bias),
-             ptr(self._dec0_t), ptr(dec0.bias), ptr(dec1.weight), ptr(dec1.bias)]
-        rb = [B * i // T for i in range(T + 1)]
-        rm = [M * i // T for i in range(T + 1)]
-        self._recon_args, self._curv_args = [], []
-        for t in range(T):
-            g = grads(t)
-            self._recon_args.append([rb[t + 1] - rb[t], B, n_ein, n_lat, n_t, hidden, out_dim, *w,
-                                     ptr(s.xin, rb[t]), ptr(s.tb, rb[t]), ptr(s.xb, rb[t]), ptr(s.eps, rb[t]),
-                                     0.0, ptr(self._z, rb[t]), *g, ptr(scratch[t]),
-                                     ctypes.byref(self._kl, t * ctypes.sizeof(ctypes.c_double))])
-            self._curv_args.append([rm[t + 1] - rm[t], n_lat + n_t, n_lat, hidden, out_dim, w[4], w[5], w[6],
-                                    ptr(s.points, rm[t]), ptr(s.steps, rm[t]), 0.0, float(c.curv_div_eps),
-                                    g[4], g[5], g[6], ptr(scratch[t])])
-        self._recon_fn, self._curv_fn = lib.recon_fused, lib.curv_fused
-        self._batch, self._m = B, M
+    def step(self) -> tuple[float, float, float]:
+        """Sample a batch, compute every loss term and its gradients, take an Adam step.
 
-    @staticmethod
-    def supports(model) -> bool:
-        c = model.config
-        return (_one_hidden_layer(model.encoder) and _one_hidden_layer(model.decoder)
-                and c.hidden[0] % VECTOR_WIDTH == 0
-                and max(c.data_dim + c.time_dim, 2 * c.latent_dim, c.latent_dim + c.time_dim) <= MAX_DIM)
+        Returns (reconstruction, KL, curvature penalty), batch means, unweighted.
+        """
+        if self._lib.trainer_step(self.handle, self._curv_sampling.ctypes.data, self._out.ctypes.data) != 0:
+            raise FloatingPointError("the batch's noisy embeddings have a degenerate covariance")
+        return float(self._out[0]), float(self._out[1]), float(self._out[2])
 
-    @staticmethod
-    def available() -> bool:
-        return _load() is not None
+    # --- the step's parts, for tests and inspection (no optimizer step) --------------------------
+    def recon(self) -> tuple[float, float, np.ndarray]:
+        """Mean squared error and mean KL of the sampler's current batch; the noisy embeddings."""
+        self._lib.trainer_recon(self.handle, self._out.ctypes.data)
+        return float(self._out[0]), float(self._out[1]), self.z
 
-    @staticmethod
-    def unavailable_reason() -> str | None:
-        _load()
-        return _lib_error
+    def curvature(self) -> float:
+        """gamma * curvature penalty at the sampler's current points."""
+        return float(self._lib.trainer_curvature(self.handle))
+
+    def gradients(self) -> list[torch.Tensor]:
+        """Gradients accumulated since the last step, in torch's layout; resets them."""
+        flat = np.zeros_like(self.w)
+        self._lib.trainer_gradients(self.handle, _ptr(flat))
+        return [torch.from_numpy(v.T.copy() if i in self._transposed else v.copy())
+                for i, v in enumerate(self._views(flat))]
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
+        if self.handle:
+            self._lib.trainer_free(self.handle)
+            self.handle = None
 
-    def _run(self, fn, arg_lists) -> list[float]:
-        # The calling thread takes the first block itself: one thread wake-up fewer per call.
-        futures = [self._pool.submit(fn, *args) for args in arg_lists[1:]] if self._pool else []
-        return [fn(*arg_lists[0])] + [f.result() for f in futures]
-
-    def recon(self, beta: float) -> tuple[float, float, np.ndarray]:
-        """Mean squared error and mean KL of the sampler's batch; zeroes, then fills, the accumulators."""
-        self._acc.zero_()
-        for args in self._recon_args:
-            args[19] = beta
-        sse = sum(self._run(self._recon_fn, self._recon_args))
-        return sse / self._batch, sum(self._kl[: self.threads]) / self._batch, self._z
-
-    def curvature(self, gamma: float) -> float:
-        """gamma * mean |c|^2 at the sampler's curvature points; adds to the accumulators."""
-        for args in self._curv_args:
-            args[10] = float(gamma) / self._m
-        return float(sum(self._run(self._curv_fn, self._curv_args)))
-
-    @torch.no_grad()
-    def write_grads(self) -> None:
-        """Set each parameter's .grad to the sum of the threads' accumulators.
-
-        The .grad of every parameter but the two transposed ones is a view of the summed
-        buffer, so this is one sum and two transposing copies.
-        """
-        torch.sum(self._acc, 0, out=self._total)
-        for i, p in enumerate(self.params):
-            g = self._total[self._offs[i]:self._offs[i + 1]].view(self._shapes[i])
-            if i in (0, 4):
-                if p.grad is None or p.grad.data_ptr() == g.data_ptr():
-                    p.grad = torch.empty_like(p)
-                p.grad.copy_(g.t())
-            elif p.grad is None or p.grad.data_ptr() != g.data_ptr():
-                p.grad = g
-
-    @torch.no_grad()
-    def refresh_weights(self) -> None:
-        """Copy the updated first-layer weights into the kernels' transposed buffers."""
-        self._enc0_t.copy_(self.params[0].t())
-        self._dec0_t.copy_(self.params[4].t())
+    def __del__(self):
+        self.close()

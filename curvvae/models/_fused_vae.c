@@ -1,0 +1,678 @@
+/* Fused forward + backward of the CurvVAE training losses for one-hidden-layer
+ * ReLU networks (the paper's architecture). Called from curvvae/models/fused.py.
+ *
+ * Why C: on a small CPU the training step is memory-bound. The straightforward
+ * implementation evaluates the decoder at z, z+h, z-h for 512 samples and
+ * materialises several 1536 x 1000 activation tensors and their gradients.
+ * Here each sample's hidden units are visited in two streaming passes
+ * (forward, backward) with everything per unit kept in registers, so nothing
+ * larger than the weights and their gradients is ever touched.
+ *
+ * The loops run over hidden units in SIMD chunks of VW floats (GCC/Clang
+ * vector extensions, so no intrinsics and no ISA lock-in) with the small
+ * dimensions (inputs, latents, outputs) innermost. Those are compile-time
+ * constants in the instances for the paper's sizes at the bottom, so they
+ * unroll into registers; other sizes run the same code with runtime bounds.
+ * The hidden width must be a multiple of VW (fused.py checks).
+ *
+ * Never allocates and never calls back into Python; the caller splits rows
+ * across threads and gives each call its own gradient accumulators.
+ */
+#include <math.h>
+#include <stddef.h>
+#include <string.h>
+
+#define MAX_D 64
+#define VW 8
+#define INLINE static inline __attribute__((always_inline))
+
+typedef float vf __attribute__((vector_size(VW * sizeof(float))));
+typedef int vi __attribute__((vector_size(VW * sizeof(int))));
+
+INLINE vf vload(const float *p) { vf v; memcpy(&v, p, sizeof v); return v; }
+INLINE void vstore(float *p, vf v) { memcpy(p, &v, sizeof v); }
+INLINE vf vsplat(float x) { return (vf){0} + x; }
+INLINE vf vmask(vf x, vi m) { return (vf)((vi)x & m); } /* x where m, else 0 */
+INLINE vf vrelu(vf x) { return vmask(x, x > (vf){0}); }
+INLINE float vsum(vf v) { float s = 0.f; for (int i = 0; i < VW; ++i) s += v[i]; return s; }
+
+int fused_vector_width(void) { return VW; }
+
+/* ---- curvature ------------------------------------------------------------------------------
+ *   g(u) = W2 relu(W1 u + b1) + b2,  u = (z, t)
+ *   Dp = g(z+h) - g(z), Dm = g(z) - g(z-h)        (b2 cancels)
+ *   c  = (Dp/np - Dm/nm) / np,  np = |Dp| + e, nm = |Dm| + e  (lengths detached)
+ *   loss = coef * sum_m |c_m|^2; gradients only into W1, b1, W2 (the inputs are constants).
+ */
+INLINE double curv_impl(
+    const int rows, const int n_in, const int n_lat, const int hidden, const int out_dim,
+    const float *restrict w1t,   /* (n_in, hidden): decoder[0].weight^T; first n_lat rows are the latents */
+    const float *restrict b1,    /* (hidden,) */
+    const float *restrict w2,    /* (out_dim, hidden): decoder[2].weight */
+    const float *restrict pts,   /* (rows, n_in): (z, t) points */
+    const float *restrict steps, /* (rows, n_lat): h */
+    const float coef, const float div_eps,
+    float *restrict g_w1t, float *restrict g_b1, float *restrict g_w2,
+    float *restrict scratch)     /* (4, hidden) */
+{
+    float *restrict a0 = scratch, *restrict hh = scratch + hidden;
+    float *restrict dp = scratch + 2 * hidden, *restrict dm = scratch + 3 * hidden;
+    double loss = 0.0;
+
+    for (int m = 0; m < rows; ++m) {
+        const float *u = pts + (size_t)m * n_in;
+        const float *h = steps + (size_t)m * n_lat;
+
+        /* forward: pre-activation at z, its change along h, and the two output differences */
+        vf acc_p[MAX_D], acc_m[MAX_D];
+        for (int d = 0; d < out_dim; ++d) acc_p[d] = acc_m[d] = (vf){0};
+        for (int j = 0; j < hidden; j += VW) {
+            vf a = vload(b1 + j), s = (vf){0};
+            for (int k = 0; k < n_in; ++k) a += vload(w1t + (size_t)k * hidden + j) * u[k];
+            for (int k = 0; k < n_lat; ++k) s += vload(w1t + (size_t)k * hidden + j) * h[k];
+            const vf r0 = vrelu(a), p = vrelu(a + s) - r0, q = r0 - vrelu(a - s);
+            vstore(a0 + j, a); vstore(hh + j, s); vstore(dp + j, p); vstore(dm + j, q);
+            for (int d = 0; d < out_dim; ++d) {
+                const vf w = vload(w2 + (size_t)d * hidden + j);
+                acc_p[d] += w * p;
+                acc_m[d] += w * q;
+            }
+        }
+        float delta_p[MAX_D], delta_m[MAX_D];
+        double sp = 0.0, sm = 0.0;
+        for (int d = 0; d < out_dim; ++d) {
+            delta_p[d] = vsum(acc_p[d]);
+            delta_m[d] = vsum(acc_m[d]);
+            sp += (double)delta_p[d] * delta_p[d];
+            sm += (double)delta_m[d] * delta_m[d];
+        }
+        const float np_ = (float)sqrt(sp) + div_eps, nm_ = (float)sqrt(sm) + div_eps;
+
+        /* loss and its gradient w.r.t. the two output differences */
+        float gdp[MAX_D], gdm[MAX_D];
+        for (int d = 0; d < out_dim; ++d) {
+            const float c = (delta_p[d] / np_ - delta_m[d] / nm_) / np_;
+            loss += (double)c * c;
+            const float gc = 2.f * coef * c;
+            gdp[d] = gc / (np_ * np_);
+            gdm[d] = -gc / (nm_ * np_);
+        }
+
+        /* backward: through W2, the three ReLUs and W1 */
+        for (int j = 0; j < hidden; j += VW) {
+            const vf p = vload(dp + j), q = vload(dm + j);
+            vf gp = (vf){0}, gm = (vf){0};
+            for (int d = 0; d < out_dim; ++d) {
+                const vf w = vload(w2 + (size_t)d * hidden + j);
+                gp += w * gdp[d];
+                gm += w * gdm[d];
+                float *gw = g_w2 + (size_t)d * hidden + j;
+                vstore(gw, vload(gw) + p * gdp[d] + q * gdm[d]);
+            }
+            const vf a = vload(a0 + j), s = vload(hh + j), zero = (vf){0};
+            const vf g_plus = vmask(gp, a + s > zero);
+            const vf g_minus = vmask(-gm, a - s > zero);
+            const vf g_zero = vmask(gm - gp, a > zero);
+            const vf g_u = g_plus + g_zero + g_minus; /* multiplies u = (z, t) */
+            const vf g_h = g_plus - g_minus;          /* multiplies h */
+            vstore(g_b1 + j, vload(g_b1 + j) + g_u);
+            for (int k = 0; k < n_in; ++k) {
+                float *gw = g_w1t + (size_t)k * hidden + j;
+                vstore(gw, vload(gw) + g_u * u[k] + (k < n_lat ? g_h * h[k] : zero));
+            }
+        }
+    }
+    return loss * coef;
+}
+
+/* ---- reconstruction + KL --------------------------------------------------------------------
+ *   (mu, logvar) = Wh relu(We xin + be) + bh,   z = mu + exp(logvar / 2) * eps,
+ *   y = Wo relu(Wd (z, t_b) + bd) + bo,
+ *   loss = (sum_rows |y - x_b|^2 + beta * KL) / batch.
+ * Writes z for the curvature step, accumulates all gradients, returns the block's
+ * summed squared error; *kl_sum gets its summed KL.
+ */
+INLINE double recon_impl(
+    const int rows, const int batch, const int n_ein, const int n_lat, const int n_t,
+    const int hidden, const int out_dim,
+    const float *restrict we_t, const float *restrict be,   /* (n_ein, hidden), (hidden,) */
+    const float *restrict wh, const float *restrict bh,     /* (2 n_lat, hidden), (2 n_lat,) */
+    const float *restrict wd_t, const float *restrict bd,   /* (n_lat + n_t, hidden), (hidden,) */
+    const float *restrict wo, const float *restrict bo,     /* (out_dim, hidden), (out_dim,) */
+    const float *restrict xin,   /* (rows, n_ein): (x_a, t_a) */
+    const float *restrict tb,    /* (rows, n_t) */
+    const float *restrict xb,    /* (rows, out_dim) */
+    const float *restrict eps,   /* (rows, n_lat) */
+    const float beta,
+    float *restrict z_out,       /* (rows, n_lat) */
+    float *restrict g_we_t, float *restrict g_be, float *restrict g_wh, float *restrict g_bh,
+    float *restrict g_wd_t, float *restrict g_bd, float *restrict g_wo, float *restrict g_bo,
+    float *restrict scratch,     /* (2, hidden) */
+    double *restrict kl_sum)
+{
+    float *restrict ae = scratch, *restrict ad = scratch + hidden;
+    const int n_din = n_lat + n_t, n_head = 2 * n_lat;
+    const float inv_b = 1.f / (float)batch;
+    const vf zero = (vf){0};
+    double sse = 0.0, kl = 0.0;
+
+    for (int m = 0; m < rows; ++m) {
+        const float *u = xin + (size_t)m * n_ein;
+        const float *e = eps + (size_t)m * n_lat;
+        /* encoder forward */
+        vf acc[MAX_D];
+        for (int o = 0; o < n_head; ++o) acc[o] = zero;
+        for (int j = 0; j < hidden; j += VW) {
+            vf a = vload(be + j);
+            for (int k = 0; k < n_ein; ++k) a += vload(we_t + (size_t)k * hidden + j) * u[k];
+            vstore(ae + j, a);
+            const vf r = vrelu(a);
+            for (int o = 0; o < n_head; ++o) acc[o] += vload(wh + (size_t)o * hidden + j) * r;
+        }
+        float head[MAX_D], din[MAX_D], sd[MAX_D];
+        for (int l = 0; l < n_lat; ++l) {
+            const float mu = vsum(acc[l]) + bh[l], lv = vsum(acc[n_lat + l]) + bh[n_lat + l];
+            head[l] = mu; head[n_lat + l] = lv;
+            sd[l] = expf(0.5f * lv);
+            din[l] = mu + sd[l] * e[l];
+            z_out[(size_t)m * n_lat + l] = din[l];
+            kl += 0.5 * ((double)mu * mu + (double)sd[l] * sd[l] - lv - 1.0);
+        }
+        for (int k = 0; k < n_t; ++k) din[n_lat + k] = tb[(size_t)m * n_t + k];
+        /* decoder forward */
+        for (int d = 0; d < out_dim; ++d) acc[d] = zero;
+        for (int j = 0; j < hidden; j += VW) {
+            vf a = vload(bd + j);
+            for (int k = 0; k < n_din; ++k) a += vload(wd_t + (size_t)k * hidden + j) * din[k];
+            vstore(ad + j, a);
+            const vf r = vrelu(a);
+            for (int d = 0; d < out_dim; ++d) acc[d] += vload(wo + (size_t)d * hidden + j) * r;
+        }
+        float gy[MAX_D];
+        for (int d = 0; d < out_dim; ++d) {
+            const float r = vsum(acc[d]) + bo[d] - xb[(size_t)m * out_dim + d];
+            sse += (double)r * r;
+            gy[d] = 2.f * r * inv_b;
+            g_bo[d] += gy[d];
+        }
+        /* decoder backward; also dL/d(z, t_b) */
+        for (int k = 0; k < n_din; ++k) acc[k] = zero;
+        for (int j = 0; j < hidden; j += VW) {
+            const vf a = vload(ad + j), r = vrelu(a);
+            vf g = zero;
+            for (int d = 0; d < out_dim; ++d) {
+                g += vload(wo + (size_t)d * hidden + j) * gy[d];
+                float *gw = g_wo + (size_t)d * hidden + j;
+                vstore(gw, vload(gw) + r * gy[d]);
+            }
+            g = vmask(g, a > zero);
+            vstore(g_bd + j, vload(g_bd + j) + g);
+            for (int k = 0; k < n_din; ++k) {
+                float *gw = g_wd_t + (size_t)k * hidden + j;
+                vstore(gw, vload(gw) + g * din[k]);
+                acc[k] += vload(wd_t + (size_t)k * hidden + j) * g;
+            }
+        }
+        /* through the reparameterisation and the KL term */
+        float ghead[MAX_D];
+        for (int l = 0; l < n_lat; ++l) {
+            const float gz = vsum(acc[l]), mu = head[l];
+            ghead[l] = gz + beta * mu * inv_b;
+            ghead[n_lat + l] = gz * e[l] * 0.5f * sd[l] + beta * 0.5f * (sd[l] * sd[l] - 1.f) * inv_b;
+        }
+        for (int o = 0; o < n_head; ++o) g_bh[o] += ghead[o];
+        /* encoder backward */
+        for (int j = 0; j < hidden; j += VW) {
+            const vf a = vload(ae + j), r = vrelu(a);
+            vf g = zero;
+            for (int o = 0; o < n_head; ++o) {
+                g += vload(wh + (size_t)o * hidden + j) * ghead[o];
+                float *gw = g_wh + (size_t)o * hidden + j;
+                vstore(gw, vload(gw) + r * ghead[o]);
+            }
+            g = vmask(g, a > zero);
+            vstore(g_be + j, vload(g_be + j) + g);
+            for (int k = 0; k < n_ein; ++k) {
+                float *gw = g_we_t + (size_t)k * hidden + j;
+                vstore(gw, vload(gw) + g * u[k]);
+            }
+        }
+    }
+    *kl_sum = kl;
+    return sse;
+}
+
+/* ---- exported entry points: the paper's sizes get constant-folded instances ------------------ */
+
+#define CURV_ARGS w1t, b1, w2, pts, steps, coef, div_eps, g_w1t, g_b1, g_w2, scratch
+
+double curv_fused(int rows, int n_in, int n_lat, int hidden, int out_dim,
+                  const float *w1t, const float *b1, const float *w2, const float *pts, const float *steps,
+                  float coef, float div_eps, float *g_w1t, float *g_b1, float *g_w2, float *scratch)
+{
+    if (out_dim > MAX_D || n_in > MAX_D || hidden % VW) return NAN;
+    if (n_in == 4 && n_lat == 3 && out_dim == 7) /* trajectory model */
+        return curv_impl(rows, 4, 3, hidden, 7, CURV_ARGS);
+    if (n_in == 3 && n_lat == 3 && out_dim == 7) /* pose model */
+        return curv_impl(rows, 3, 3, hidden, 7, CURV_ARGS);
+    return curv_impl(rows, n_in, n_lat, hidden, out_dim, CURV_ARGS);
+}
+
+#define RECON_ARGS we_t, be, wh, bh, wd_t, bd, wo, bo, xin, tb, xb, eps, beta, z_out, \
+    g_we_t, g_be, g_wh, g_bh, g_wd_t, g_bd, g_wo, g_bo, scratch, kl_sum
+
+double recon_fused(int rows, int batch, int n_ein, int n_lat, int n_t, int hidden, int out_dim,
+                   const float *we_t, const float *be, const float *wh, const float *bh,
+                   const float *wd_t, const float *bd, const float *wo, const float *bo,
+                   const float *xin, const float *tb, const float *xb, const float *eps, float beta,
+                   float *z_out, float *g_we_t, float *g_be, float *g_wh, float *g_bh,
+                   float *g_wd_t, float *g_bd, float *g_wo, float *g_bo, float *scratch, double *kl_sum)
+{
+    if (out_dim > MAX_D || 2 * n_lat > MAX_D || n_lat + n_t > MAX_D || n_ein > MAX_D || hidden % VW) return NAN;
+    if (n_ein == 8 && n_lat == 3 && n_t == 1 && out_dim == 7) /* trajectory model */
+        return recon_impl(rows, batch, 8, 3, 1, hidden, 7, RECON_ARGS);
+    if (n_ein == 7 && n_lat == 3 && n_t == 0 && out_dim == 7) /* pose model */
+        return recon_impl(rows, batch, 7, 3, 0, hidden, 7, RECON_ARGS);
+    return recon_impl(rows, batch, n_ein, n_lat, n_t, hidden, out_dim, RECON_ARGS);
+}
+
+/* =============================================================================================
+ * The whole training step in one call: sampling, both loss kernels, the gradient reduction and
+ * the Adam update, with the rows split across a small pool of persistent worker threads.
+ *
+ * Why: at ~2 ms of kernel work per batch, Python-side dispatch (thread pool futures, a dozen
+ * numpy/torch calls for sampling, summing and copying gradients, the optimizer) cost as much
+ * again. Here Python makes one call per batch. All big buffers are allocated by the caller
+ * (fused.py, as numpy arrays); C allocates only its two small control structs and the threads.
+ * ============================================================================================= */
+#include <pthread.h>
+#include <stdatomic.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+#define MAX_THREADS 64
+#define SPIN_ITERATIONS 200000 /* a worker spins this long for the next phase before sleeping */
+
+#if defined(__x86_64__) || defined(__i386__)
+#define CPU_RELAX() __builtin_ia32_pause()
+#else
+#define CPU_RELAX() ((void)0)
+#endif
+
+/* ---- random numbers: xoshiro256** seeded by splitmix64; polar-method normals ----------------- */
+
+typedef struct { uint64_t s[4]; int has_spare; double spare; } Rng;
+
+static uint64_t splitmix64(uint64_t *x)
+{
+    uint64_t z = (*x += 0x9e3779b97f4a7c15ULL);
+    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+    z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+    return z ^ (z >> 31);
+}
+
+static void rng_seed(Rng *r, uint64_t seed)
+{
+    for (int i = 0; i < 4; ++i) r->s[i] = splitmix64(&seed);
+    r->has_spare = 0;
+}
+
+static inline uint64_t rotl(uint64_t x, int k) { return (x << k) | (x >> (64 - k)); }
+
+static inline uint64_t rng_next(Rng *r)
+{
+    uint64_t *s = r->s;
+    const uint64_t out = rotl(s[1] * 5, 7) * 9, t = s[1] << 17;
+    s[2] ^= s[0]; s[3] ^= s[1]; s[1] ^= s[2]; s[0] ^= s[3]; s[2] ^= t; s[3] = rotl(s[3], 45);
+    return out;
+}
+
+static inline double rng_uniform(Rng *r) { return (double)(rng_next(r) >> 11) * 0x1.0p-53; } /* [0, 1) */
+
+static inline int rng_below(Rng *r, int n) /* [0, n), Lemire's multiply; bias < n / 2^64 */
+{
+    return (int)(((unsigned __int128)rng_next(r) * (uint64_t)n) >> 64);
+}
+
+static double rng_normal(Rng *r)
+{
+    if (r->has_spare) { r->has_spare = 0; return r->spare; }
+    double u, v, q;
+    do {
+        u = 2.0 * rng_uniform(r) - 1.0;
+        v = 2.0 * rng_uniform(r) - 1.0;
+        q = u * u + v * v;
+    } while (q >= 1.0 || q == 0.0);
+    const double f = sqrt(-2.0 * log(q) / q);
+    r->spare = v * f; r->has_spare = 1;
+    return u * f;
+}
+
+/* ---- the batch sampler (same draws as curvvae.train.BatchSampler, from its own generator) ------ */
+
+typedef struct {
+    const float *table;   /* (n_rows, dim + n_t): every sample, its time appended in the trajectory setting */
+    const float *times;   /* (T,) trajectory setting */
+    int n_rows, T, dim, n_t, batch, n_lat, m;
+    float *xin, *xb, *tb, *eps, *points, *steps; /* (B, dim+n_t), (B, dim), (B, n_t), (B, L), (M, L+n_t), (M, L) */
+    Rng rng;
+} Sampler;
+
+Sampler *sampler_new(const float *table, const float *times, int n_rows, int T, int dim, int n_t,
+                     int batch, int n_lat, int m, float *xin, float *xb, float *tb, float *eps,
+                     float *points, float *steps, uint64_t seed)
+{
+    if (n_lat + n_t > MAX_D || batch < 2 || m < 1 || n_rows < 1 || (n_t && n_rows % T)) return NULL;
+    Sampler *s = calloc(1, sizeof *s);
+    if (!s) return NULL;
+    *s = (Sampler){table, times, n_rows, T, dim, n_t, batch, n_lat, m, xin, xb, tb, eps, points, steps, {{0}, 0, 0.0}};
+    rng_seed(&s->rng, seed);
+    return s;
+}
+
+void sampler_free(Sampler *s) { free(s); }
+
+/* Trajectory setting: a demonstration and two of its time indices a (encode) and b (decode);
+ * pose setting: one pose, x_a = x_b. Then the reparameterisation noise. */
+void sampler_batch(Sampler *s)
+{
+    const int width = s->dim + s->n_t;
+    for (int i = 0; i < s->batch; ++i) {
+        if (s->n_t == 0) {
+            const float *row = s->table + (size_t)rng_below(&s->rng, s->n_rows) * width;
+            memcpy(s->xin + (size_t)i * width, row, sizeof(float) * width);
+            memcpy(s->xb + (size_t)i * s->dim, row, sizeof(float) * s->dim);
+        } else {
+            const int base = rng_below(&s->rng, s->n_rows / s->T) * s->T;
+            const int a = rng_below(&s->rng, s->T), b = rng_below(&s->rng, s->T);
+            memcpy(s->xin + (size_t)i * width, s->table + (size_t)(base + a) * width, sizeof(float) * width);
+            memcpy(s->xb + (size_t)i * s->dim, s->table + (size_t)(base + b) * width, sizeof(float) * s->dim);
+            s->tb[i] = s->times[b];
+        }
+    }
+    for (int i = 0; i < s->batch * s->n_lat; ++i) s->eps[i] = (float)rng_normal(&s->rng);
+}
+
+/* Curvature points from a Gaussian fitted to the batch's noisy embeddings z (with their times,
+ * as in the authors' code), and steps of length step * U(lo, hi) uniform on the sphere.
+ * Returns 0, or -1 if the fitted covariance is not positive definite. */
+int sampler_curvature(Sampler *s, const float *z, double step, double lo, double hi, double cov_jitter)
+{
+    const int K = s->n_lat + s->n_t, B = s->batch, width = s->dim + s->n_t;
+    double mean[MAX_D] = {0}, cov[MAX_D * MAX_D] = {0}, chol[MAX_D * MAX_D] = {0}, e[MAX_D];
+#define EMB(i, k) ((k) < s->n_lat ? (double)z[(size_t)(i) * s->n_lat + (k)] : (double)s->xin[(size_t)(i) * width + s->dim])
+    for (int i = 0; i < B; ++i)
+        for (int k = 0; k < K; ++k) mean[k] += EMB(i, k);
+    for (int k = 0; k < K; ++k) mean[k] /= B;
+    for (int i = 0; i < B; ++i) {
+        for (int k = 0; k < K; ++k) e[k] = EMB(i, k) - mean[k];
+        for (int k = 0; k < K; ++k)
+            for (int l = 0; l <= k; ++l) cov[k * K + l] += e[k] * e[l];
+    }
+#undef EMB
+    for (int k = 0; k < K; ++k) {
+        for (int l = 0; l <= k; ++l) cov[k * K + l] /= (B - 1);
+        cov[k * K + k] += cov_jitter;
+    }
+    for (int k = 0; k < K; ++k) { /* Cholesky, lower triangle */
+        for (int l = 0; l <= k; ++l) {
+            double acc = cov[k * K + l];
+            for (int p = 0; p < l; ++p) acc -= chol[k * K + p] * chol[l * K + p];
+            if (k == l) {
+                if (!(acc > 0.0)) return -1;
+                chol[k * K + k] = sqrt(acc);
+            } else {
+                chol[k * K + l] = acc / chol[l * K + l];
+            }
+        }
+    }
+    for (int j = 0; j < s->m; ++j) {
+        double n[MAX_D];
+        for (int k = 0; k < K; ++k) n[k] = rng_normal(&s->rng);
+        for (int k = 0; k < K; ++k) {
+            double acc = mean[k];
+            for (int l = 0; l <= k; ++l) acc += chol[k * K + l] * n[l];
+            s->points[(size_t)j * K + k] = (float)acc;
+        }
+    }
+    const double radius = step * (lo + (hi - lo) * rng_uniform(&s->rng));
+    for (int j = 0; j < s->m; ++j) {
+        double h[MAX_D], norm;
+        do { /* an exact zero has no direction: draw again, as the authors do */
+            norm = 0.0;
+            for (int l = 0; l < s->n_lat; ++l) { h[l] = rng_normal(&s->rng); norm += h[l] * h[l]; }
+        } while (norm == 0.0);
+        norm = sqrt(norm);
+        for (int l = 0; l < s->n_lat; ++l) s->steps[(size_t)j * s->n_lat + l] = (float)(h[l] / norm * radius);
+    }
+    return 0;
+}
+
+/* ---- the trainer ------------------------------------------------------------------------------ */
+
+enum { JOB_RECON, JOB_CURV, JOB_APPLY, JOB_REDUCE, JOB_STOP };
+
+/* Parameter order in the flat buffers (kernel layout: first-layer weights transposed):
+ * we_t (n_ein, H), be (H), wh (2L, H), bh (2L), wd_t (L + n_t, H), bd (H), wo (D, H), bo (D). */
+typedef struct {
+    Sampler *s;
+    int n_ein, n_lat, n_t, hidden, out_dim, threads;
+    long off[9], n_params;
+    float *w, *m1, *m2;   /* weights and Adam moments, (n_params,) */
+    float *acc;           /* (threads, n_params) gradient accumulators, zeroed after each reduction */
+    float *scratch;       /* (threads, 4, hidden) */
+    float *z;             /* (batch, n_lat) noisy embeddings of the current batch */
+    float *grad_out;      /* JOB_REDUCE target, (n_params,) */
+    float beta, gamma, div_eps, lr, adam_b1, adam_b2, adam_eps;
+    long adam_t;
+    double sse[MAX_THREADS], kl[MAX_THREADS], curv[MAX_THREADS];
+    int job;
+    atomic_uint generation;
+    atomic_int done;
+    pthread_mutex_t mu;
+    pthread_cond_t cv;
+    pthread_t workers[MAX_THREADS];
+    struct WorkerArg { void *tr; int id; } args[MAX_THREADS];
+    int n_workers;
+} Trainer;
+
+
+static inline float *P(Trainer *tr, float *base, int k) { return base + tr->off[k]; }
+
+static void span(int n, int parts, int i, int *lo, int *hi)
+{
+    *lo = (int)((long)n * i / parts);
+    *hi = (int)((long)n * (i + 1) / parts);
+}
+
+static void run_job(Trainer *tr, int job, int id)
+{
+    Sampler *s = tr->s;
+    float *g = tr->acc + (size_t)id * tr->n_params, *scr = tr->scratch + (size_t)id * 4 * tr->hidden;
+    int lo, hi;
+    switch (job) {
+    case JOB_RECON:
+        span(s->batch, tr->threads, id, &lo, &hi);
+        tr->sse[id] = tr->kl[id] = 0.0;
+        if (hi > lo)
+            tr->sse[id] = recon_fused(
+                hi - lo, s->batch, tr->n_ein, tr->n_lat, tr->n_t, tr->hidden, tr->out_dim,
+                P(tr, tr->w, 0), P(tr, tr->w, 1), P(tr, tr->w, 2), P(tr, tr->w, 3),
+                P(tr, tr->w, 4), P(tr, tr->w, 5), P(tr, tr->w, 6), P(tr, tr->w, 7),
+                s->xin + (size_t)lo * tr->n_ein, s->tb + (size_t)lo * tr->n_t, s->xb + (size_t)lo * tr->out_dim,
+                s->eps + (size_t)lo * tr->n_lat, tr->beta, tr->z + (size_t)lo * tr->n_lat,
+                P(tr, g, 0), P(tr, g, 1), P(tr, g, 2), P(tr, g, 3), P(tr, g, 4), P(tr, g, 5), P(tr, g, 6), P(tr, g, 7),
+                scr, &tr->kl[id]);
+        break;
+    case JOB_CURV:
+        span(s->m, tr->threads, id, &lo, &hi);
+        tr->curv[id] = 0.0;
+        if (hi > lo)
+            tr->curv[id] = curv_fused(
+                hi - lo, tr->n_lat + tr->n_t, tr->n_lat, tr->hidden, tr->out_dim,
+                P(tr, tr->w, 4), P(tr, tr->w, 5), P(tr, tr->w, 6),
+                s->points + (size_t)lo * (tr->n_lat + tr->n_t), s->steps + (size_t)lo * tr->n_lat,
+                tr->gamma / (float)s->m, tr->div_eps, P(tr, g, 4), P(tr, g, 5), P(tr, g, 6), scr);
+        break;
+    case JOB_APPLY: { /* sum the threads' gradients and take an Adam step, on this thread's slice */
+        span((int)tr->n_params, tr->threads, id, &lo, &hi);
+        const float b1 = tr->adam_b1, b2 = tr->adam_b2;
+        const float bias1 = (float)(1.0 - pow(b1, (double)tr->adam_t));
+        const float bias2_sqrt = (float)sqrt(1.0 - pow(b2, (double)tr->adam_t));
+        const float step_size = tr->lr / bias1;
+        for (int i = lo; i < hi; ++i) {
+            float grad = 0.f;
+            for (int t = 0; t < tr->threads; ++t) {
+                float *a = tr->acc + (size_t)t * tr->n_params + i;
+                grad += *a;
+                *a = 0.f;
+            }
+            /* torch.optim.Adam's update, in the same order of operations */
+            tr->m1[i] += (grad - tr->m1[i]) * (1.f - b1);
+            tr->m2[i] = tr->m2[i] * b2 + (1.f - b2) * grad * grad;
+            const float denom = sqrtf(tr->m2[i]) / bias2_sqrt + tr->adam_eps;
+            tr->w[i] -= step_size * tr->m1[i] / denom;
+        }
+        break;
+    }
+    case JOB_REDUCE:
+        span((int)tr->n_params, tr->threads, id, &lo, &hi);
+        for (int i = lo; i < hi; ++i) {
+            float grad = 0.f;
+            for (int t = 0; t < tr->threads; ++t) {
+                float *a = tr->acc + (size_t)t * tr->n_params + i;
+                grad += *a;
+                *a = 0.f;
+            }
+            tr->grad_out[i] = grad;
+        }
+        break;
+    }
+}
+
+static void *worker_main(void *p)
+{
+    struct WorkerArg *arg = p;
+    Trainer *tr = arg->tr;
+    unsigned seen = 0;
+    for (;;) {
+        long spins = 0;
+        while (atomic_load(&tr->generation) == seen) {
+            if (++spins < SPIN_ITERATIONS) { CPU_RELAX(); continue; }
+            pthread_mutex_lock(&tr->mu); /* idle for a while: sleep until the next dispatch */
+            while (atomic_load(&tr->generation) == seen) pthread_cond_wait(&tr->cv, &tr->mu);
+            pthread_mutex_unlock(&tr->mu);
+        }
+        seen = atomic_load(&tr->generation);
+        const int job = tr->job;
+        if (job == JOB_STOP) return NULL;
+        run_job(tr, job, arg->id);
+        atomic_fetch_add(&tr->done, 1);
+    }
+}
+
+static void dispatch(Trainer *tr, int job)
+{
+    tr->job = job;
+    atomic_store(&tr->done, 0);
+    pthread_mutex_lock(&tr->mu);
+    atomic_fetch_add(&tr->generation, 1);
+    pthread_cond_broadcast(&tr->cv);
+    pthread_mutex_unlock(&tr->mu);
+    if (job == JOB_STOP) return;
+    run_job(tr, job, 0); /* the caller is thread 0 */
+    while (atomic_load(&tr->done) < tr->n_workers) CPU_RELAX();
+}
+
+/* dims: n_ein, n_lat, n_t, hidden, out_dim, threads; hyper: beta, gamma, div_eps, lr, adam b1, b2, eps. */
+Trainer *trainer_new(Sampler *s, const int *dims, const float *hyper, float *w, float *m1, float *m2,
+                     float *acc, float *scratch, float *z)
+{
+    const int n_ein = dims[0], n_lat = dims[1], n_t = dims[2], hidden = dims[3], out_dim = dims[4];
+    const int threads = dims[5];
+    if (!s || threads < 1 || threads > MAX_THREADS || hidden % VW || out_dim > MAX_D || 2 * n_lat > MAX_D
+        || n_ein > MAX_D || n_lat + n_t > MAX_D || s->n_lat != n_lat || s->n_t != n_t || s->dim != out_dim)
+        return NULL;
+    Trainer *tr = calloc(1, sizeof *tr);
+    if (!tr) return NULL;
+    tr->s = s;
+    tr->n_ein = n_ein; tr->n_lat = n_lat; tr->n_t = n_t; tr->hidden = hidden; tr->out_dim = out_dim;
+    tr->threads = threads;
+    const long sizes[8] = {(long)n_ein * hidden, hidden, 2L * n_lat * hidden, 2L * n_lat,
+                           (long)(n_lat + n_t) * hidden, hidden, (long)out_dim * hidden, out_dim};
+    tr->off[0] = 0;
+    for (int k = 0; k < 8; ++k) tr->off[k + 1] = tr->off[k] + sizes[k];
+    tr->n_params = tr->off[8];
+    tr->w = w; tr->m1 = m1; tr->m2 = m2; tr->acc = acc; tr->scratch = scratch; tr->z = z;
+    tr->beta = hyper[0]; tr->gamma = hyper[1]; tr->div_eps = hyper[2]; tr->lr = hyper[3];
+    tr->adam_b1 = hyper[4]; tr->adam_b2 = hyper[5]; tr->adam_eps = hyper[6];
+    pthread_mutex_init(&tr->mu, NULL);
+    pthread_cond_init(&tr->cv, NULL);
+    for (int i = 1; i < threads; ++i) {
+        tr->args[i].tr = tr;
+        tr->args[i].id = i;
+        if (pthread_create(&tr->workers[i], NULL, worker_main, &tr->args[i]) != 0) break;
+        tr->n_workers = i;
+    }
+    if (tr->n_workers != threads - 1) { /* could not start every worker: run with those that did */
+        tr->threads = tr->n_workers + 1;
+    }
+    return tr;
+}
+
+void trainer_free(Trainer *tr)
+{
+    if (!tr) return;
+    dispatch(tr, JOB_STOP);
+    for (int i = 1; i <= tr->n_workers; ++i) pthread_join(tr->workers[i], NULL);
+    pthread_cond_destroy(&tr->cv);
+    pthread_mutex_destroy(&tr->mu);
+    free(tr);
+}
+
+int trainer_threads(const Trainer *tr) { return tr->threads; }
+
+/* Loss terms of the sampler's current batch into the accumulators; out: sse mean, kl mean. */
+void trainer_recon(Trainer *tr, double *out)
+{
+    dispatch(tr, JOB_RECON);
+    double sse = 0.0, kl = 0.0;
+    for (int t = 0; t < tr->threads; ++t) { sse += tr->sse[t]; kl += tr->kl[t]; }
+    out[0] = sse / tr->s->batch;
+    out[1] = kl / tr->s->batch;
+}
+
+/* gamma * curvature penalty at the sampler's current points, into the accumulators. */
+double trainer_curvature(Trainer *tr)
+{
+    dispatch(tr, JOB_CURV);
+    double c = 0.0;
+    for (int t = 0; t < tr->threads; ++t) c += tr->curv[t];
+    return c;
+}
+
+/* The summed gradients (kernel layout) into out, accumulators zeroed; for tests and inspection. */
+void trainer_gradients(Trainer *tr, float *out)
+{
+    tr->grad_out = out;
+    dispatch(tr, JOB_REDUCE);
+    tr->grad_out = NULL;
+}
+
+/* One full training step. out: sse mean, kl mean, curvature penalty (without gamma).
+ * Returns 0, or -1 when the curvature points could not be drawn (degenerate embeddings). */
+int trainer_step(Trainer *tr, const double *curv_sampling, double *out)
+{
+    sampler_batch(tr->s);
+    trainer_recon(tr, out);
+    out[2] = 0.0;
+    if (tr->gamma > 0.f) {
+        if (sampler_curvature(tr->s, tr->z, curv_sampling[0], curv_sampling[1], curv_sampling[2],
+                              curv_sampling[3]) != 0)
+            return -1;
+        out[2] = trainer_curvature(tr) / tr->gamma;
+    }
+    tr->adam_t += 1;
+    dispatch(tr, JOB_APPLY);
+    return 0;
+}
