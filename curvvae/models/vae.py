@@ -8,14 +8,15 @@ Two settings share this code:
   * pose model g(z) (the paper's Fig. 4 setting): no time input.
 
 The losses are written exactly as in the paper (section III) and the
-authors' code (shared/reference/paper_results.md); `curvature_penalty` here is
-the readable autograd reference that the fused trainer kernel
-(`curvvae.models.fused`) is tested against.
+authors' code (shared/reference/paper_results.md); they are what the
+autograd training step uses and the readable reference that the fused C
+trainer (`curvvae.models.fused`) is tested against. Where the curvature is
+measured (points and steps) is drawn by the samplers in `curvvae.train`.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
@@ -142,23 +143,6 @@ def sphere_steps(n: int, dim: int, radius: float, generator: torch.Generator | N
             return raw / norm * radius
 
 
-def fitted_gaussian_samples(points: torch.Tensor, n: int, jitter: float = 1e-8,
-                            generator: torch.Generator | None = None) -> torch.Tensor:
-    """n draws from the Gaussian fitted to `points` (B, K): where the curvature is measured.
-
-    The authors fit it to the batch's noisy embeddings stacked with their
-    times, so the trajectory model's curvature time inputs come from it too.
-    """
-    p = points.detach().double()
-    mean = p.mean(dim=0)
-    centred = p - mean
-    cov = centred.T @ centred / max(p.shape[0] - 1, 1)
-    cov = cov + jitter * torch.eye(p.shape[1], dtype=p.dtype)
-    chol = torch.linalg.cholesky(cov)
-    draws = torch.randn(n, p.shape[1], generator=generator, dtype=p.dtype)
-    return (mean + draws @ chol.T).to(points.dtype)
-
-
 def curvature_penalty(decode, z: torch.Tensor, h: torch.Tensor, t: torch.Tensor | None = None,
                       div_eps: float = 1e-10) -> torch.Tensor:
     """Mean over samples of the squared finite-difference extrinsic curvature (paper eq. in III-B).
@@ -177,35 +161,3 @@ def curvature_penalty(decode, z: torch.Tensor, h: torch.Tensor, t: torch.Tensor 
     n_minus = d_minus.norm(dim=1, keepdim=True).detach() + div_eps
     c = (d_plus / n_plus - d_minus / n_minus) / n_plus
     return c.square().sum(dim=1).mean()
-
-
-@dataclass
-class LossTerms:
-    total: torch.Tensor
-    recon: torch.Tensor
-    kl: torch.Tensor
-    curvature: torch.Tensor
-    z_noisy: torch.Tensor = field(repr=False)
-
-
-def vae_loss(model: VAE, x_in: torch.Tensor, x_target: torch.Tensor, t_in: torch.Tensor | None,
-             t_target: torch.Tensor | None, eps: torch.Tensor, curv_points: torch.Tensor | None,
-             h: torch.Tensor | None) -> LossTerms:
-    """The full CurvVAE loss for one batch, given all its random draws (so it is deterministic).
-
-    eps: (B, L) standard normal draws for the reparameterisation; curv_points:
-    (M, L[+1]) latent (and time) points for the curvature estimate; h: (M, L) steps.
-    """
-    c = model.config
-    mu, logvar = model.encode(x_in, t_in)
-    z_noisy = mu + (0.5 * logvar).exp() * eps
-    recon = reconstruction_loss(model.decode(z_noisy, t_target), x_target)
-    kl = kl_term(mu, logvar)
-    if c.gamma > 0 and curv_points is not None:
-        zc = curv_points[:, : c.latent_dim]
-        tc = curv_points[:, c.latent_dim:] if c.time_input else None
-        curv = curvature_penalty(model.decode, zc, h, tc, c.curv_div_eps)
-    else:
-        curv = torch.zeros((), dtype=recon.dtype)
-    total = recon + c.beta * kl + c.gamma * curv
-    return LossTerms(total, recon, kl, curv, z_noisy)

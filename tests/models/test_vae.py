@@ -6,8 +6,7 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
-from curvvae.models.vae import (VAE, VAEConfig, curvature_penalty, fitted_gaussian_samples, kl_term,
-                                reconstruction_loss, sphere_steps, vae_loss)
+from curvvae.models.vae import VAE, VAEConfig, curvature_penalty, kl_term, reconstruction_loss, sphere_steps
 
 SEEDS = [0, 1, 2]
 
@@ -177,51 +176,6 @@ def test_sphere_steps_repeat_with_the_same_generator_seed():
     a = sphere_steps(5, 3, 1.0, torch.Generator().manual_seed(9))
     b = sphere_steps(5, 3, 1.0, torch.Generator().manual_seed(9))
     assert torch.equal(a, b) and a.dtype == torch.float32
-
-
-@pytest.mark.parametrize("seed", SEEDS)
-def test_fitted_gaussian_samples_reproduce_the_points_mean_and_covariance(seed):
-    rng = np.random.default_rng(seed)
-    A = rng.normal(size=(4, 4))
-    points = torch.as_tensor(rng.normal(size=(400, 4)) @ A + rng.normal(size=4) * 3, dtype=torch.float32)
-    draws = fitted_gaussian_samples(points.requires_grad_(), 40000, generator=torch.Generator().manual_seed(seed))
-    assert draws.shape == (40000, 4) and draws.dtype == torch.float32 and not draws.requires_grad
-    p, d = points.detach().double().numpy(), draws.double().numpy()
-    cov_p = np.cov(p, rowvar=False)
-    scale = np.sqrt(np.diag(cov_p))
-    assert np.abs((d.mean(0) - p.mean(0)) / scale).max() < 0.03
-    assert np.abs((np.cov(d, rowvar=False) - cov_p) / np.outer(scale, scale)).max() < 0.05
-
-
-def test_fitted_gaussian_samples_survive_a_degenerate_batch():
-    points = torch.ones(16, 3)  # all the same: zero covariance, the jitter keeps Cholesky alive
-    draws = fitted_gaussian_samples(points, 100, jitter=1e-8, generator=torch.Generator().manual_seed(0))
-    assert torch.isfinite(draws).all() and (draws - 1).abs().max() < 1e-2
-
-
-def test_vae_loss_is_recon_plus_weighted_kl_and_curvature():
-    torch.manual_seed(0)
-    cfg = VAEConfig(data_dim=4, latent_dim=2, hidden=(16,), time_input=True, beta=0.3, gamma=0.7)
-    model = VAE(cfg)
-    gen = torch.Generator().manual_seed(1)
-    x, t = torch.randn(8, 4, generator=gen), torch.rand(8, generator=gen)
-    eps, pts = torch.randn(8, 2, generator=gen), torch.randn(32, 3, generator=gen)
-    h = sphere_steps(32, 2, 1e-2, gen)
-    terms = vae_loss(model, x, x, t, t, eps, pts, h)
-    assert terms.curvature.item() > 0
-    assert terms.total.item() == pytest.approx(terms.recon.item() + 0.3 * terms.kl.item()
-                                               + 0.7 * terms.curvature.item(), rel=1e-6)
-    assert terms.z_noisy.shape == (8, 2)
-
-
-def test_gamma_zero_gives_a_zero_curvature_term():
-    torch.manual_seed(0)
-    model = VAE(VAEConfig(data_dim=4, latent_dim=2, hidden=(16,), time_input=False, gamma=0.0))
-    gen = torch.Generator().manual_seed(1)
-    x = torch.randn(8, 4, generator=gen)
-    terms = vae_loss(model, x, x, None, None, torch.randn(8, 2, generator=gen), torch.randn(32, 2, generator=gen),
-                     sphere_steps(32, 2, 1e-2, gen))
-    assert terms.curvature.item() == 0.0 and model.config.family == "betavae"
 
 
 def test_encoder_and_decoder_shapes_and_the_time_input():
