@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from curvvae.data.demos import Normaliser
+from curvvae.data.demos import Normaliser, quat_slice
 from curvvae.models.pca import PCA, PCAConfig
 from curvvae.models.vae import VAE, VAEConfig
 
@@ -54,10 +54,7 @@ class LatentModel:
 
     @property
     def quat_slice(self) -> slice | None:
-        if "quaternion" not in self.kinds:
-            return None
-        i = self.kinds.index("quaternion")
-        return slice(i, i + 4)
+        return quat_slice(self.kinds)
 
     # --- normalised space ----------------------------------------------------------------------
     def encode_normalised(self, data: np.ndarray, times: np.ndarray | None = None) -> np.ndarray:

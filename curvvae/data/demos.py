@@ -31,6 +31,14 @@ FORK_POSE_KINDS = ("position",) * 3 + ("quaternion",) * 4
 NPZ_FORMAT = "curvvae.demoset/1"
 
 
+def quat_slice(kinds: tuple[str, ...]) -> slice | None:
+    """Where the (w, x, y, z) quaternion sits in a pose of these kinds, or None."""
+    if "quaternion" not in kinds:
+        return None
+    i = kinds.index("quaternion")
+    return slice(i, i + 4)
+
+
 class DataError(ValueError):
     """Raised for any demonstration data that cannot be used; the message names the file/field."""
 
@@ -132,10 +140,7 @@ class DemoSet:
     @property
     def quat_slice(self) -> slice | None:
         """Where the (w, x, y, z) quaternion sits in a pose, or None."""
-        if "quaternion" not in self.kinds:
-            return None
-        i = self.kinds.index("quaternion")
-        return slice(i, i + 4)
+        return quat_slice(self.kinds)
 
     @property
     def dim(self) -> int:

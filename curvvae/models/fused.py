@@ -15,7 +15,7 @@ in float64), then sums them and takes torch.optim.Adam's step, with rows
 split across persistent worker threads. Python makes one call per batch.
 
   CSampler      the batch and curvature-point draws (same interface as
-                curvvae.train.BatchSampler, its own generator)
+                curvvae.sampling.BatchSampler, its own generator)
   FusedTrainer  weights, Adam state and the step; `export()` writes the
                 weights back into the torch model
 
@@ -40,6 +40,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+
+from curvvae.sampling import SampleBuffers
 
 _SOURCE = Path(__file__).with_name("_fused_vae.c")
 _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fassociative-math", "-fno-signed-zeros",
@@ -137,8 +139,8 @@ def _ptr(a: np.ndarray) -> int:
     return a.ctypes.data
 
 
-class CSampler:
-    """The batch and curvature-point draws of `curvvae.train.BatchSampler`, in C.
+class CSampler(SampleBuffers):
+    """The batch and curvature-point draws of `curvvae.sampling.BatchSampler`, in C.
 
     Same buffers and methods; its own random stream (xoshiro256**).
     """
@@ -148,19 +150,7 @@ class CSampler:
         lib = _load()
         if lib is None:
             raise RuntimeError(f"fused kernels unavailable: {_lib_error}")
-        from curvvae.train import sample_table  # the one place the (sample, time) table is laid out
-
-        self.table, self.times, self.T = sample_table(data, times)
-        self.n_t = 0 if times is None else 1
-        self.dim = self.table.shape[1] - self.n_t
-        self.batch, self.latent_dim, self.m = batch, latent_dim, curv_samples
-        f32 = np.float32
-        self.xin = np.zeros((batch, self.dim + self.n_t), f32)
-        self.xb = np.zeros((batch, self.dim), f32)
-        self.tb = np.zeros((batch, self.n_t), f32)
-        self.eps = np.zeros((batch, latent_dim), f32)
-        self.points = np.zeros((curv_samples, latent_dim + self.n_t), f32)
-        self.steps = np.zeros((curv_samples, latent_dim), f32)
+        super().__init__(data, times, batch, latent_dim, curv_samples)
         self._lib = lib
         self.handle = lib.sampler_new(
             _ptr(self.table), _ptr(self.times), self.table.shape[0], self.T, self.dim, self.n_t, batch,

@@ -6,7 +6,7 @@ import torch
 
 from curvvae.models import fused
 from curvvae.models.vae import VAE, VAEConfig, curvature_penalty, kl_term, reconstruction_loss
-from curvvae.train import BatchSampler
+from curvvae.sampling import BatchSampler
 
 pytestmark = pytest.mark.skipif(not fused.available(), reason="no C compiler for the fused kernels")
 
