@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Reproduce the default artifacts shipped in curvvae/default_models/ (served by the model server
+# on a fresh clone): the README's pipeline on the default synthetic set (12 subjects, seed 0),
+# CurvVAE + beta-VAE (3000 batches, seed 0) and PCA, then copy the three artifact folders.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=runs/default-models
+.venv/bin/curvvae pipeline --out "$out" --subjects 12 --data-seed 0 --seed 0 --batches 3000 --quiet
+for m in curvvae betavae pca; do
+    rm -rf "curvvae/default_models/$m"
+    mkdir -p curvvae/default_models
+    cp -r "$out/models/$m" "curvvae/default_models/$m"
+done
+echo "default models written to curvvae/default_models/"
