@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from curvvae.data.demos import Normaliser, quat_slice
+from curvvae.models import fused
 from curvvae.models.pca import PCA, PCAConfig
 from curvvae.models.vae import VAE, VAEConfig
 
@@ -30,6 +31,7 @@ class LatentModel:
     names: tuple[str, ...]
     kinds: tuple[str, ...]
     meta: dict = field(default_factory=dict)  # the artifact's JSON metadata (training, metrics, ...)
+    _grid: object = field(default=None, init=False, repr=False, compare=False)  # trajectory decoder, made on first use
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
@@ -94,17 +96,19 @@ class LatentModel:
         t = self._waypoint_times(n) if times is None else np.asarray(times, dtype=np.float64)
         if self.family == "pca":
             traj = self.net.decode(z)  # (K, T, D) on the training time grid
-            grid = np.linspace(0.0, 1.0, self.config.n_times)
-            out = np.empty((z.shape[0], len(t), self.data_dim))
-            for d in range(self.data_dim):  # linear in time between the grid samples
-                out[:, :, d] = np.stack([np.interp(t, grid, traj[k, :, d]) for k in range(z.shape[0])])
-            return out
-        K, L = z.shape
-        with torch.no_grad():
-            zz = torch.as_tensor(np.repeat(z, len(t), axis=0), dtype=torch.float32)
-            tt = torch.as_tensor(np.tile(t, K), dtype=torch.float32)
-            y = self.net.decode(zz, tt).numpy().astype(np.float64)
-        return y.reshape(K, len(t), self.data_dim)
+            # linear in time between the grid samples (uniform grid on [0, 1], clamped at the ends)
+            pos = np.clip(t, 0.0, 1.0) * (self.config.n_times - 1)
+            i0 = np.minimum(np.floor(pos).astype(int), self.config.n_times - 2)
+            w = (pos - i0)[None, :, None]
+            return traj[:, i0] * (1.0 - w) + traj[:, i0 + 1] * w
+        if self._grid is None:  # the fused C decoder where it can run, torch otherwise
+            fast = fused.available() and fused.supports(self.net)
+            self._grid = fused.GridDecoder(self.net) if fast else self._torch_grid
+        return self._grid(z, t).astype(np.float64)
+
+    def _torch_grid(self, z: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return self.net.decode_grid(torch.as_tensor(z, dtype=torch.float32),
+                                    torch.as_tensor(t, dtype=torch.float32)).numpy()
 
     # --- metric space --------------------------------------------------------------------------
     def to_metric(self, x_norm: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """LatentModel: latents in, metric trajectories with unit quaternions out; bad requests are ValueErrors."""
 
 import numpy as np
+import torch
 import pytest
 
 from curvvae.model import MAX_WAYPOINTS, LatentModel
@@ -118,3 +119,18 @@ def test_unknown_family_is_rejected(tiny_fits):
     m = tiny_fits["pca", "trajectory"].model
     with pytest.raises(ValueError, match="unknown model family 'gan'"):
         LatentModel("gan", m.net, m.normaliser, m.names, m.kinds)
+
+
+def test_fused_and_torch_trajectory_decoders_agree():
+    from curvvae import artifact
+    from pathlib import Path
+    import curvvae
+
+    m = artifact.load(Path(curvvae.__file__).parent / "default_models" / "curvvae")
+    z = np.random.default_rng(0).normal(size=(5, 3))
+    t = np.linspace(0.0, 1.0, 33)
+    fast = m.decode_normalised(z, times=t)
+    ref = m._torch_grid(z, t)
+    direct = m.net.decode(torch.as_tensor(np.repeat(z, 33, 0), dtype=torch.float32),
+                          torch.as_tensor(np.tile(t, 5), dtype=torch.float32)).detach().numpy().reshape(5, 33, -1)
+    assert np.allclose(fast, ref, atol=1e-5) and np.allclose(ref, direct, atol=1e-5)

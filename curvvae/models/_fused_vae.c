@@ -676,3 +676,35 @@ int trainer_step(Trainer *tr, const double *curv_sampling, double *out)
     dispatch(tr, JOB_APPLY);
     return 0;
 }
+
+/* ---- inference: every latent at every time (the model server's hot path) ---------------------
+ *   y[k, i] = W2 relu(Wz z_k + wt t_i + b1) + b2,   z (K, L), t (n,) -> y (K, n, D)
+ * The first layer's latent part is computed once per latent and its time part once per time;
+ * each output row then costs one pass over the hidden units in registers. Single-threaded. */
+void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
+                 const float *restrict wz_t,  /* (n_lat, hidden): decoder[0].weight[:, :L]^T */
+                 const float *restrict wt,    /* (hidden,): decoder[0].weight[:, L] */
+                 const float *restrict b1, const float *restrict w2, const float *restrict b2,
+                 const float *restrict z, const float *restrict t, float *restrict out,
+                 float *restrict scratch)     /* (hidden,) */
+{
+    if (out_dim > MAX_D || hidden % VW) return;
+    for (int k = 0; k < K; ++k) {
+        for (int j = 0; j < hidden; j += VW) { /* latent part of the pre-activation */
+            vf a = vload(b1 + j);
+            for (int l = 0; l < n_lat; ++l) a += vload(wz_t + (size_t)l * hidden + j) * z[(size_t)k * n_lat + l];
+            vstore(scratch + j, a);
+        }
+        for (int i = 0; i < n; ++i) {
+            vf acc[MAX_D];
+            for (int d = 0; d < out_dim; ++d) acc[d] = (vf){0};
+            const float ti = t[i];
+            for (int j = 0; j < hidden; j += VW) {
+                const vf r = vrelu(vload(scratch + j) + vload(wt + j) * ti);
+                for (int d = 0; d < out_dim; ++d) acc[d] += vload(w2 + (size_t)d * hidden + j) * r;
+            }
+            float *y = out + ((size_t)k * n + i) * out_dim;
+            for (int d = 0; d < out_dim; ++d) y[d] = vsum(acc[d]) + b2[d];
+        }
+    }
+}

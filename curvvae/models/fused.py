@@ -84,6 +84,7 @@ def _declare(lib) -> None:
         "trainer_curvature": (_D, [_P]),
         "trainer_gradients": (None, [_P, _P]),
         "trainer_step": (_I, [_P, _P, _P]),
+        "decode_grid": (None, [_I] * 5 + [_P] * 9),
     }
     for name, (res, args) in sig.items():
         fn = getattr(lib, name)
@@ -189,6 +190,42 @@ def supports(model) -> bool:
     return (_one_hidden_layer(model.encoder) and _one_hidden_layer(model.decoder)
             and c.hidden[0] % VECTOR_WIDTH == 0
             and max(c.data_dim + c.time_dim, 2 * c.latent_dim, c.latent_dim + c.time_dim) <= MAX_DIM)
+
+
+class GridDecoder:
+    """Every latent at every time, z (K, L) x t (n,) -> (K, n, D), for a trained trajectory VAE.
+
+    The model server's hot path: one C call, no torch dispatch. Weights are copied once
+    (they never change after an artifact is loaded).
+    """
+
+    def __init__(self, model):
+        c = model.config
+        if not (supports(model) and c.time_input):
+            raise ValueError("GridDecoder needs a one-hidden-layer trajectory VAE")
+        lib = _load()
+        if lib is None:
+            raise RuntimeError(f"fused kernels unavailable: {_lib_error}")
+        first, last = model.decoder[0], model.decoder[2]
+        L = c.latent_dim
+        w = first.weight.detach().numpy()
+        self._wz_t = np.ascontiguousarray(w[:, :L].T, dtype=np.float32)
+        self._wt = np.ascontiguousarray(w[:, L], dtype=np.float32)
+        self._b1 = np.ascontiguousarray(first.bias.detach().numpy(), dtype=np.float32)
+        self._w2 = np.ascontiguousarray(last.weight.detach().numpy(), dtype=np.float32)
+        self._b2 = np.ascontiguousarray(last.bias.detach().numpy(), dtype=np.float32)
+        self._scratch = np.zeros(c.hidden[0], np.float32)
+        self._dims = (L, c.hidden[0], c.data_dim)
+        self._fn = lib.decode_grid
+
+    def __call__(self, z: np.ndarray, t: np.ndarray) -> np.ndarray:
+        L, H, D = self._dims
+        z32 = np.ascontiguousarray(z, dtype=np.float32)
+        t32 = np.ascontiguousarray(t, dtype=np.float32)
+        out = np.empty((z32.shape[0], t32.shape[0], D), np.float32)
+        self._fn(z32.shape[0], t32.shape[0], L, H, D, _ptr(self._wz_t), _ptr(self._wt), _ptr(self._b1),
+                 _ptr(self._w2), _ptr(self._b2), _ptr(z32), _ptr(t32), _ptr(out), _ptr(self._scratch))
+        return out
 
 
 class FusedTrainer:

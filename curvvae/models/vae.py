@@ -114,6 +114,25 @@ class VAE(nn.Module):
     def decode(self, z: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
         return self.decoder(self._with_time(z, t))  # (B, D)
 
+    @torch.no_grad()
+    def decode_grid(self, z: torch.Tensor, t: torch.Tensor, rows_per_chunk: int = 4096) -> torch.Tensor:
+        """Every latent at every time: z (K, L), t (n,) -> (K, n, D), for trajectory models.
+
+        The first layer is affine in (z, t), so W [z, t] + b = (W_z z + b) + W_t t is computed
+        as K + n rows and broadcast, instead of K * n; chunks keep the hidden activations in cache.
+        """
+        first, rest = self.decoder[0], self.decoder[1:]
+        L = self.config.latent_dim
+        a_z = torch.addmm(first.bias, z, first.weight[:, :L].T)  # (K, H)
+        a_t = t[:, None] * first.weight[:, L].contiguous()  # (n, H)
+        K, n = z.shape[0], t.shape[0]
+        out = torch.empty(K, n, self.config.data_dim, dtype=a_z.dtype)
+        step = max(1, rows_per_chunk // n)
+        for lo in range(0, K, step):
+            hidden = a_z[lo:lo + step, None, :] + a_t[None]  # (k, n, H)
+            out[lo:lo + step] = rest(hidden)
+        return out
+
 
 # --- losses -----------------------------------------------------------------------------------
 
