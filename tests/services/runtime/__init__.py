@@ -1,0 +1,1 @@
+"""Tests of services.runtime: settings, session helper, lifecycle, events, metrics, router."""
