@@ -1,0 +1,22 @@
+"""curvvae_proto: the wire contract every process speaks (see proto/README.md).
+
+Key expressions (keys.py), typed and versioned msgpack messages with strict
+decoding (codec.py, messages.py), the fork/latent text parser (latent.py).
+Pure: this package never imports zenoh or touches the network.
+"""
+
+from .codec import Message, ProtoError
+from .keys import KEYS, Keys, check_name
+from .latent import parse_latent_command
+from .messages import (
+    CONTROLLER_MODES, ERROR_CODES, EVENT_LEVELS, MESSAGES, N_JOINTS, ControllerState, ErrorReply, Event,
+    JointTrajectory, LatentCommand, ModelInfo, ModelList, RobotEffort, RobotState, TrajectoryReply,
+    TrajectoryRequest,
+)
+
+__all__ = [
+    "ProtoError", "Message", "KEYS", "Keys", "check_name", "parse_latent_command",
+    "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES", "MESSAGES",
+    "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
+    "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState",
+]

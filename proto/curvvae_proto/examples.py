@@ -1,0 +1,84 @@
+"""Example messages and fork/latent payloads: the source of the golden vectors and the round-trip tests.
+
+Values are small and exactly representable where it matters, so their JSON
+meaning is readable.  This module must never change an existing example's
+content without regenerating proto/golden (the golden test notices).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .messages import (
+    ControllerState, ErrorReply, Event, JointTrajectory, LatentCommand, ModelInfo, ModelList, RobotEffort,
+    RobotState, TrajectoryReply, TrajectoryRequest,
+)
+from .codec import Message
+
+__all__ = ["message_examples", "LATENT_TEXT_EXAMPLES"]
+
+_POSE_NAMES = ("x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
+
+
+def message_examples() -> dict[str, Message]:
+    """name -> message; at least one per message class (golden file stem = name)."""
+    n, k = 4, 2
+    t_s = np.linspace(0.0, 0.3, n)  # (n,)
+    poses = np.zeros((k, n, len(_POSE_NAMES)))  # (K, n, D)
+    poses[..., 0] = np.linspace(0.4, 0.5, n)  # x moves, orientation stays identity
+    poses[1, :, 1] = 0.25
+    poses[..., 3] = 1.0
+    q_rad = np.array([[0.0, 0.26, 3.14, -2.27, 0.0, 0.96, 1.57],
+                      [0.1, 0.30, 3.10, -2.20, 0.05, 0.90, 1.50]])  # (N, 7)
+    return {
+        "trajectory_request": TrajectoryRequest(
+            latents=[[0.0, -1.25, 0.5], [1.0, 0.0, -0.125]], model="curvvae", n_waypoints=4, duration_s=0.3,
+            request_id="req-1"),
+        "trajectory_request_defaults": TrajectoryRequest(latents=[[0.5, 0.25]]),
+        "trajectory_reply": TrajectoryReply(
+            model="curvvae", t_s=t_s, poses=poses, pose_names=_POSE_NAMES,
+            flags=[[], ["outside_training_data"]], latent_mahalanobis=[0.5, 3.75], request_id="req-1"),
+        "model_info": ModelInfo(model="curvvae", info={
+            "family": "curvvae", "latent_dim": 3, "normalisation": {"mean": [0.1, 0.2], "std": [1.0, 2.0]},
+            "trained": True, "notes": None}),
+        "model_list": ModelList(models=[
+            {"name": "curvvae", "family": "curvvae", "setting": "trajectory", "latent_dim": 3, "data_dim": 448,
+             "default": True},
+            {"name": "pca-pose", "family": "pca", "setting": "pose", "latent_dim": 2, "data_dim": 7,
+             "default": False, "explained_variance": 0.875},
+        ]),
+        "error_reply": ErrorReply(code="unknown_model", message="no model 'foo'; known: curvvae, pca-pose",
+                                  request_id="req-2"),
+        "event": Event(service="planner", code="latent_rejected", level="warning",
+                       message="latent [9, 9, 9] is far outside the training data", stamp_s=12.5, seq=7,
+                       details={"mahalanobis": 15.5, "limit": 4.0}),
+        "latent_command": LatentCommand(latent=[0.0, -1.25, 0.5], model="curvvae", duration_s=6.4,
+                                        command_id="demo-1"),
+        "latent_command_defaults": LatentCommand(latent=[0.25]),
+        "joint_trajectory": JointTrajectory(trajectory_id="traj-1", q_rad=q_rad, time_to_goal_s=[0.5, 1.25],
+                                            stamp_s=100.0, seq=0),
+        "controller_state": ControllerState(
+            mode="TRACKING", reason="following traj-1", trajectory_id="traj-1", progress=0.5,
+            tracking_error_rad=[0.001, -0.002, 0.0, 0.0, 0.0005, 0.0, 0.0],
+            q_cmd_rad=q_rad[0], tau_cmd_nm=[1.5, -20.0, 0.25, 10.0, 0.0, 1.0, 0.125],
+            loop_period_us_p50=2000.0, loop_period_us_p99=2050.5, loop_period_us_max=2300.0, overruns=1,
+            stamp_s=100.5, seq=25),
+        "robot_effort": RobotEffort(tau_nm=[1.5, -20.0, 0.25, 10.0, 0.0, 1.0, 0.125], stamp_s=100.502, seq=251),
+        "robot_state": RobotState(
+            q_rad=q_rad[0], dq_rad_s=[0.0, 0.01, 0.0, -0.01, 0.0, 0.0, 0.0],
+            tau_nm=[1.5, -20.0, 0.25, 10.0, 0.0, 1.0, 0.125], tip_position_m=[0.5, 0.0, 0.25],
+            tip_quat_wxyz=[0.0, 1.0, 0.0, 0.0], contacts=["tool_frame"], stamp_s=100.504, seq=252),
+    }
+
+
+# name -> (payload text, encoding, LatentCommand fields it parses to, or None when it must be rejected)
+LATENT_TEXT_EXAMPLES: dict[str, tuple[str, str | None, dict | None]] = {
+    "brackets": ("[0,-1.2,0.1]", "zenoh/bytes", {"latent": [0.0, -1.2, 0.1]}),
+    "commas": ("0,-1.2,0.1\n", "zenoh/bytes", {"latent": [0.0, -1.2, 0.1]}),
+    "spaces": ("0 -1.2\t1e-1", "text/plain", {"latent": [0.0, -1.2, 0.1]}),
+    "json": ('{"latent": [0, -1.2, 0.1], "model": "curvvae", "duration_s": 6.4, "id": "demo-1"}',
+             "application/json", {"latent": [0.0, -1.2, 0.1], "model": "curvvae", "duration_s": 6.4,
+                                  "command_id": "demo-1"}),
+    "reject_nan": ("0,nan,1", "zenoh/bytes", None),
+    "reject_unknown_json_field": ('{"latent": [0], "speed": 2}', None, None),
+}

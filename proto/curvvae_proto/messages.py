@@ -1,0 +1,203 @@
+"""The messages of the wire contract: one declaration per field (name, unit, kind, default).
+
+Each class is a frozen dataclass; constructing one validates it, ``encode()``
+writes msgpack and ``decode(bytes)`` reads and validates it (codec.py).
+Float arrays are read-only float64 ndarrays on the Python side; use
+``dataclasses.replace`` to derive a changed message.
+
+Units are in field names (``_s``, ``_rad``, ``_rad_s``, ``_nm``, ``_m``, ``_us``).
+``stamp_s`` is always monotonic time (``time.monotonic()`` of the sender), never
+wall-clock; ``seq`` counts the sender's messages on that stream from 0.
+
+This module must never hold behaviour beyond validation: no I/O, no zenoh,
+no defaults that depend on the environment.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+from .codec import Bool, Float, Floats, Int, Json, ListOf, Message, Record, Str, message, wire
+from .keys import NAME_PATTERN
+
+__all__ = [
+    "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES",
+    "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
+    "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "MESSAGES",
+]
+
+N_JOINTS = 7  # Kinova Gen3, 7 DoF
+ERROR_CODES = ("bad_request", "unknown_model", "internal")  # the known ones; codes are open-ended
+EVENT_LEVELS = ("info", "warning", "error")
+CONTROLLER_MODES = ("IDLE", "TRACKING", "HOLD", "FAULT")
+
+# shared field kinds: one definition each
+MODEL = Str(128, min_len=1, pattern=NAME_PATTERN)
+MODEL_OR_DEFAULT = Str(128, pattern=NAME_PATTERN)  # "" = the server's default model
+SERVICE = Str(128, min_len=1, pattern=NAME_PATTERN)
+ID = Str(128)  # request/command/trajectory ids: opaque, echoed back
+CODE = Str(64, min_len=1, pattern=r"[a-z][a-z0-9_]*")
+TEXT = Str(4096)
+LABEL = Str(64, min_len=1)  # pose names, flags, contact names
+STAMP_S = Float(0.0)
+SEQ = Int(0, 2**64 - 1)
+DURATION_S = Float(0.0, 3600.0, lo_open=True)
+JOINTS = Floats((N_JOINTS,))
+US = Float(0.0)
+
+
+@message
+class TrajectoryRequest(Message):
+    """client -> model server (``model/<model>/trajectory``): decode K latents into trajectories."""
+
+    DIMS: ClassVar = {"K": (1, 10000), "L": (1, 64)}
+    latents: np.ndarray = wire(Floats(("K", "L"), wire="bin"))  # (K, L)
+    model: str = wire(MODEL_OR_DEFAULT, "")
+    n_waypoints: int = wire(Int(2, 4096), 64)
+    duration_s: float = wire(DURATION_S, 6.4)
+    request_id: str = wire(ID, "")
+
+
+@message
+class TrajectoryReply(Message):
+    """model server -> client: K trajectories of n timed poses with D named coordinates."""
+
+    DIMS: ClassVar = {"K": (1, 10000), "n": (2, 4096), "D": (1, 64)}
+    model: str = wire(MODEL)
+    t_s: np.ndarray = wire(Floats(("n",), wire="bin", lo=0.0, increasing=True))  # (n,)
+    poses: np.ndarray = wire(Floats(("K", "n", "D"), wire="bin"))  # (K, n, D), units per pose_names
+    pose_names: tuple[str, ...] = wire(ListOf(LABEL, length="D", as_tuple=True))
+    flags: list[list[str]] = wire(ListOf(ListOf(LABEL, max_items=64), length="K"))  # per trajectory
+    latent_mahalanobis: np.ndarray = wire(Floats(("K",), wire="bin", lo=0.0))  # (K,), distance to training data
+    request_id: str = wire(ID, "")
+
+
+@message
+class ModelInfo(Message):
+    """model server -> client (``model/<model>/info``): the artifact's metadata as JSON."""
+
+    model: str = wire(MODEL)
+    info: dict[str, Any] = wire(Json())
+
+
+_MODEL_ENTRY = Record({
+    "name": MODEL, "family": LABEL, "setting": LABEL,
+    "latent_dim": Int(1, 64), "data_dim": Int(1, 1 << 20), "default": Bool(),
+})
+
+
+@message
+class ModelList(Message):
+    """model server -> client (``model/list``): the models it serves, at most one default."""
+
+    models: list[dict[str, Any]] = wire(ListOf(_MODEL_ENTRY, max_items=1024))
+
+    def _check_message(self) -> None:
+        names = [m["name"] for m in self.models]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                self._fail("models", f"duplicate model name {name!r}", f"[{i}]['name']")
+        defaults = [i for i, m in enumerate(self.models) if m["default"]]
+        if len(defaults) > 1:
+            self._fail("models", f"expected at most one default model, got {len(defaults)}",
+                       f"[{defaults[1]}]['default']")
+
+
+@message
+class ErrorReply(Message):
+    """Any queryable -> client, instead of the reply: ``code`` is machine-readable (ERROR_CODES)."""
+
+    code: str = wire(CODE)
+    message: str = wire(TEXT)
+    request_id: str = wire(ID, "")
+
+
+@message
+class Event(Message):
+    """A human-readable accept/reject/fault event on ``events/<service>``."""
+
+    STREAM: ClassVar = True
+    service: str = wire(SERVICE)
+    code: str = wire(CODE)
+    level: str = wire(Str(choices=EVENT_LEVELS))
+    message: str = wire(TEXT)
+    stamp_s: float = wire(STAMP_S)
+    seq: int = wire(SEQ)
+    details: dict[str, Any] = wire(Json(), default_factory=dict)
+
+
+@message
+class LatentCommand(Message):
+    """user -> planner on ``fork/latent`` (msgpack form; latent.py parses the text forms)."""
+
+    DIMS: ClassVar = {"L": (1, 64)}
+    latent: np.ndarray = wire(Floats(("L",)))  # (L,)
+    model: str = wire(MODEL_OR_DEFAULT, "")
+    duration_s: float | None = wire(Float(0.0, 3600.0, lo_open=True, optional=True), None)  # None: model default
+    command_id: str = wire(ID, "")
+
+
+@message
+class JointTrajectory(Message):
+    """planner -> controller: N timed joint waypoints; times count from reception."""
+
+    STREAM: ClassVar = True
+    DIMS: ClassVar = {"N": (1, 100_000)}
+    trajectory_id: str = wire(ID)
+    q_rad: np.ndarray = wire(Floats(("N", N_JOINTS), wire="bin"))  # (N, 7)
+    time_to_goal_s: np.ndarray = wire(Floats(("N",), wire="bin", lo=0.0, lo_open=True, increasing=True))  # (N,)
+    stamp_s: float = wire(STAMP_S)
+    seq: int = wire(SEQ)
+
+
+@message
+class ControllerState(Message):
+    """controller status (~50 Hz): the command it actually applied and why it is in its mode."""
+
+    STREAM: ClassVar = True
+    mode: str = wire(Str(choices=CONTROLLER_MODES))
+    reason: str = wire(TEXT)
+    trajectory_id: str = wire(ID)
+    progress: float = wire(Float(0.0, 1.0))
+    tracking_error_rad: np.ndarray = wire(JOINTS)  # (7,) q_cmd - q
+    q_cmd_rad: np.ndarray = wire(JOINTS)  # (7,)
+    tau_cmd_nm: np.ndarray = wire(JOINTS)  # (7,)
+    loop_period_us_p50: float = wire(US)
+    loop_period_us_p99: float = wire(US)
+    loop_period_us_max: float = wire(US)
+    overruns: int = wire(SEQ)
+    stamp_s: float = wire(STAMP_S)
+    seq: int = wire(SEQ)
+
+
+@message
+class RobotEffort(Message):
+    """controller -> robot (500 Hz): joint torques to apply."""
+
+    STREAM: ClassVar = True
+    tau_nm: np.ndarray = wire(JOINTS)  # (7,)
+    stamp_s: float = wire(STAMP_S)
+    seq: int = wire(SEQ)
+
+
+@message
+class RobotState(Message):
+    """robot -> controller (500 Hz): measured joint state and tool tip pose in the base frame."""
+
+    STREAM: ClassVar = True
+    q_rad: np.ndarray = wire(JOINTS)  # (7,)
+    dq_rad_s: np.ndarray = wire(JOINTS)  # (7,)
+    tau_nm: np.ndarray = wire(JOINTS)  # (7,) measured
+    tip_position_m: np.ndarray = wire(Floats((3,)))  # (3,) base frame
+    tip_quat_wxyz: np.ndarray = wire(Floats((4,), unit_norm_tol=1e-6))  # (4,) base frame, unit
+    contacts: list[str] = wire(ListOf(LABEL, max_items=64))  # link names in contact
+    stamp_s: float = wire(STAMP_S)
+    seq: int = wire(SEQ)
+
+
+MESSAGES: dict[str, type[Message]] = {cls.__name__: cls for cls in (
+    TrajectoryRequest, TrajectoryReply, ModelInfo, ModelList, ErrorReply, Event, LatentCommand,
+    JointTrajectory, ControllerState, RobotEffort, RobotState,
+)}

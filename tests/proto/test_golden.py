@@ -1,0 +1,53 @@
+"""Golden vectors: every file decodes to its JSON meaning and re-encodes to the identical bytes."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from curvvae_proto import MESSAGES, ProtoError, parse_latent_command
+from curvvae_proto.examples import LATENT_TEXT_EXAMPLES, message_examples
+
+GOLDEN = Path(__file__).resolve().parents[2] / "proto" / "golden"
+MSGPACK_FILES = sorted(GOLDEN.glob("*.msgpack"))
+LATENT_FILES = sorted(GOLDEN.glob("fork_latent_*.json"))
+
+
+def test_every_message_class_has_a_golden_vector():
+    covered = {json.loads(p.with_suffix(".json").read_text())["message"] for p in MSGPACK_FILES}
+    assert covered == set(MESSAGES)
+
+
+def test_golden_files_are_what_the_examples_encode_to():
+    """Stale goldens mean the wire format changed: bump SCHEMA_VERSION and regenerate (make_golden.py)."""
+    examples = message_examples()
+    assert {p.stem for p in MSGPACK_FILES} == set(examples)
+    assert {p.stem.removeprefix("fork_latent_") for p in LATENT_FILES} == set(LATENT_TEXT_EXAMPLES)
+    for name, msg in examples.items():
+        assert (GOLDEN / f"{name}.msgpack").read_bytes() == msg.encode(), name
+
+
+@pytest.mark.parametrize("path", MSGPACK_FILES, ids=lambda p: p.stem)
+def test_golden_decodes_to_its_meaning_and_reencodes_identically(path):
+    meaning = json.loads(path.with_suffix(".json").read_text())
+    cls = MESSAGES[meaning["message"]]
+    assert meaning["schema_version"] == cls.SCHEMA_VERSION
+    data = path.read_bytes()
+    msg = cls.decode(data)
+    assert msg.to_dict() == meaning["fields"]
+    assert msg.encode() == data
+    # and the meaning alone rebuilds the same bytes (what another implementation must do)
+    assert cls.from_dict(meaning["fields"]).encode() == data
+
+
+@pytest.mark.parametrize("path", LATENT_FILES, ids=lambda p: p.stem)
+def test_golden_fork_latent_payloads(path):
+    case = json.loads(path.read_text())
+    payload = case["payload"].encode()
+    if case["command"] is None:
+        with pytest.raises(ProtoError):
+            parse_latent_command(payload, case["encoding"])
+    else:
+        got = parse_latent_command(payload, case["encoding"]).to_dict()
+        want = {"model": "", "duration_s": None, "command_id": "", **case["command"]}
+        assert got == want

@@ -1,0 +1,318 @@
+"""Messages: one round-trip table, one test per validation rule, wire-level rejections."""
+
+import dataclasses
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from curvvae_proto import (
+    MESSAGES, ControllerState, ErrorReply, Event, JointTrajectory, LatentCommand, ModelInfo, ModelList,
+    ProtoError, RobotEffort, RobotState, TrajectoryReply, TrajectoryRequest,
+)
+from curvvae_proto.examples import message_examples
+
+EXAMPLES = message_examples()
+
+
+def wire_of(msg) -> dict:
+    return msgpack.unpackb(msg.encode(), raw=False)
+
+
+def pack(obj) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def bin_array(a, dtype="<f8") -> dict:
+    a = np.asarray(a, dtype)
+    return {"dtype": dtype, "shape": list(a.shape), "data": a.tobytes()}
+
+
+# ---------------------------------------------------------------------------
+# round trip
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+def test_round_trip(name):
+    msg = EXAMPLES[name]
+    data = msg.encode()
+    back = type(msg).decode(data)
+    assert back == msg
+    assert back.encode() == data  # deterministic
+    for f in dataclasses.fields(msg):
+        v = getattr(back, f.name)
+        if isinstance(v, np.ndarray):
+            assert v.dtype == np.float64 and not v.flags.writeable
+
+
+def test_every_message_has_a_round_trip_example_and_version():
+    assert {type(m) for m in EXAMPLES.values()} == set(MESSAGES.values())
+    for cls in MESSAGES.values():
+        assert cls.SCHEMA_VERSION in cls.SUPPORTED_VERSIONS
+
+
+def test_stream_messages_carry_stamp_and_seq():
+    streams = {c for c in MESSAGES.values() if c.STREAM}
+    assert streams == {Event, JointTrajectory, ControllerState, RobotEffort, RobotState}
+    for cls in streams:
+        assert {"stamp_s", "seq"} <= {f.name for f in dataclasses.fields(cls)}
+
+
+def test_wire_map_starts_with_schema_version_then_declared_fields():
+    msg = EXAMPLES["robot_state"]
+    assert list(wire_of(msg)) == ["schema_version"] + [f.name for f in dataclasses.fields(msg)]
+
+
+def test_large_arrays_are_typed_binary_and_small_vectors_plain_lists():
+    w = wire_of(EXAMPLES["trajectory_reply"])
+    assert w["poses"]["dtype"] == "<f8" and w["poses"]["shape"] == [2, 4, 7] and isinstance(w["poses"]["data"], bytes)
+    assert isinstance(wire_of(EXAMPLES["robot_state"])["q_rad"], list)
+
+
+def test_float32_arrays_decode_to_float64():
+    w = wire_of(EXAMPLES["trajectory_request"])
+    w["latents"] = bin_array([[0.5, -1.25]], "<f4")
+    msg = TrajectoryRequest.decode(pack(w))
+    assert msg.latents.dtype == np.float64 and msg.latents.tolist() == [[0.5, -1.25]]
+
+
+def test_integer_numbers_are_accepted_where_floats_are_expected():
+    w = wire_of(EXAMPLES["robot_effort"])
+    w["tau_nm"], w["stamp_s"] = [1, 2, 3, 4, 5, 6, 7], 3
+    msg = RobotEffort.decode(pack(w))
+    assert msg.stamp_s == 3.0 and type(msg.stamp_s) is float and msg.tau_nm.tolist() == [1, 2, 3, 4, 5, 6, 7]
+
+
+def test_construction_copies_caller_arrays_and_freezes_them():
+    q = np.zeros(7)
+    msg = RobotEffort(tau_nm=q, stamp_s=0.0, seq=0)
+    q[0] = 5.0
+    assert msg.tau_nm[0] == 0.0
+    with pytest.raises(ValueError):
+        msg.tau_nm[0] = 1.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        msg.seq = 3
+
+
+def test_json_depth_limit_is_16_containers():
+    ModelInfo(model="m", info={"a": _nested_lists(15)})  # dict + 15 lists = 16
+
+
+def test_json_trees_are_canonical():
+    a = ModelInfo(model="m", info={"b": 1, "a": (1, 2.5)})
+    b = ModelInfo(model="m", info={"a": [1, 2.5], "b": 1})
+    assert a == b and a.encode() == b.encode()
+
+
+def test_error_names_field_problem_and_index():
+    with pytest.raises(ProtoError) as e:
+        TrajectoryRequest(latents=[[0.0, 1.0, 2.0], [0.0, 1.0, math.nan]])
+    assert str(e.value) == "TrajectoryRequest.latents: expected a finite number, got nan at [1][2]"
+    assert isinstance(e.value, ValueError)
+
+
+# ---------------------------------------------------------------------------
+# construction rules: (example, field overrides, expected message fragment)
+
+def _nested_lists(depth):
+    tree = 1
+    for _ in range(depth):
+        tree = [tree]
+    return tree
+
+
+def _rep(name, **changes):
+    return name, changes
+
+
+INVALID = [
+    # TrajectoryRequest
+    (*_rep("trajectory_request", latents=[[0.0, math.inf]]), "latents: expected a finite number, got inf at [0][1]"),
+    (*_rep("trajectory_request", latents=np.zeros((10001, 1))), "latents: dimension K = 10001 is outside 1..10000"),
+    (*_rep("trajectory_request", latents=np.zeros((1, 65))), "latents: dimension L = 65 is outside 1..64"),
+    (*_rep("trajectory_request", latents=np.zeros((0, 3))), "K = 0 is outside 1..10000"),
+    (*_rep("trajectory_request", latents=[0.0, 1.0]), "latents: expected shape (K, L), got (2,)"),
+    (*_rep("trajectory_request", latents=[["a", "b"]]), "latents: expected an array of numbers"),
+    (*_rep("trajectory_request", latents=[[1.0], [1.0, 2.0]]), "latents: expected an array of numbers"),
+    (*_rep("trajectory_request", n_waypoints=1), "n_waypoints: expected an integer in 2..4096, got 1"),
+    (*_rep("trajectory_request", n_waypoints=4097), "n_waypoints: expected an integer in 2..4096"),
+    (*_rep("trajectory_request", n_waypoints=True), "n_waypoints: expected an integer, got bool"),
+    (*_rep("trajectory_request", n_waypoints=4.0), "n_waypoints: expected an integer, got float"),
+    (*_rep("trajectory_request", duration_s=0.0), "duration_s: expected a number in (0, 3600], got 0.0"),
+    (*_rep("trajectory_request", duration_s=3600.5), "duration_s: expected a number in (0, 3600]"),
+    (*_rep("trajectory_request", duration_s=math.nan), "duration_s: expected a finite number, got nan"),
+    (*_rep("trajectory_request", duration_s="6.4"), "duration_s: expected a number, got str"),
+    (*_rep("trajectory_request", model="a/b"), "model: expected a string matching"),
+    (*_rep("trajectory_request", model="*"), "model: expected a string matching"),
+    (*_rep("trajectory_request", model=3), "model: expected a string, got int"),
+    (*_rep("trajectory_request", request_id="x" * 129), "request_id: expected 0..128 characters, got 129"),
+    # TrajectoryReply: shapes bind across fields
+    (*_rep("trajectory_reply", model=""), "TrajectoryReply.model: expected 1..128 characters, got 0"),
+    (*_rep("trajectory_reply", t_s=[0.0, 0.1, 0.1, 0.3]), "t_s: expected strictly increasing values, got 0.1 after 0.1 at [2]"),
+    (*_rep("trajectory_reply", t_s=[-0.1, 0.1, 0.2, 0.3]), "t_s: expected values in [0, inf], got -0.1 at [0]"),
+    (*_rep("trajectory_reply", t_s=[0.0]), "t_s: length n = 1 is outside 2..4096"),
+    (*_rep("trajectory_reply", poses=np.zeros((2, 5, 7))), "poses: dimension 5 does not match n = 4 set by an earlier field (axis 1)"),
+    (*_rep("trajectory_reply", pose_names=("x", "y")), "pose_names: length 2 does not match D = 7"),
+    (*_rep("trajectory_reply", pose_names=("",) * 7), "pose_names: expected 1..64 characters, got 0 at [0]"),
+    (*_rep("trajectory_reply", flags=[[]]), "flags: length 1 does not match K = 2"),
+    (*_rep("trajectory_reply", flags=[[], [3]]), "flags: expected a string, got int 3 at [1][0]"),
+    (*_rep("trajectory_reply", flags=[[], "ood"]), "flags: expected a list, got str 'ood' at [1]"),
+    (*_rep("trajectory_reply", latent_mahalanobis=[0.5]), "latent_mahalanobis: length 1 does not match K = 2"),
+    (*_rep("trajectory_reply", latent_mahalanobis=[0.5, -1.0]), "latent_mahalanobis: expected values in [0, inf], got -1.0 at [1]"),
+    (*_rep("trajectory_reply", latent_mahalanobis=[0.5, math.nan]), "latent_mahalanobis: expected a finite number, got nan at [1]"),
+    # ModelInfo: JSON trees
+    (*_rep("model_info", info=[1, 2]), "info: expected a dict, got list"),
+    (*_rep("model_info", info={"a": math.inf}), "info: expected a finite number, got inf at ['a']"),
+    (*_rep("model_info", info={1: "a"}), "info: expected string keys, got int 1"),
+    (*_rep("model_info", info={"a": b"raw"}), "info: expected a JSON value"),
+    (*_rep("model_info", info={"a": 2**64}), "info: expected an integer that fits 64 bits"),
+    (*_rep("model_info", info={"a": _nested_lists(16)}), "info: expected nesting of at most 16 levels"),
+    # ModelList
+    (*_rep("model_list", models=[{"name": "m", "family": "pca"}]), "models: missing key(s) 'setting', 'latent_dim', 'data_dim', 'default' at [0]"),
+    (*_rep("model_list", models=[{"name": "m", "family": "pca", "setting": "pose", "latent_dim": 0, "data_dim": 7, "default": True}]), "models: expected an integer in 1..64, got 0 at [0]['latent_dim']"),
+    (*_rep("model_list", models=[{"name": "m", "family": "pca", "setting": "pose", "latent_dim": 2, "data_dim": 7, "default": 1}]), "models: expected a bool, got int 1 at [0]['default']"),
+    (*_rep("model_list", models=[{"name": n, "family": "pca", "setting": "pose", "latent_dim": 2, "data_dim": 7, "default": False} for n in "aa"]), "models: duplicate model name 'a' at [1]['name']"),
+    (*_rep("model_list", models=[{"name": n, "family": "pca", "setting": "pose", "latent_dim": 2, "data_dim": 7, "default": True} for n in "ab"]), "models: expected at most one default model, got 2 at [1]['default']"),
+    # ErrorReply, Event
+    (*_rep("error_reply", code="Bad Request"), "code: expected a string matching"),
+    (*_rep("error_reply", message="x" * 4097), "message: expected 0..4096 characters, got 4097"),
+    (*_rep("event", level="debug"), "level: expected one of 'info', 'warning', 'error', got str 'debug'"),
+    (*_rep("event", service="planner/x"), "service: expected a string matching"),
+    (*_rep("event", stamp_s=-1.0), "stamp_s: expected a number in [0, inf], got -1.0"),
+    (*_rep("event", seq=-1), "seq: expected an integer in 0..18446744073709551615, got -1"),
+    (*_rep("event", details={"t": math.nan}), "details: expected a finite number, got nan at ['t']"),
+    # LatentCommand
+    (*_rep("latent_command", latent=[0.0] * 65), "latent: length L = 65 is outside 1..64"),
+    (*_rep("latent_command", latent=[]), "latent: length L = 0 is outside 1..64"),
+    (*_rep("latent_command", latent=[0.0, True]), "latent: expected a number, got bool True at [1]"),
+    (*_rep("latent_command", latent=[0.0, "1"]), "latent: expected a number, got str '1' at [1]"),
+    (*_rep("latent_command", duration_s=-1.0), "duration_s: expected a number in (0, 3600], got -1.0"),
+    # JointTrajectory
+    (*_rep("joint_trajectory", q_rad=np.zeros((2, 6))), "q_rad: expected dimension 7, got 6"),
+    (*_rep("joint_trajectory", time_to_goal_s=[0.0, 1.0]), "time_to_goal_s: expected values in (0, inf], got 0.0 at [0]"),
+    (*_rep("joint_trajectory", time_to_goal_s=[1.0, 0.5]), "time_to_goal_s: expected strictly increasing values, got 0.5 after 1.0 at [1]"),
+    (*_rep("joint_trajectory", time_to_goal_s=[1.0]), "time_to_goal_s: length 1 does not match N = 2"),
+    # ControllerState
+    (*_rep("controller_state", mode="RUNNING"), "mode: expected one of 'IDLE', 'TRACKING', 'HOLD', 'FAULT'"),
+    (*_rep("controller_state", progress=1.5), "progress: expected a number in [0, 1], got 1.5"),
+    (*_rep("controller_state", tau_cmd_nm=[0.0] * 6), "tau_cmd_nm: expected length 7, got 6"),
+    (*_rep("controller_state", loop_period_us_max=-3.0), "loop_period_us_max: expected a number in [0, inf]"),
+    (*_rep("controller_state", overruns=-1), "overruns: expected an integer in 0.."),
+    # RobotEffort, RobotState
+    (*_rep("robot_effort", tau_nm=[0.0] * 6 + [math.nan]), "tau_nm: expected a finite number, got nan at [6]"),
+    (*_rep("robot_state", tip_quat_wxyz=[1.0, 0.0, 0.0, 0.01]), "tip_quat_wxyz: expected a unit vector (|norm - 1| <= 1e-06), got norm"),
+    (*_rep("robot_state", tip_position_m=[0.0, 0.0]), "tip_position_m: expected length 3, got 2"),
+    (*_rep("robot_state", contacts=["ok", ""]), "contacts: expected 1..64 characters, got 0 at [1]"),
+    (*_rep("robot_state", contacts="tool_frame"), "contacts: expected a list, got str"),
+]
+
+
+@pytest.mark.parametrize("name,changes,fragment", INVALID, ids=[f"{n}-{','.join(c)}" for n, c, _ in INVALID])
+def test_construction_rejects(name, changes, fragment):
+    msg = EXAMPLES[name]
+    with pytest.raises(ProtoError) as e:
+        dataclasses.replace(msg, **changes)
+    assert str(e.value).startswith(type(msg).__name__ + ".")
+    assert fragment in str(e.value)
+
+
+def test_every_message_class_has_a_rejection_case():
+    assert {type(EXAMPLES[n]) for n, _, _ in INVALID} == set(MESSAGES.values())
+
+
+# ---------------------------------------------------------------------------
+# wire rules: (example, how to break the decoded map, expected fragment)
+
+def _set(key, value):
+    def f(w):
+        w[key] = value
+        return w
+    return f
+
+
+def _drop(key):
+    def f(w):
+        del w[key]
+        return w
+    return f
+
+
+def _set_bin(key, sub, value):
+    def f(w):
+        w[key][sub] = value
+        return w
+    return f
+
+
+WIRE_INVALID = [
+    ("robot_effort", _set("extra", 1), "RobotEffort: unknown field(s) 'extra'"),
+    ("robot_effort", _drop("seq"), "RobotEffort: missing field(s) 'seq'"),
+    ("robot_effort", _drop("schema_version"), "RobotEffort.schema_version: missing (this decoder reads 1)"),
+    ("robot_effort", _set("schema_version", 2), "RobotEffort.schema_version: unsupported version int 2"),
+    ("robot_effort", _set("schema_version", True), "RobotEffort.schema_version: unsupported version bool True"),
+    ("robot_effort", _set("schema_version", "1"), "unsupported version str '1'"),
+    ("robot_effort", lambda w: [w], "RobotEffort: expected a msgpack map, got list"),
+    ("robot_effort", _set("tau_nm", bin_array(np.zeros(7))), "RobotEffort.tau_nm: expected a msgpack array of numbers, got dict"),
+    ("robot_effort", _set("tau_nm", [0.0] * 65), "RobotEffort.tau_nm: expected at most 64 numbers, got 65"),
+    ("robot_effort", _set("tau_nm", [None] * 7), "RobotEffort.tau_nm: expected a number, got NoneType None at [0]"),
+    ("robot_effort", _set("stamp_s", None), "RobotEffort.stamp_s: expected a number, got NoneType"),
+    ("trajectory_request", _set("latents", [[0.0, 1.0]]), "TrajectoryRequest.latents: expected a typed array map {dtype, shape, data}, got list"),
+    ("trajectory_request", _set_bin("latents", "dtype", "<i4"), "TrajectoryRequest.latents.dtype: expected dtype '<f8' or '<f4', got str '<i4'"),
+    ("trajectory_request", _set_bin("latents", "dtype", ">f8"), "latents.dtype: expected dtype"),
+    ("trajectory_request", _set_bin("latents", "dtype", ["<f8"]), "latents.dtype: expected dtype"),
+    ("trajectory_request", _set_bin("latents", "shape", [2, 2]), "TrajectoryRequest.latents.data: expected 32 bytes for shape [2, 2] <f8, got 48"),
+    ("trajectory_request", _set_bin("latents", "shape", [6]), "latents.shape: expected a shape of 2 non-negative integers"),
+    ("trajectory_request", _set_bin("latents", "shape", [-2, -3]), "latents.shape: expected a shape of 2 non-negative integers"),
+    ("trajectory_request", _set_bin("latents", "shape", [2.0, 3.0]), "latents.shape: expected a shape"),
+    ("trajectory_request", _set_bin("latents", "data", "abc"), "latents.data: expected bytes, got str"),
+    ("trajectory_request", _set_bin("latents", "order", "C"), "latents: expected a typed array map"),
+    ("trajectory_request", _set("latents", bin_array([[0.0, np.nan]])), "TrajectoryRequest.latents: expected a finite number, got nan at [0][1]"),
+    ("latent_command", _set("duration_s", "6.4"), "LatentCommand.duration_s: expected a number, got str"),
+]
+
+
+@pytest.mark.parametrize("name,breaker,fragment", WIRE_INVALID, ids=[f[2][:40] for f in WIRE_INVALID])
+def test_decode_rejects(name, breaker, fragment):
+    msg = EXAMPLES[name]
+    with pytest.raises(ProtoError) as e:
+        type(msg).decode(pack(breaker(wire_of(msg))))
+    assert fragment in str(e.value)
+
+
+@pytest.mark.parametrize("data,fragment", [
+    (EXAMPLES["robot_state"].encode()[:-3], "not a valid msgpack payload"),          # truncated
+    (EXAMPLES["robot_state"].encode() + b"\x00", "not a valid msgpack payload"),     # trailing bytes
+    (b"", "not a valid msgpack payload"),
+    (b"\xc1", "not a valid msgpack payload"),                                          # never-used byte
+    (pack(msgpack.ExtType(5, b"x")), "extension type 5"),
+    (pack(msgpack.Timestamp(1, 0)), "expected a msgpack map, got Timestamp"),
+    (b"\x82\xa1a\x01\xa1a\x02", "duplicate map key str 'a'"),                          # {"a": 1, "a": 2}
+    (b"\x81\x01\x01", "not a valid msgpack payload"),                                  # int map key
+    (b"\x81\xa1a\xa2\xff\xfe", "not a valid msgpack payload"),                         # invalid UTF-8 str
+    (b"\x80" , "RobotState.schema_version: missing"),
+    ("a string", "expected bytes, got str"),
+    (None, "expected bytes, got NoneType"),
+])
+def test_decode_rejects_bad_bytes(data, fragment):
+    with pytest.raises(ProtoError) as e:
+        RobotState.decode(data)
+    assert fragment in str(e.value)
+    assert str(e.value).startswith("RobotState")
+
+
+def test_decode_accepts_bytearray_and_memoryview():
+    data = EXAMPLES["robot_state"].encode()
+    assert RobotState.decode(bytearray(data)) == RobotState.decode(memoryview(data)) == EXAMPLES["robot_state"]
+
+
+def test_omitted_defaulted_fields_take_their_defaults():
+    msg = TrajectoryRequest.decode(pack({"schema_version": 1, "latents": bin_array([[1.0]])}))
+    assert (msg.model, msg.n_waypoints, msg.duration_s, msg.request_id) == ("", 64, 6.4, "")
+
+
+def test_from_dict_is_as_strict_as_decode():
+    with pytest.raises(ProtoError, match="unknown field"):
+        ErrorReply.from_dict({"code": "internal", "message": "m", "oops": 1})
+    with pytest.raises(ProtoError, match="missing field"):
+        ErrorReply.from_dict({"code": "internal"})
