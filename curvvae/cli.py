@@ -85,6 +85,18 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=run_evaluate)
 
+    q = sub.add_parser("query", help="ask the running model server for the trajectory of one latent")
+    q.add_argument("latent", type=float, nargs="+", help="latent values, e.g. 0 -1.2 0.1")
+    q.add_argument("--model", default="curvvae", help="served model name (default curvvae)")
+    q.add_argument("--waypoints", type=int, default=64)
+    q.add_argument("--duration", type=float, default=6.4, help="seconds (default 6.4)")
+    q.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint of the server or a router, e.g. tcp/127.0.0.1:7451 "
+                        "(default: the embedded one-machine mesh)")
+    q.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the answer")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=run_query)
+
     pl = sub.add_parser("pipeline", help="synthesise -> clean -> train curvvae, betavae, pca -> evaluate")
     pl.add_argument("--out", type=Path, default=Path("runs/pipeline"))
     pl.add_argument("--subjects", type=int, default=12)
@@ -143,6 +155,66 @@ def run_evaluate(args) -> int:
           f"train RMSE {_fmt(m['train_rmse'])} ({m['n_train']})  test RMSE {_fmt(m['test_rmse'])} ({m['n_test']})")
     if args.json:
         print(json.dumps({"artifact": str(args.artifact), "family": model.family, "same_data": same, **m}))
+    return 0
+
+
+def run_query(args) -> int:
+    """`curvvae query 0 -1.2 0.1`: a summary of the served trajectory, or the server's error."""
+    import numpy as np
+
+    from curvvae_proto.codec import ProtoError
+    from curvvae_proto.keys import KEYS
+    from curvvae_proto.messages import ErrorReply, TrajectoryReply, TrajectoryRequest
+    from services.model_server.core import start_tilt_deg
+    from services.runtime.config import ServiceSettings, ZenohSettings
+    from services.runtime.session import StartupError, open_session
+
+    try:
+        key = KEYS.model_trajectory(args.model)
+        request = TrajectoryRequest(latents=np.asarray([args.latent], dtype=np.float64), model=args.model,
+                                    n_waypoints=args.waypoints, duration_s=args.duration)
+    except ProtoError as e:
+        return _error(e)
+    zenoh_settings = (ZenohSettings(mode="peer", connect=tuple(args.connect), embedded_mesh=False)
+                      if args.connect else ZenohSettings())
+    settings = ServiceSettings(name="query", zenoh=zenoh_settings)
+    reply = None
+    try:
+        with open_session(settings) as session:
+            deadline = time.monotonic() + args.timeout
+            while reply is None and time.monotonic() < deadline:  # peers may still be connecting
+                for r in session.get(key, payload=request.encode(), timeout=max(0.1, deadline - time.monotonic())):
+                    reply = r
+                    break
+                if reply is None:
+                    time.sleep(0.1)
+    except StartupError as e:
+        return _error(e)
+    if reply is None:
+        return _error(f"no model server answered on {key} within {args.timeout:g} s")
+    if reply.ok is None:
+        try:
+            err = ErrorReply.decode(reply.err.payload.to_bytes())
+            return _error(f"model server refused the query ({err.code}): {err.message}")
+        except ProtoError:
+            return _error(f"model server refused the query: {reply.err.payload.to_bytes()[:200]!r}")
+    traj = TrajectoryReply.decode(reply.ok.payload.to_bytes())
+    poses = traj.poses[0]
+    pos_mm = poses[:, :3] * 1000
+    length = float(np.linalg.norm(np.diff(pos_mm, axis=0), axis=1).sum())
+    tilt = start_tilt_deg(poses)
+    print(f"model {traj.model}: {len(traj.t_s)} waypoints over {traj.t_s[-1]:.2f} s")
+    print(f"  start  xyz {pos_mm[0].round(1).tolist()} mm, quat (w,x,y,z) {poses[0, 3:7].round(3).tolist()}")
+    print(f"  end    xyz {pos_mm[-1].round(1).tolist()} mm, quat (w,x,y,z) {poses[-1, 3:7].round(3).tolist()}")
+    print(f"  path length {length:.1f} mm, start tilt {tilt:.1f} deg off vertical, "
+          f"Mahalanobis distance to the training latents {traj.latent_mahalanobis[0]:.2f}")
+    if traj.flags[0]:
+        print(f"  warning: {', '.join(traj.flags[0])}")
+    if args.json:
+        print(json.dumps({"model": traj.model, "waypoints": len(traj.t_s), "duration_s": float(traj.t_s[-1]),
+                          "start": poses[0].tolist(), "end": poses[-1].tolist(), "path_length_mm": length,
+                          "start_tilt_deg": tilt, "mahalanobis": float(traj.latent_mahalanobis[0]),
+                          "flags": traj.flags[0]}))
     return 0
 
 

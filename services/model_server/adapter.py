@@ -1,0 +1,96 @@
+"""The model server's Zenoh side: three queryables in front of `core.ModelService`.
+
+  <prefix>/model/*/trajectory   TrajectoryRequest -> TrajectoryReply
+  <prefix>/model/*/info         (no payload)      -> ModelInfo
+  <prefix>/model/list           (no payload)      -> ModelList
+
+Every bad request is answered with `reply_err(ErrorReply)` naming what was
+wrong, counted, and logged as a reject event; the queryables keep serving.
+Handlers run as Zenoh callbacks (no queue hop on the hot path) and never raise.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from curvvae_proto.codec import ProtoError
+from curvvae_proto.keys import KEYS, Keys
+from curvvae_proto.messages import ErrorReply, TrajectoryRequest
+
+from .core import ModelService, RequestError
+from .metrics import ModelServerMetrics
+
+log = logging.getLogger(__name__)
+
+
+class ModelServerAdapter:
+    def __init__(self, session, service: ModelService, events, metrics: ModelServerMetrics, keys: Keys = KEYS):
+        self.service, self.events, self.metrics, self.keys = service, events, metrics, keys
+        self._queryables = [
+            session.declare_queryable(keys.model_trajectory_all, self._on_trajectory),
+            session.declare_queryable(keys.model_info_all, self._on_info),
+            session.declare_queryable(keys.model_list, self._on_list),
+        ]
+
+    def close(self) -> None:
+        for q in self._queryables:
+            try:
+                q.undeclare()
+            except Exception as e:  # the session may already be closing
+                log.debug("undeclare failed: %s", e)
+        self._queryables = []
+
+    def _answer(self, query, endpoint: str, handle) -> None:
+        """Run `handle(key, payload) -> message`, reply, and account for the outcome."""
+        t0 = time.perf_counter()
+        key = str(query.key_expr)
+        outcome = "ok"
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            reply = handle(key, payload)
+            query.reply(query.key_expr, reply.encode())
+        except (ProtoError, RequestError) as e:
+            code = e.code if isinstance(e, RequestError) else "bad_request"
+            outcome = code
+            self._reply_err(query, code, str(e))
+            self.events.reject(code, f"{endpoint} query on {key} refused: {e}", key=key)
+        except Exception as e:  # a bug must not take the server down: answer, report, keep serving
+            outcome = "internal"
+            self._reply_err(query, "internal", f"internal error: {type(e).__name__}: {e}")
+            self.events.fault("internal_error", f"{endpoint} query on {key} failed: {type(e).__name__}: {e}",
+                              key=key)
+            log.exception("%s query failed", endpoint)
+        finally:
+            self.metrics.requests.labels(endpoint, outcome).inc()
+            self.metrics.latency.labels(endpoint).observe(time.perf_counter() - t0)
+
+    @staticmethod
+    def _reply_err(query, code: str, message: str) -> None:
+        try:
+            query.reply_err(ErrorReply(code=code, message=message[:4000]).encode())
+        except Exception as e:
+            log.warning("could not send the error reply: %s", e)
+
+    def _on_trajectory(self, query) -> None:
+        self._answer(query, "trajectory", self._trajectory)
+
+    def _trajectory(self, key: str, payload: bytes):
+        request = TrajectoryRequest.decode(payload)
+        reply = self.service.trajectory(request, self.keys.model_name(key))
+        n = len(reply.flags)
+        self.metrics.trajectories.inc(n)
+        flagged = [f for fl in reply.flags for f in fl]
+        if flagged:
+            for f in set(flagged):
+                self.metrics.flagged.labels(f).inc(flagged.count(f))
+            self.events.accept("latent_flagged", f"served {n} trajectories from {reply.model}; "
+                               f"flags: {sorted(set(flagged))}", model=reply.model,
+                               request_id=request.request_id)
+        return reply
+
+    def _on_info(self, query) -> None:
+        self._answer(query, "info", lambda key, payload: self.service.info(self.keys.model_name(key)))
+
+    def _on_list(self, query) -> None:
+        self._answer(query, "list", lambda key, payload: self.service.list())

@@ -1,0 +1,215 @@
+"""The model server's logic, with no Zenoh in it: artifacts in, trajectories out.
+
+  ModelStore       every artifact folder in a models directory, loaded and
+                   checked; `reload()` picks up changed, new and removed
+                   artifacts and swaps the whole set atomically, keeping the
+                   old model when a new file is broken
+  ModelService     answers trajectory / info / list requests against a store,
+                   raising `RequestError` (code + message) for bad requests
+
+Never raises anything but RequestError for a request, and never lets a bad
+request or a broken artifact take the served models down.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from curvvae import artifact
+from curvvae.artifact import ArtifactError
+from curvvae.data.geometry import rotate
+from curvvae.model import MAX_WAYPOINTS, LatentModel
+from curvvae_proto.messages import ModelInfo, ModelList, TrajectoryReply, TrajectoryRequest
+
+log = logging.getLogger(__name__)
+
+FLAG_OUTSIDE_DISTRIBUTION = "latent_outside_training_distribution"
+FLAG_OUTSIDE_RANGE = "latent_outside_training_range"
+
+
+class RequestError(Exception):
+    """A request the server refuses; `code` is machine-readable, the message says what was wrong."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+@dataclass(frozen=True)
+class Served:
+    """One loaded artifact and what is precomputed for answering queries about it."""
+
+    name: str
+    path: Path
+    model: LatentModel
+    signature: tuple  # (mtime_ns, size) of model.json and the weights: changes when either is replaced
+    latent_mean: np.ndarray
+    latent_prec: np.ndarray | None  # inverse covariance of the training latents (None: not invertible)
+    latent_min: np.ndarray
+    latent_max: np.ndarray
+
+    @classmethod
+    def load(cls, name: str, path: Path) -> "Served":
+        signature = _signature(path)
+        model = artifact.load(path)
+        stats = model.meta.get("latent_stats", {})
+        L = model.latent_dim
+        mean = np.asarray(stats.get("mean", [0.0] * L), dtype=np.float64)
+        cov = np.asarray(stats.get("cov", np.eye(L).tolist()), dtype=np.float64).reshape(L, L)
+        try:
+            prec = np.linalg.inv(cov) if L else None
+        except np.linalg.LinAlgError:
+            prec = None
+        lo = np.asarray(stats.get("min", [-np.inf] * L), dtype=np.float64)
+        hi = np.asarray(stats.get("max", [np.inf] * L), dtype=np.float64)
+        return cls(name, path, model, signature, mean, prec, lo, hi)
+
+
+def _signature(path: Path) -> tuple:
+    out = []
+    for f in (artifact.META, artifact.WEIGHTS):
+        st = os.stat(path / f)
+        out += [st.st_mtime_ns, st.st_size]
+    return tuple(out)
+
+
+@dataclass
+class ReloadReport:
+    loaded: list[str] = field(default_factory=list)
+    removed: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)  # name -> error message (old model kept if any)
+
+
+class ModelStore:
+    """The served models: name (the artifact folder's name) -> Served."""
+
+    def __init__(self, models_dir: str | os.PathLike):
+        self.models_dir = Path(models_dir)
+        self._models: dict[str, Served] = {}
+
+    @property
+    def models(self) -> dict[str, Served]:
+        return self._models  # replaced whole on reload, so a reader always sees one consistent set
+
+    def _candidates(self) -> dict[str, Path]:
+        if not self.models_dir.is_dir():
+            return {}
+        # Hidden folders are artifact.save's temporaries and backups: never serve them.
+        return {p.name: p for p in sorted(self.models_dir.iterdir())
+                if p.is_dir() and not p.name.startswith(".") and (p / artifact.META).exists()}
+
+    def reload(self) -> ReloadReport:
+        """Load what is new or changed; keep the old model for any artifact that fails to load."""
+        report = ReloadReport()
+        current = self._models
+        fresh: dict[str, Served] = {}
+        for name, path in self._candidates().items():
+            old = current.get(name)
+            try:
+                if old is not None and old.signature == _signature(path):
+                    fresh[name] = old
+                    continue
+                fresh[name] = Served.load(name, path)
+                report.loaded.append(name)
+            except (ArtifactError, OSError, ValueError) as e:
+                report.failed[name] = str(e)
+                if old is not None:
+                    fresh[name] = old
+        report.removed = sorted(set(current) - set(fresh))
+        self._models = fresh  # the atomic swap
+        return report
+
+
+@dataclass
+class ServiceConfig:
+    default_model: str = "curvvae"
+    ood_mahalanobis: float = 3.0  # flag latents farther than this from the training latents
+    max_latents: int = 10000  # per request
+
+
+class ModelService:
+    def __init__(self, store: ModelStore, config: ServiceConfig | None = None):
+        self.store = store
+        self.config = config or ServiceConfig()
+
+    def _served(self, name: str) -> Served:
+        models = self.store.models
+        name = name or self.config.default_model
+        if name not in models:
+            known = ", ".join(sorted(models)) or "none"
+            raise RequestError("unknown_model", f"unknown model {name!r}; served: {known}")
+        return models[name]
+
+    def trajectory(self, request: TrajectoryRequest, model_name: str = "") -> TrajectoryReply:
+        """Decode the request's latents; the model is named by the key or, failing that, the request."""
+        served = self._served(model_name or request.model)
+        m = served.model
+        z = np.asarray(request.latents, dtype=np.float64)
+        if not m.is_trajectory_model:
+            raise RequestError("bad_request", f"model {served.name!r} is a pose model; it has no trajectories")
+        if z.ndim != 2 or z.shape[1] != m.latent_dim:
+            raise RequestError("bad_request", f"latents must have {m.latent_dim} entries each for model "
+                                              f"{served.name!r}, got shape {tuple(z.shape)}")
+        if len(z) > self.config.max_latents:
+            raise RequestError("bad_request", f"at most {self.config.max_latents} latents per request, got {len(z)}")
+        if not np.all(np.isfinite(z)):
+            raise RequestError("bad_request", "latents must be finite (got NaN or inf)")
+        n = request.n_waypoints
+        if not 2 <= n <= MAX_WAYPOINTS:
+            raise RequestError("bad_request", f"n_waypoints must be in [2, {MAX_WAYPOINTS}], got {n}")
+        if not (math.isfinite(request.duration_s) and request.duration_s > 0):
+            raise RequestError("bad_request", f"duration_s must be positive, got {request.duration_s}")
+        poses = m.decode(z, n)
+        dist = self._mahalanobis(served, z)
+        flags = [self._flags(served, zi, di) for zi, di in zip(z, dist)]
+        return TrajectoryReply(model=served.name, t_s=np.linspace(0.0, request.duration_s, n), poses=poses,
+                               pose_names=tuple(m.names), flags=flags, latent_mahalanobis=dist,
+                               request_id=request.request_id)
+
+    @staticmethod
+    def _mahalanobis(served: Served, z: np.ndarray) -> np.ndarray:
+        if served.latent_prec is None:
+            return np.full(len(z), np.nan)
+        d = z - served.latent_mean
+        return np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", d, served.latent_prec, d), 0.0))
+
+    def _flags(self, served: Served, z: np.ndarray, dist: float) -> list[str]:
+        flags = []
+        if np.isfinite(dist) and dist > self.config.ood_mahalanobis:
+            flags.append(FLAG_OUTSIDE_DISTRIBUTION)
+        if np.any(z < served.latent_min) or np.any(z > served.latent_max):
+            flags.append(FLAG_OUTSIDE_RANGE)
+        return flags
+
+    def info(self, model_name: str = "") -> ModelInfo:
+        served = self._served(model_name)
+        meta = served.model.meta
+        keep = ("family", "setting", "architecture", "normalisation", "pose_names", "pose_kinds", "training",
+                "metrics", "latent_stats", "created", "library_version", "weights_sha256")
+        info = {k: meta[k] for k in keep if k in meta}
+        info["data"] = {k: v for k, v in meta.get("data", {}).items() if k != "times"}
+        info["path"] = str(served.path)
+        return ModelInfo(model=served.name, info=info)
+
+    def list(self) -> ModelList:
+        rows = []
+        for name, s in sorted(self.store.models.items()):
+            m = s.model
+            rows.append({"name": name, "family": m.family, "setting": "trajectory" if m.is_trajectory_model else "pose",
+                         "latent_dim": m.latent_dim, "data_dim": m.data_dim,
+                         "default": name == self.config.default_model})
+        return ModelList(models=rows)
+
+
+def start_tilt_deg(poses: np.ndarray, quat: slice = slice(3, 7)) -> float:
+    """Angle between the fork's prongs (+z of the fork frame) and straight down at the first waypoint."""
+    prongs = rotate(poses[0, quat], np.array([0.0, 0.0, 1.0]))
+    cos = float(np.clip(-prongs[2] / np.linalg.norm(prongs), -1.0, 1.0))
+    return math.degrees(math.acos(cos))
