@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save_file
 
 from curvvae import __version__
 from curvvae.data.demos import DataError, Normaliser
@@ -128,7 +129,13 @@ def load(path: str | os.PathLike) -> LatentModel:
     family = meta.get("family")
     if family not in FAMILIES:
         raise ArtifactError(f"{meta_path}: unknown family {family!r}; expected one of {FAMILIES}")
-    digest = _sha256(weights_path)
+    # Read the weights once into memory: the checksum and the tensors then come from the same bytes,
+    # and no tensor is a memory map of a file that a later write could truncate under a running server.
+    try:
+        blob = weights_path.read_bytes()
+    except OSError as e:
+        raise ArtifactError(f"{weights_path}: cannot read ({e})") from None
+    digest = hashlib.sha256(blob).hexdigest()
     if digest != meta.get("weights_sha256"):
         raise ArtifactError(f"{weights_path}: checksum {digest[:12]}… does not match the metadata's "
                             f"{str(meta.get('weights_sha256'))[:12]}… (truncated, corrupted or replaced file)")
@@ -141,7 +148,7 @@ def load(path: str | os.PathLike) -> LatentModel:
     if normaliser.mean.shape != (config.data_dim,) or len(names) != config.data_dim or len(kinds) != config.data_dim:
         raise ArtifactError(f"{meta_path}: normalisation/pose layout does not match data_dim {config.data_dim}")
     try:
-        tensors = load_file(str(weights_path))
+        tensors = load_safetensors(blob)
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise ArtifactError(f"{weights_path}: not a readable safetensors file ({e})") from None
     expected = _expected(family, config)

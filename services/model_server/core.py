@@ -93,6 +93,7 @@ class ModelStore:
     def __init__(self, models_dir: str | os.PathLike):
         self.models_dir = Path(models_dir)
         self._models: dict[str, Served] = {}
+        self._failed: dict[str, tuple] = {}  # name -> signature that failed: not retried until it changes
 
     @property
     def models(self) -> dict[str, Served]:
@@ -113,13 +114,20 @@ class ModelStore:
         for name, path in self._candidates().items():
             old = current.get(name)
             try:
-                if old is not None and old.signature == _signature(path):
-                    fresh[name] = old
+                signature = _signature(path)
+                if (old is not None and old.signature == signature) or self._failed.get(name) == signature:
+                    if old is not None:
+                        fresh[name] = old
                     continue
                 fresh[name] = Served.load(name, path)
+                self._failed.pop(name, None)
                 report.loaded.append(name)
             except (ArtifactError, OSError, ValueError) as e:
                 report.failed[name] = str(e)
+                try:
+                    self._failed[name] = _signature(path)
+                except OSError:  # files half gone: try again next time
+                    self._failed.pop(name, None)
                 if old is not None:
                     fresh[name] = old
         report.removed = sorted(set(current) - set(fresh))
