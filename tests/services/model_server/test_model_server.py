@@ -9,6 +9,7 @@ artifact, SIGTERM shutdown, and the liveliness token after a SIGKILL.
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import signal
 import time
@@ -36,27 +37,53 @@ class Server:
                           "--models-dir", str(models), "--reload-interval-s", "0.1", "--log-level", "info")
 
 
-@pytest.fixture
-def models(tmp_path):
-    out = tmp_path / "models"
+def _copy_defaults(root: Path) -> Path:
+    out = root / "models"
     for name in ("curvvae", "betavae", "pca"):
         shutil.copytree(DEFAULTS / name, out / name)
     return out
 
 
+@contextlib.contextmanager
+def _running(models: Path):
+    srv = Server(models)
+    try:
+        yield srv
+    finally:
+        if srv.proc.poll() is None:
+            srv.proc.kill()
+        srv.proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def _connected(srv: Server):
+    with open_session(isolated_settings("test_client", connect=[srv.endpoint])) as session:
+        wait_until(lambda: _alive(session), timeout_s=30)
+        yield session
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    """One server for the tests that only query it."""
+    with _running(_copy_defaults(tmp_path_factory.mktemp("shared"))) as srv, _connected(srv) as session:
+        yield session
+
+
+@pytest.fixture
+def models(tmp_path):
+    return _copy_defaults(tmp_path)
+
+
 @pytest.fixture
 def server(models):
-    srv = Server(models)
-    yield srv
-    if srv.proc.poll() is None:
-        srv.proc.kill()
-    srv.proc.wait(timeout=10)
+    """A server of its own, for tests that change its models or stop it."""
+    with _running(models) as srv:
+        yield srv
 
 
 @pytest.fixture
-def client(server):
-    with open_session(isolated_settings("test_client", connect=[server.endpoint])) as session:
-        wait_until(lambda: _alive(session), timeout_s=30)
+def own_client(server):
+    with _connected(server) as session:
         yield session
 
 
@@ -133,7 +160,8 @@ def test_info_and_list_describe_the_served_models(client):
     assert len(info["latent_stats"]["mean"]) == 3
 
 
-def test_hot_reload_swaps_a_changed_artifact_and_keeps_the_old_one_when_the_new_is_broken(client, models):
+def test_hot_reload_swaps_a_changed_artifact_and_keeps_the_old_one_when_the_new_is_broken(own_client, models):
+    client = own_client
     events = []
     sub = client.declare_subscriber(KEYS.events("model_server"), lambda s: events.append(s.payload.to_bytes()))
     try:
@@ -156,14 +184,15 @@ def test_hot_reload_swaps_a_changed_artifact_and_keeps_the_old_one_when_the_new_
         sub.undeclare()
 
 
-def test_sigterm_stops_it_within_two_seconds(server, client):
+def test_sigterm_stops_it_within_two_seconds(server, own_client):
     server.proc.send_signal(signal.SIGTERM)
     t0 = time.monotonic()
     assert server.proc.wait(timeout=5) == 0
     assert time.monotonic() - t0 < 2.0
 
 
-def test_liveliness_token_disappears_after_sigkill(server, client):
+def test_liveliness_token_disappears_after_sigkill(server, own_client):
+    client = own_client
     assert _alive(client)
     server.proc.kill()
     server.proc.wait(timeout=5)
