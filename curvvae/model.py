@@ -32,6 +32,7 @@ class LatentModel:
     kinds: tuple[str, ...]
     meta: dict = field(default_factory=dict)  # the artifact's JSON metadata (training, metrics, ...)
     _grid: object = field(default=None, init=False, repr=False, compare=False)  # trajectory decoder, made on first use
+    _metric: object = field(default=None, init=False, repr=False, compare=False)  # its de-normalisation parameters
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
@@ -101,10 +102,7 @@ class LatentModel:
             i0 = np.minimum(np.floor(pos).astype(int), self.config.n_times - 2)
             w = (pos - i0)[None, :, None]
             return traj[:, i0] * (1.0 - w) + traj[:, i0 + 1] * w
-        if self._grid is None:  # the fused C decoder where it can run, torch otherwise
-            fast = fused.available() and fused.supports(self.net)
-            self._grid = fused.GridDecoder(self.net) if fast else self._torch_grid
-        return self._grid(z, t).astype(np.float64)
+        return self._trajectory_decoder()(z, t).astype(np.float64)
 
     def _torch_grid(self, z: np.ndarray, t: np.ndarray) -> np.ndarray:
         return self.net.decode_grid(torch.as_tensor(z, dtype=torch.float32),
@@ -127,7 +125,22 @@ class LatentModel:
 
     def decode(self, z: np.ndarray, n: int = 64) -> np.ndarray:
         """Latents (K, L) -> (K, n, D) metric trajectories (or (K, D) poses for pose models)."""
+        if self.is_trajectory_model and self.family != "pca":
+            self._trajectory_decoder()
+            if isinstance(self._grid, fused.GridDecoder):  # de-normalised in the same C pass
+                return self._grid(self._check_latents(z), self._waypoint_times(n), self._metric).astype(np.float64)
         return self.to_metric(self.decode_normalised(z, n))
+
+    def _trajectory_decoder(self):
+        if self._grid is None:  # the fused C decoder where it can run, torch otherwise
+            if fused.available() and fused.supports(self.net):
+                self._grid = fused.GridDecoder(self.net)
+                q = self.quat_slice
+                self._metric = fused.GridDecoder.metric_params(
+                    self.normaliser.scale, self.normaliser.mean, q, None if q is None else self.normaliser.mean[q])
+            else:
+                self._grid = self._torch_grid
+        return self._grid
 
     # --- checks --------------------------------------------------------------------------------
     def _check_latents(self, z) -> np.ndarray:

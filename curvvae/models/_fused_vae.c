@@ -677,6 +677,24 @@ int trainer_step(Trainer *tr, const double *curv_sampling, double *out)
     return 0;
 }
 
+/* Undo the normalisation of one pose (x = y / scale + mean); a quaternion, if any, is renormalised
+ * and put in the hemisphere of a reference quaternion (curvvae.model.LatentModel.to_metric). */
+static void to_metric_row(float *y, int out_dim, const double *metric)
+{
+    const double *scale = metric, *mean = metric + out_dim, *ref = metric + 2 * out_dim + 1;
+    const int q = (int)metric[2 * out_dim];
+    double x[MAX_D];
+    for (int d = 0; d < out_dim; ++d) x[d] = (double)y[d] / scale[d] + mean[d];
+    if (q >= 0) {
+        double norm = 0.0, dot = 0.0;
+        for (int c = 0; c < 4; ++c) { norm += x[q + c] * x[q + c]; dot += x[q + c] * ref[c]; }
+        norm = sqrt(norm);
+        const double f = (norm > 0.0 ? 1.0 / norm : 1.0) * (dot < 0.0 ? -1.0 : 1.0);
+        for (int c = 0; c < 4; ++c) x[q + c] *= f;
+    }
+    for (int d = 0; d < out_dim; ++d) y[d] = (float)x[d];
+}
+
 /* ---- inference: every latent at every time (the model server's hot path) ---------------------
  *   y[k, i] = W2 relu(Wz z_k + wt t_i + b1) + b2,   z (K, L), t (n,) -> y (K, n, D)
  * The first layer's latent part is computed once per latent and its time part once per time;
@@ -686,7 +704,8 @@ void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
                  const float *restrict wt,    /* (hidden,): decoder[0].weight[:, L] */
                  const float *restrict b1, const float *restrict w2, const float *restrict b2,
                  const float *restrict z, const float *restrict t, float *restrict out,
-                 float *restrict scratch)     /* (hidden,) */
+                 float *restrict scratch,     /* (hidden,) */
+                 const double *restrict metric) /* NULL, or (2 D + 5): scale, mean, quaternion index, reference */
 {
     if (out_dim > MAX_D || hidden % VW) return;
     for (int k = 0; k < K; ++k) {
@@ -705,6 +724,7 @@ void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
             }
             float *y = out + ((size_t)k * n + i) * out_dim;
             for (int d = 0; d < out_dim; ++d) y[d] = vsum(acc[d]) + b2[d];
+            if (metric) to_metric_row(y, out_dim, metric);
         }
     }
 }

@@ -84,7 +84,7 @@ def _declare(lib) -> None:
         "trainer_curvature": (_D, [_P]),
         "trainer_gradients": (None, [_P, _P]),
         "trainer_step": (_I, [_P, _P, _P]),
-        "decode_grid": (None, [_I] * 5 + [_P] * 9),
+        "decode_grid": (None, [_I] * 5 + [_P] * 10),
     }
     for name, (res, args) in sig.items():
         fn = getattr(lib, name)
@@ -217,15 +217,26 @@ class GridDecoder:
         self._scratch = np.zeros(c.hidden[0], np.float32)
         self._dims = (L, c.hidden[0], c.data_dim)
         self._fn = lib.decode_grid
+        # Fixed addresses, looked up once: ndarray.ctypes costs microseconds per call on the hot path.
+        self._weights = [_ptr(a) for a in (self._wz_t, self._wt, self._b1, self._w2, self._b2)]
+        self._scratch_ptr = _ptr(self._scratch)
 
-    def __call__(self, z: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def __call__(self, z: np.ndarray, t: np.ndarray, metric: np.ndarray | None = None) -> np.ndarray:
+        """Normalised outputs; with `metric` (see `metric_params`) metric poses, as LatentModel.to_metric."""
         L, H, D = self._dims
         z32 = np.ascontiguousarray(z, dtype=np.float32)
         t32 = np.ascontiguousarray(t, dtype=np.float32)
         out = np.empty((z32.shape[0], t32.shape[0], D), np.float32)
-        self._fn(z32.shape[0], t32.shape[0], L, H, D, _ptr(self._wz_t), _ptr(self._wt), _ptr(self._b1),
-                 _ptr(self._w2), _ptr(self._b2), _ptr(z32), _ptr(t32), _ptr(out), _ptr(self._scratch))
+        self._fn(z32.shape[0], t32.shape[0], L, H, D, *self._weights, z32.ctypes.data, t32.ctypes.data,
+                 out.ctypes.data, self._scratch_ptr, None if metric is None else metric.ctypes.data)
         return out
+
+    @staticmethod
+    def metric_params(scale: np.ndarray, mean: np.ndarray, quat: slice | None, reference: np.ndarray | None):
+        """Packed de-normalisation for __call__: scale (D), mean (D), quaternion index (-1: none), reference (4)."""
+        ref = np.zeros(4) if reference is None else np.asarray(reference, dtype=np.float64)
+        q = -1.0 if quat is None else float(quat.start)
+        return np.ascontiguousarray(np.concatenate([scale, mean, [q], ref]), dtype=np.float64)
 
 
 class FusedTrainer:

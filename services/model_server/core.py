@@ -13,6 +13,7 @@ request or a broken artifact take the served models down.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -24,7 +25,7 @@ import numpy as np
 from curvvae import artifact
 from curvvae.artifact import ArtifactError
 from curvvae.data.geometry import rotate
-from curvvae.model import MAX_WAYPOINTS, LatentModel
+from curvvae.model import LatentModel
 from curvvae_proto.messages import ModelInfo, ModelList, TrajectoryReply, TrajectoryRequest
 
 log = logging.getLogger(__name__)
@@ -159,26 +160,20 @@ class ModelService:
         """Decode the request's latents; the model is named by the key or, failing that, the request."""
         served = self._served(model_name or request.model)
         m = served.model
-        z = np.asarray(request.latents, dtype=np.float64)
+        z = request.latents  # the codec guarantees (K, L), finite, K <= 10000, 2 <= n_waypoints <= 4096
         if not m.is_trajectory_model:
             raise RequestError("bad_request", f"model {served.name!r} is a pose model; it has no trajectories")
-        if z.ndim != 2 or z.shape[1] != m.latent_dim:
+        if z.shape[1] != m.latent_dim:
             raise RequestError("bad_request", f"latents must have {m.latent_dim} entries each for model "
                                               f"{served.name!r}, got shape {tuple(z.shape)}")
         if len(z) > self.config.max_latents:
             raise RequestError("bad_request", f"at most {self.config.max_latents} latents per request, got {len(z)}")
-        if not np.all(np.isfinite(z)):
-            raise RequestError("bad_request", "latents must be finite (got NaN or inf)")
         n = request.n_waypoints
-        if not 2 <= n <= MAX_WAYPOINTS:
-            raise RequestError("bad_request", f"n_waypoints must be in [2, {MAX_WAYPOINTS}], got {n}")
-        if not (math.isfinite(request.duration_s) and request.duration_s > 0):
-            raise RequestError("bad_request", f"duration_s must be positive, got {request.duration_s}")
         poses = m.decode(z, n)
         dist = self._mahalanobis(served, z)
         flags = [self._flags(served, zi, di) for zi, di in zip(z, dist)]
-        return TrajectoryReply(model=served.name, t_s=np.linspace(0.0, request.duration_s, n), poses=poses,
-                               pose_names=tuple(m.names), flags=flags, latent_mahalanobis=dist,
+        return TrajectoryReply(model=served.name, t_s=_times(n, request.duration_s), poses=poses,
+                               pose_names=m.names, flags=flags, latent_mahalanobis=dist,
                                request_id=request.request_id)
 
     @staticmethod
@@ -190,9 +185,9 @@ class ModelService:
 
     def _flags(self, served: Served, z: np.ndarray, dist: float) -> list[str]:
         flags = []
-        if np.isfinite(dist) and dist > self.config.ood_mahalanobis:
+        if dist > self.config.ood_mahalanobis:  # NaN (no covariance) compares False
             flags.append(FLAG_OUTSIDE_DISTRIBUTION)
-        if np.any(z < served.latent_min) or np.any(z > served.latent_max):
+        if (z < served.latent_min).any() or (z > served.latent_max).any():
             flags.append(FLAG_OUTSIDE_RANGE)
         return flags
 
@@ -214,6 +209,14 @@ class ModelService:
                          "latent_dim": m.latent_dim, "data_dim": m.data_dim,
                          "default": name == self.config.default_model})
         return ModelList(models=rows)
+
+
+@functools.lru_cache(maxsize=64)
+def _times(n: int, duration_s: float) -> np.ndarray:
+    """Waypoint times 0 .. duration (read-only, shared between replies)."""
+    t = np.linspace(0.0, duration_s, n)
+    t.flags.writeable = False
+    return t
 
 
 def start_tilt_deg(poses: np.ndarray, quat: slice = slice(3, 7)) -> float:
