@@ -102,7 +102,7 @@ class LatentModel:
             i0 = np.minimum(np.floor(pos).astype(int), self.config.n_times - 2)
             w = (pos - i0)[None, :, None]
             return traj[:, i0] * (1.0 - w) + traj[:, i0 + 1] * w
-        return self._trajectory_decoder()(z, t).astype(np.float64)
+        return np.asarray(self._trajectory_decoder()(z, t), dtype=np.float64)
 
     def _torch_grid(self, z: np.ndarray, t: np.ndarray) -> np.ndarray:
         return self.net.decode_grid(torch.as_tensor(z, dtype=torch.float32),
@@ -128,7 +128,7 @@ class LatentModel:
         if self.is_trajectory_model and self.family != "pca":
             self._trajectory_decoder()
             if isinstance(self._grid, fused.GridDecoder):  # de-normalised in the same C pass
-                return self._grid(self._check_latents(z), self._waypoint_times(n), self._metric).astype(np.float64)
+                return self._grid(self._check_latents(z), self._waypoint_times(n), self._metric)
         return self.to_metric(self.decode_normalised(z, n))
 
     def _trajectory_decoder(self):

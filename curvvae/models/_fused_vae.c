@@ -679,12 +679,11 @@ int trainer_step(Trainer *tr, const double *curv_sampling, double *out)
 
 /* Undo the normalisation of one pose (x = y / scale + mean); a quaternion, if any, is renormalised
  * and put in the hemisphere of a reference quaternion (curvvae.model.LatentModel.to_metric). */
-static void to_metric_row(float *y, int out_dim, const double *metric)
+static void to_metric_row(double *x, int out_dim, const double *metric)
 {
     const double *scale = metric, *mean = metric + out_dim, *ref = metric + 2 * out_dim + 1;
     const int q = (int)metric[2 * out_dim];
-    double x[MAX_D];
-    for (int d = 0; d < out_dim; ++d) x[d] = (double)y[d] / scale[d] + mean[d];
+    for (int d = 0; d < out_dim; ++d) x[d] = x[d] / scale[d] + mean[d];
     if (q >= 0) {
         double norm = 0.0, dot = 0.0;
         for (int c = 0; c < 4; ++c) { norm += x[q + c] * x[q + c]; dot += x[q + c] * ref[c]; }
@@ -692,7 +691,6 @@ static void to_metric_row(float *y, int out_dim, const double *metric)
         const double f = (norm > 0.0 ? 1.0 / norm : 1.0) * (dot < 0.0 ? -1.0 : 1.0);
         for (int c = 0; c < 4; ++c) x[q + c] *= f;
     }
-    for (int d = 0; d < out_dim; ++d) y[d] = (float)x[d];
 }
 
 /* ---- inference: every latent at every time (the model server's hot path) ---------------------
@@ -703,7 +701,7 @@ void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
                  const float *restrict wz_t,  /* (n_lat, hidden): decoder[0].weight[:, :L]^T */
                  const float *restrict wt,    /* (hidden,): decoder[0].weight[:, L] */
                  const float *restrict b1, const float *restrict w2, const float *restrict b2,
-                 const float *restrict z, const float *restrict t, float *restrict out,
+                 const float *restrict z, const float *restrict t, double *restrict out, /* (K, n, D) */
                  float *restrict scratch,     /* (hidden,) */
                  const double *restrict metric) /* NULL, or (2 D + 5): scale, mean, quaternion index, reference */
 {
@@ -722,8 +720,8 @@ void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
                 const vf r = vrelu(vload(scratch + j) + vload(wt + j) * ti);
                 for (int d = 0; d < out_dim; ++d) acc[d] += vload(w2 + (size_t)d * hidden + j) * r;
             }
-            float *y = out + ((size_t)k * n + i) * out_dim;
-            for (int d = 0; d < out_dim; ++d) y[d] = vsum(acc[d]) + b2[d];
+            double *y = out + ((size_t)k * n + i) * out_dim;
+            for (int d = 0; d < out_dim; ++d) y[d] = (double)(vsum(acc[d]) + b2[d]);
             if (metric) to_metric_row(y, out_dim, metric);
         }
     }

@@ -226,7 +226,7 @@ class GridDecoder:
         L, H, D = self._dims
         z32 = np.ascontiguousarray(z, dtype=np.float32)
         t32 = np.ascontiguousarray(t, dtype=np.float32)
-        out = np.empty((z32.shape[0], t32.shape[0], D), np.float32)
+        out = np.empty((z32.shape[0], t32.shape[0], D), np.float64)  # the de-normalisation runs in double
         self._fn(z32.shape[0], t32.shape[0], L, H, D, *self._weights, z32.ctypes.data, t32.ctypes.data,
                  out.ctypes.data, self._scratch_ptr, None if metric is None else metric.ctypes.data)
         return out
