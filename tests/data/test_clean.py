@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from curvvae.data.clean import (
-    CleaningConfig, REASON_COMPLICATED, REASON_LEFT_TO_RIGHT, REASON_NO_IMPACT, REASON_ORIENTATION_OUTLIER,
+    CleaningConfig, REASON_COMPLICATED, REASON_LEFT_TO_RIGHT, REASON_NO_IMPACT,
     REASON_REACQUISITION, contact_ok, detect_contact, load_truth, mahalanobis_inliers, resample,
     split_attempts, truncation_bounds,
 )

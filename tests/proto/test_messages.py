@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from curvvae_proto import (
-    MESSAGES, ControllerState, ErrorReply, Event, JointTrajectory, LatentCommand, ModelInfo, ModelList,
-    ProtoError, RobotEffort, RobotState, TrajectoryReply, TrajectoryRequest,
+    MESSAGES, ControllerState, ErrorReply, Event, JointTrajectory, ModelInfo,
+    ProtoError, RobotEffort, RobotState, TrajectoryRequest,
 )
 from curvvae_proto.examples import message_examples
 

@@ -18,7 +18,6 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-import zenoh
 
 import curvvae
 from curvvae_proto.keys import KEYS

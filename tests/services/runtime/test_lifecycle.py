@@ -28,14 +28,6 @@ from .helpers import free_port, isolated_flags, isolated_settings, isolated_zeno
 TINY = "tests.services.runtime.tiny_service"
 
 
-@pytest.fixture
-def notify_socket(tmp_path):
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    path = str(tmp_path / "notify")
-    sock.bind(path)
-    sock.settimeout(2.0)
-    yield path, sock
-    sock.close()
 
 
 def recv_until(sock: socket.socket, wanted: str) -> list[str]:
