@@ -51,7 +51,7 @@ VECTOR_WIDTH = 8  # VW in the C file: the hidden width must be a multiple of it
 MAX_THREADS = 64
 _lib = None
 _lib_error: str | None = None
-_F, _I, _P, _D = ctypes.c_float, ctypes.c_int, ctypes.c_void_p, ctypes.c_double
+_I, _P, _D = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
 
 
 def _cache_dir() -> Path:
@@ -69,9 +69,7 @@ def _cpu_signature() -> str:
 
 
 def _declare(lib) -> None:
-    sig = {
-        "curv_fused": (_D, [_I] * 5 + [_P] * 5 + [_F] * 2 + [_P] * 4),
-        "recon_fused": (_D, [_I] * 7 + [_P] * 12 + [_F] + [_P] * 11),
+    sig = {  # the loss kernels (recon_fused, curv_fused) are only called from C, by the trainer
         "fused_vector_width": (_I, []),
         "sampler_new": (_P, [_P, _P] + [_I] * 7 + [_P] * 6 + [ctypes.c_uint64]),
         "sampler_free": (None, [_P]),
