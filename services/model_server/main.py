@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 from collections.abc import Sequence
@@ -48,6 +49,7 @@ def _run(argv: Sequence[str] | None) -> int:
         _report(first, svc.events, metrics)
         metrics.models.set(len(store.models))
         adapter = ModelServerAdapter(svc.session, service, svc.events, metrics, svc.keys)
+        gc.freeze()  # the loaded models and modules never need collecting: keep them out of every gc pass
         try:
             log.info("serving %s from %s; metrics at %s", sorted(store.models), settings.models_dir,
                      svc.metrics.url)
