@@ -31,7 +31,9 @@ class LatentModel:
     names: tuple[str, ...]
     kinds: tuple[str, ...]
     meta: dict = field(default_factory=dict)  # the artifact's JSON metadata (training, metrics, ...)
-    _grid: object = field(default=None, init=False, repr=False, compare=False)  # trajectory decoder, made on first use
+    # The trajectory decoder, made on first use from the weights as they are then: a LatentModel wraps a
+    # trained network, whose weights never change afterwards.
+    _grid: object = field(default=None, init=False, repr=False, compare=False)
     _metric: object = field(default=None, init=False, repr=False, compare=False)  # its de-normalisation parameters
 
     def __post_init__(self) -> None:
