@@ -697,7 +697,7 @@ static void to_metric_row(double *x, int out_dim, const double *metric)
  *   y[k, i] = W2 relu(Wz z_k + wt t_i + b1) + b2,   z (K, L), t (n,) -> y (K, n, D)
  * The first layer's latent part is computed once per latent and its time part once per time;
  * each output row then costs one pass over the hidden units in registers. Single-threaded. */
-void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
+INLINE void decode_grid_impl(const int K, const int n, const int n_lat, const int hidden, const int out_dim,
                  const float *restrict wz_t,  /* (n_lat, hidden): decoder[0].weight[:, :L]^T */
                  const float *restrict wt,    /* (hidden,): decoder[0].weight[:, L] */
                  const float *restrict b1, const float *restrict w2, const float *restrict b2,
@@ -705,7 +705,6 @@ void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
                  float *restrict scratch,     /* (hidden,) */
                  const double *restrict metric) /* NULL, or (2 D + 5): scale, mean, quaternion index, reference */
 {
-    if (out_dim > MAX_D || hidden % VW) return;
     for (int k = 0; k < K; ++k) {
         for (int j = 0; j < hidden; j += VW) { /* latent part of the pre-activation */
             vf a = vload(b1 + j);
@@ -725,4 +724,15 @@ void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
             if (metric) to_metric_row(y, out_dim, metric);
         }
     }
+}
+
+void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
+                 const float *wz_t, const float *wt, const float *b1, const float *w2, const float *b2,
+                 const float *z, const float *t, double *out, float *scratch, const double *metric)
+{
+    if (out_dim > MAX_D || hidden % VW) return;
+    if (n_lat == 3 && out_dim == 7) /* the fork model: the output accumulators stay in registers */
+        decode_grid_impl(K, n, 3, hidden, 7, wz_t, wt, b1, w2, b2, z, t, out, scratch, metric);
+    else
+        decode_grid_impl(K, n, n_lat, hidden, out_dim, wz_t, wt, b1, w2, b2, z, t, out, scratch, metric);
 }
