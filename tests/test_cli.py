@@ -98,7 +98,7 @@ def test_data_file_that_is_not_an_npz(tmp_path, capsys):
     bad = tmp_path / "bad.npz"
     bad.write_text("hello")
     _assert_user_error(*_run(capsys, "train", "--data", bad, "--model", "pca", "-o", tmp_path / "a"),
-                       str(bad), "not a readable")
+                       str(bad), "not an .npz demonstration set")
     assert _listing(tmp_path) == ["bad.npz"]
 
 

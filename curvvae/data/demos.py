@@ -202,6 +202,9 @@ class DemoSet:
         path = Path(path)
         if not path.is_file():
             raise DataError(f"{path}: no such file")
+        with open(path, "rb") as f:
+            if f.read(4) != b"PK\x03\x04":  # .npz is a zip archive; anything else is not ours
+                raise DataError(f"{path}: not an .npz demonstration set (write one with `curvvae data clean`)")
         try:
             with np.load(path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in ("poses", "t", "names", "kinds", "ids", "meta")}
