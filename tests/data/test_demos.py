@@ -117,7 +117,7 @@ def _text(path):
 
 @pytest.mark.parametrize("damage,match", [(_corrupt_byte, "not a readable"), (_truncate, "not a readable"),
                                           (_foreign, "missing array"), (_wrong_format, "format 'someone.else/2'"),
-                                          (_text, "not a readable")])
+                                          (_text, "not an .npz demonstration set")])
 def test_a_damaged_or_foreign_file_is_a_data_error_naming_it(make_demos, tmp_path, damage, match):
     path = tmp_path / "d.npz"
     make_demos(FORK_POSE_KINDS).save(path)
