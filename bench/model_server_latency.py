@@ -27,8 +27,7 @@ import numpy as np
 import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "proto"))
-from curvvae_proto.messages import TrajectoryReply, TrajectoryRequest  # noqa: E402
+from curvvae_proto.messages import TrajectoryReply, TrajectoryRequest
 
 GOAL_P50_MS, GOAL_P99_MS, GOAL_TPS = 0.15, 0.4, 20_000
 

@@ -6,6 +6,7 @@ that sweeps and tests call it directly.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,5 +101,5 @@ def save_fit(result: FitResult, demos: DemoSet, out_dir: str | Path, train: Trai
         "latent_stats": latent_stats(result.model, demos, result.split),
     }
     path = artifact.save(result.model, out_dir, meta, result.curve)
-    result.model.meta = artifact.load(path).meta
+    result.model.meta = json.loads((path / artifact.META).read_text())  # what was written, checksum included
     return path

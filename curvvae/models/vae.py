@@ -152,16 +152,6 @@ def kl_term(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     return 0.5 * (mu.square() + logvar.exp() - logvar - 1.0).sum(dim=1).mean()
 
 
-def sphere_steps(n: int, dim: int, radius: float, generator: torch.Generator | None = None,
-                 dtype=torch.float32) -> torch.Tensor:
-    """n steps of length `radius`, directions uniform on the sphere in R^dim."""
-    while True:
-        raw = torch.randn(n, dim, generator=generator, dtype=dtype)
-        norm = raw.norm(dim=1, keepdim=True)
-        if bool((norm > 0).all()):  # randn can return exact zeros: draw again, as the authors do
-            return raw / norm * radius
-
-
 def curvature_penalty(decode, z: torch.Tensor, h: torch.Tensor, t: torch.Tensor | None = None,
                       div_eps: float = 1e-10) -> torch.Tensor:
     """Mean over samples of the squared finite-difference extrinsic curvature (paper eq. in III-B).

@@ -1,12 +1,22 @@
 """The CurvVAE losses against geometry and closed forms; config validation; the network's interface."""
 
-
 import numpy as np
 import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
-from curvvae.models.vae import VAE, VAEConfig, curvature_penalty, kl_term, reconstruction_loss, sphere_steps
+from curvvae.models.vae import VAE, VAEConfig, curvature_penalty, kl_term, reconstruction_loss
+
+
+def sphere_steps(n: int, dim: int, radius: float, generator: torch.Generator | None = None,
+                 dtype=torch.float32) -> torch.Tensor:
+    """n steps of length `radius`, directions uniform on the sphere in R^dim (the h of the tests)."""
+    while True:
+        raw = torch.randn(n, dim, generator=generator, dtype=dtype)
+        norm = raw.norm(dim=1, keepdim=True)
+        if bool((norm > 0).all()):  # randn can return exact zeros: draw again, as the authors do
+            return raw / norm * radius
+
 
 SEEDS = [0, 1, 2]
 
