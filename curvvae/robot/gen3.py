@@ -82,6 +82,10 @@ GEN3_LIMITS = JointLimits(
     effort_nm=(39.0,) * 4 + (9.0,) * 3,
 )
 
+# Where the arm starts and rests: the fork tip ~0.5 m in front of the base, ~0.25 m up, prongs straight down
+# (the demonstrations' start). Each service's settings can override it.
+HOME_Q_RAD = tuple(math.radians(d) for d in (0.0, 27.0, 180.0, -52.5, 0.0, -100.5, 90.0))
+
 # (parent, child, xyz, rpy) for the seven actuated joints, from the table.
 _PI = math.pi
 _JOINTS = (

@@ -9,7 +9,7 @@ import pinocchio as pin
 import pybullet
 import pytest
 
-from curvvae.robot import GEN3_LIMITS, JOINT_NAMES, TIP_FRAME, ForkMount, JointLimits, LimitError, urdf, write_urdf
+from curvvae.robot import GEN3_LIMITS, HOME_Q_RAD, JOINT_NAMES, TIP_FRAME, ForkMount, JointLimits, LimitError, urdf, write_urdf
 from curvvae.robot.kinematics import Kinematics, quat_wxyz
 
 # gen3_7dof.md, row by row: (lower, upper) or None for continuous, effort
@@ -131,3 +131,11 @@ def test_a_bad_fork_mount_is_refused():
     with pytest.raises(LimitError, match="ForkMount.xyz_m"):
         ForkMount(xyz_m=(0.0, 0.0, float("nan")))
     assert 'name="fork_tip"' in urdf(ForkMount())
+
+
+def test_home_puts_the_prongs_down_in_front_of_the_base():
+    oMtip = Kinematics().tip_pose(np.array(HOME_Q_RAD))
+    assert np.allclose(oMtip.translation, [0.5, 0.0, 0.25], atol=0.01)
+    assert oMtip.rotation[:, 2] @ np.array([0, 0, -1.0]) > math.cos(math.radians(1))
+    lo, hi = np.array(GEN3_LIMITS.position_lo_rad), np.array(GEN3_LIMITS.position_hi_rad)
+    assert np.all((np.array(HOME_Q_RAD) > lo + 0.3) & (np.array(HOME_Q_RAD) < hi - 0.3))
