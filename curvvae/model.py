@@ -9,6 +9,8 @@ quaternions, after inverting the normalisation. Families: "curvvae",
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -151,12 +153,21 @@ class LatentModel:
             z = z[None, :]
         if z.ndim != 2 or z.shape[1] != self.latent_dim:
             raise ValueError(f"latents must have shape (K, {self.latent_dim}), got {z.shape}")
-        if not np.all(np.isfinite(z)):
-            raise ValueError("latents must be finite (got NaN or inf)")
+        if not math.isfinite(float(z.sum())):  # one reduction; a finite sum means finite entries
+            if not np.all(np.isfinite(z)):
+                raise ValueError("latents must be finite (got NaN or inf)")
         return z
 
     @staticmethod
     def _waypoint_times(n: int) -> np.ndarray:
         if not isinstance(n, (int, np.integer)) or not (2 <= n <= MAX_WAYPOINTS):
             raise ValueError(f"number of waypoints must be an integer in [2, {MAX_WAYPOINTS}], got {n!r}")
-        return np.linspace(0.0, 1.0, int(n))
+        return _unit_times(int(n))
+
+
+@functools.lru_cache(maxsize=64)
+def _unit_times(n: int) -> np.ndarray:
+    """n times evenly spaced on [0, 1] (read-only: shared between calls; linspace costs ~15 µs)."""
+    t = np.linspace(0.0, 1.0, n)
+    t.flags.writeable = False
+    return t

@@ -697,6 +697,31 @@ static void to_metric_row(double *x, int out_dim, const double *metric)
  *   y[k, i] = W2 relu(Wz z_k + wt t_i + b1) + b2,   z (K, L), t (n,) -> y (K, n, D)
  * The first layer's latent part is computed once per latent and its time part once per time;
  * each output row then costs one pass over the hidden units in registers. Single-threaded. */
+/* B waypoints at a time: each weight vector loaded once serves B accumulators (load-bound otherwise) */
+INLINE void decode_rows(const int B, const int hidden, const int out_dim,
+                        const float *restrict wt, const float *restrict w2, const float *restrict b2,
+                        const float *restrict scratch, const float *restrict t, double *restrict out,
+                        const double *restrict metric)
+{
+    vf acc[4][MAX_D];
+    for (int b = 0; b < B; ++b)
+        for (int d = 0; d < out_dim; ++d) acc[b][d] = (vf){0};
+    for (int j = 0; j < hidden; j += VW) {
+        const vf s = vload(scratch + j), w = vload(wt + j);
+        vf r[4];
+        for (int b = 0; b < B; ++b) r[b] = vrelu(s + w * t[b]);
+        for (int d = 0; d < out_dim; ++d) {
+            const vf w2d = vload(w2 + (size_t)d * hidden + j);
+            for (int b = 0; b < B; ++b) acc[b][d] += w2d * r[b];
+        }
+    }
+    for (int b = 0; b < B; ++b) {
+        double *y = out + (size_t)b * out_dim;
+        for (int d = 0; d < out_dim; ++d) y[d] = (double)(vsum(acc[b][d]) + b2[d]);
+        if (metric) to_metric_row(y, out_dim, metric);
+    }
+}
+
 INLINE void decode_grid_impl(const int K, const int n, const int n_lat, const int hidden, const int out_dim,
                  const float *restrict wz_t,  /* (n_lat, hidden): decoder[0].weight[:, :L]^T */
                  const float *restrict wt,    /* (hidden,): decoder[0].weight[:, L] */
@@ -705,24 +730,19 @@ INLINE void decode_grid_impl(const int K, const int n, const int n_lat, const in
                  float *restrict scratch,     /* (hidden,) */
                  const double *restrict metric) /* NULL, or (2 D + 5): scale, mean, quaternion index, reference */
 {
+    /* 3 rows x 7 outputs = 21 accumulators: they and the operands fit the 32 vector registers of AVX-512VL */
+    const int B = out_dim <= 8 ? 3 : 1;
     for (int k = 0; k < K; ++k) {
         for (int j = 0; j < hidden; j += VW) { /* latent part of the pre-activation */
             vf a = vload(b1 + j);
             for (int l = 0; l < n_lat; ++l) a += vload(wz_t + (size_t)l * hidden + j) * z[(size_t)k * n_lat + l];
             vstore(scratch + j, a);
         }
-        for (int i = 0; i < n; ++i) {
-            vf acc[MAX_D];
-            for (int d = 0; d < out_dim; ++d) acc[d] = (vf){0};
-            const float ti = t[i];
-            for (int j = 0; j < hidden; j += VW) {
-                const vf r = vrelu(vload(scratch + j) + vload(wt + j) * ti);
-                for (int d = 0; d < out_dim; ++d) acc[d] += vload(w2 + (size_t)d * hidden + j) * r;
-            }
-            double *y = out + ((size_t)k * n + i) * out_dim;
-            for (int d = 0; d < out_dim; ++d) y[d] = (double)(vsum(acc[d]) + b2[d]);
-            if (metric) to_metric_row(y, out_dim, metric);
-        }
+        double *y = out + (size_t)k * n * out_dim;
+        int i = 0;
+        if (B == 3)
+            for (; i + 3 <= n; i += 3) decode_rows(3, hidden, out_dim, wt, w2, b2, scratch, t + i, y + (size_t)i * out_dim, metric);
+        for (; i < n; ++i) decode_rows(1, hidden, out_dim, wt, w2, b2, scratch, t + i, y + (size_t)i * out_dim, metric);
     }
 }
 

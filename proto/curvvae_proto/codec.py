@@ -1,7 +1,7 @@
 """The codec: one table-driven way to validate, encode and decode every message.
 
 A message is a frozen dataclass whose fields each carry a *kind* (``Str``,
-``Int``, ``Float``, ``Floats``, ``ListOf``, ``Json``, ``Record``).  The kind
+``Int``, ``Float``, ``Floats``, ``ListOf``, ``Json``, ``Record``, ``Bytes``).  The kind
 says how the value is checked and normalised, how it looks on the wire and
 how it is read back.  Construction and decoding run the same checks, so a
 message object that exists is a valid message.
@@ -19,6 +19,8 @@ payload, accept msgpack extension types, or let any exception other than
 
 from __future__ import annotations
 
+import base64
+import binascii
 import dataclasses
 import math
 import re
@@ -30,7 +32,7 @@ import msgpack
 import numpy as np
 
 __all__ = [
-    "ProtoError", "Kind", "Str", "Int", "Float", "Bool", "Floats", "ListOf", "Json", "Record",
+    "ProtoError", "Kind", "Str", "Int", "Float", "Bool", "Floats", "ListOf", "Json", "Record", "Bytes",
     "Message", "message", "wire", "unpack",
 ]
 
@@ -124,6 +126,10 @@ class Kind:
     def to_meaning(self, value: Any) -> Any:
         """JSON-compatible view used by golden vectors and ``Message.to_dict``."""
         return self.to_wire(value)
+
+    def from_meaning(self, value: Any) -> Any:
+        """The inverse of ``to_meaning``, for ``Message.from_dict`` (structure only; ``check`` follows)."""
+        return value
 
 
 class Str(Kind):
@@ -498,6 +504,38 @@ class Record(Json):
         return out
 
 
+class Bytes(Kind):
+    """Opaque bytes (e.g. a PNG): msgpack bin on the wire, ``bytes`` in Python, base64 text in the meaning."""
+
+    def __init__(self, max_len: int, *, min_len: int = 0) -> None:
+        self.min_len, self.max_len = min_len, max_len
+
+    def check(self, value: Any, dims: _Dims) -> bytes:
+        if type(value) is not bytes:
+            if not isinstance(value, (bytearray, memoryview)):
+                raise _Invalid(f"expected bytes, got {_got(value)}")
+            value = bytes(value)  # never keep a caller's mutable buffer
+        if not self.min_len <= len(value) <= self.max_len:
+            raise _Invalid(f"expected {self.min_len}..{self.max_len} bytes, got {len(value)}")
+        return value
+
+    def from_wire(self, raw: Any) -> Any:
+        if type(raw) is not bytes:
+            raise _Invalid(f"expected msgpack bin, got {_got(raw)}")
+        return raw
+
+    def to_meaning(self, value: bytes) -> str:
+        return base64.b64encode(value).decode("ascii")
+
+    def from_meaning(self, value: Any) -> bytes:
+        if type(value) is not str:
+            raise _Invalid(f"expected base64 text, got {_got(value)}")
+        try:
+            return base64.b64decode(value, validate=True)
+        except (binascii.Error, ValueError):
+            raise _Invalid(f"expected base64 text, got {_got(value)}") from None
+
+
 # ---------------------------------------------------------------------------
 # msgpack
 
@@ -566,6 +604,34 @@ class Message:
                 object.__setattr__(self, name, checked)
         self._check_message()
 
+    @classmethod
+    def trusted(cls, **values: Any) -> Self:
+        """Build a message *without* validating it, for a producer whose values are valid by construction.
+
+        For hot paths only (the model server's replies: ~30 µs of checks per reply
+        otherwise). The caller guarantees what `__post_init__` would check; arrays
+        must be float64 and are made read-only here. Decoding is never trusted:
+        whatever this sends is checked again by the receiver's `decode`.
+        """
+        self = object.__new__(cls)
+        for name, kind in cls._FIELDS:
+            if name in values:
+                value = values.pop(name)
+            else:
+                f = cls.__dataclass_fields__[name]
+                if f.default is not dataclasses.MISSING:
+                    value = f.default
+                elif f.default_factory is not dataclasses.MISSING:
+                    value = f.default_factory()
+                else:
+                    raise TypeError(f"{cls.__name__}.trusted: missing field {name!r}")
+            if type(value) is np.ndarray and value.flags.writeable:
+                value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        if values:
+            raise TypeError(f"{cls.__name__}.trusted: unknown field(s) {', '.join(sorted(values))}")
+        return self
+
     def _check_message(self) -> None:
         """Cross-field rules that shapes cannot say; raise with ``self._fail``."""
 
@@ -627,7 +693,14 @@ class Message:
         if not isinstance(d, Mapping):
             raise ProtoError(f"{cls.__name__}: expected a dict, got {_got(d)}")
         cls._check_keys(d)
-        return cls(**d)
+        values = {}
+        for field, kind in cls._FIELDS:
+            if field in d:
+                try:
+                    values[field] = kind.from_meaning(d[field])
+                except _Invalid as e:
+                    raise cls._error(field, e) from None
+        return cls(**values)
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):

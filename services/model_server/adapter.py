@@ -27,6 +27,9 @@ log = logging.getLogger(__name__)
 class ModelServerAdapter:
     def __init__(self, session, service: ModelService, events, metrics: ModelServerMetrics, keys: Keys = KEYS):
         self.service, self.events, self.metrics, self.keys = service, events, metrics, keys
+        # labelled children looked up once: `labels()` takes a lock and a dict lookup per call
+        self._ok = {e: metrics.requests.labels(e, "ok") for e in ("trajectory", "info", "list")}
+        self._latency = {e: metrics.latency.labels(e) for e in ("trajectory", "info", "list")}
         self._queryables = [
             session.declare_queryable(keys.model_trajectory_all, self._on_trajectory),
             session.declare_queryable(keys.model_info_all, self._on_info),
@@ -62,8 +65,8 @@ class ModelServerAdapter:
                               key=key)
             log.exception("%s query failed", endpoint)
         finally:
-            self.metrics.requests.labels(endpoint, outcome).inc()
-            self.metrics.latency.labels(endpoint).observe(time.perf_counter() - t0)
+            (self._ok[endpoint] if outcome == "ok" else self.metrics.requests.labels(endpoint, outcome)).inc()
+            self._latency[endpoint].observe(time.perf_counter() - t0)
 
     @staticmethod
     def _reply_err(query, code: str, message: str) -> None:
@@ -78,10 +81,10 @@ class ModelServerAdapter:
     def _trajectory(self, key: str, payload: bytes):
         request = TrajectoryRequest.decode(payload)
         reply = self.service.trajectory(request, self.keys.model_name(key))
-        n = len(reply.flags)
-        self.metrics.trajectories.inc(n)
+        self.metrics.trajectories.inc(len(reply.flags))
         flagged = [f for fl in reply.flags for f in fl]
         if flagged:
+            n = len(reply.flags)
             for f in set(flagged):
                 self.metrics.flagged.labels(f).inc(flagged.count(f))
             self.events.accept("latent_flagged", f"served {n} trajectories from {reply.model}; "

@@ -170,26 +170,30 @@ class ModelService:
             raise RequestError("bad_request", f"at most {self.config.max_latents} latents per request, got {len(z)}")
         n = request.n_waypoints
         poses = m.decode(z, n)
+        if not math.isfinite(float(poses.sum())):  # the reply is built unchecked: never send a NaN
+            raise RequestError("internal", f"model {served.name!r} produced non-finite poses for these latents")
         dist = self._mahalanobis(served, z)
-        flags = [self._flags(served, zi, di) for zi, di in zip(z, dist)]
-        return TrajectoryReply(model=served.name, t_s=_times(n, request.duration_s), poses=poses,
-                               pose_names=m.names, flags=flags, latent_mahalanobis=dist,
-                               request_id=request.request_id)
+        # The request was validated by the codec and the poses just now: build the reply without
+        # re-checking every field (TrajectoryReply.trusted; ~30 µs of the ~100 µs a query costs).
+        return TrajectoryReply.trusted(model=served.name, t_s=_times(n, request.duration_s), poses=poses,
+                                       pose_names=m.names, flags=self._flags(served, z, dist),
+                                       latent_mahalanobis=dist, request_id=request.request_id)
 
     @staticmethod
     def _mahalanobis(served: Served, z: np.ndarray) -> np.ndarray:
         if served.latent_prec is None:
             return np.full(len(z), np.nan)
-        d = z - served.latent_mean
-        return np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", d, served.latent_prec, d), 0.0))
+        d = z - served.latent_mean  # (K, L)
+        return np.sqrt(np.maximum(((d @ served.latent_prec) * d).sum(axis=1), 0.0))
 
-    def _flags(self, served: Served, z: np.ndarray, dist: float) -> list[str]:
-        flags = []
-        if dist > self.config.ood_mahalanobis:  # NaN (no covariance) compares False
-            flags.append(FLAG_OUTSIDE_DISTRIBUTION)
-        if (z < served.latent_min).any() or (z > served.latent_max).any():
-            flags.append(FLAG_OUTSIDE_RANGE)
-        return flags
+    def _flags(self, served: Served, z: np.ndarray, dist: np.ndarray) -> list[list[str]]:
+        """Per latent: the warnings it earns (most latents earn none, hence the one-test fast path)."""
+        far = dist > self.config.ood_mahalanobis  # NaN (no covariance) compares False
+        outside = ((z < served.latent_min) | (z > served.latent_max)).any(axis=1)
+        if not (far.any() or outside.any()):
+            return [[] for _ in range(len(z))]
+        return [[f for f, on in ((FLAG_OUTSIDE_DISTRIBUTION, a), (FLAG_OUTSIDE_RANGE, b)) if on]
+                for a, b in zip(far.tolist(), outside.tolist())]
 
     def info(self, model_name: str = "") -> ModelInfo:
         served = self._served(model_name)

@@ -316,3 +316,32 @@ def test_from_dict_is_as_strict_as_decode():
         ErrorReply.from_dict({"code": "internal", "message": "m", "oops": 1})
     with pytest.raises(ProtoError, match="missing field"):
         ErrorReply.from_dict({"code": "internal"})
+
+
+# ---------------------------------------------------------------------------
+# trusted construction (producers' hot paths)
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+def test_trusted_builds_the_same_message_and_bytes(name):
+    msg = EXAMPLES[name]
+    fields = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+    copy = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in fields.items()}
+    fast = type(msg).trusted(**copy)
+    assert fast == msg and fast.encode() == msg.encode()
+    assert all(not a.flags.writeable for a in vars(fast).values() if isinstance(a, np.ndarray))
+
+
+def test_trusted_fills_defaults_and_refuses_unknown_or_missing_fields():
+    ok = ErrorReply.trusted(code="bad_request", message="no")
+    assert ok.request_id == "" and ok == ErrorReply(code="bad_request", message="no")
+    with pytest.raises(TypeError, match="unknown field"):
+        ErrorReply.trusted(code="x", message="y", colour="red")
+    with pytest.raises(TypeError, match="missing field 'message'"):
+        ErrorReply.trusted(code="x")
+
+
+def test_what_trusted_sends_is_still_checked_by_the_receiver():
+    bad = ErrorReply.trusted(code="not a code!", message="m")  # the producer broke its promise
+    with pytest.raises(ProtoError, match="ErrorReply.code"):
+        ErrorReply.decode(bad.encode())
