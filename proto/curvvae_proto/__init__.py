@@ -10,13 +10,14 @@ from .keys import KEYS, Keys, check_name
 from .latent import parse_latent_command
 from .messages import (
     CONTROLLER_MODES, ERROR_CODES, EVENT_LEVELS, MESSAGES, N_JOINTS, ControllerState, ErrorReply, Event,
-    JointTrajectory, LatentCommand, ModelInfo, ModelList, RobotEffort, RobotState, TrajectoryReply,
-    TrajectoryRequest,
+    JointTrajectory, LatentCommand, ModelInfo, ModelList, RobotEffort, RobotState, Snapshot, SnapshotRequest,
+    TrajectoryReply, TrajectoryRequest,
 )
 
 __all__ = [
     "ProtoError", "Message", "KEYS", "Keys", "check_name", "parse_latent_command",
     "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES", "MESSAGES",
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
-    "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState",
+    "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
+    "Snapshot",
 ]

@@ -11,13 +11,18 @@ import numpy as np
 
 from .messages import (
     ControllerState, ErrorReply, Event, JointTrajectory, LatentCommand, ModelInfo, ModelList, RobotEffort,
-    RobotState, TrajectoryReply, TrajectoryRequest,
+    RobotState, Snapshot, SnapshotRequest, TrajectoryReply, TrajectoryRequest,
 )
 from .codec import Message
 
 __all__ = ["message_examples", "LATENT_TEXT_EXAMPLES"]
 
 _POSE_NAMES = ("x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
+
+# a 2x2 RGB PNG (red, green / blue, white), written once as bytes: zlib output may differ between builds
+PNG_2X2 = (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\x00\x00\x00\x02\x00\x00\x00\x02\x08\x02\x00\x00\x00"
+           b"\xfd\xd4\x9as\x00\x00\x00\x12IDATx\xdac\xf8\xcf\xc0\xc0\x00\xc2\x0c\xff\x81\x00\x00\x1f"
+           b"\xee\x05\xfb\xf1\xab\xbaw\x00\x00\x00\x00IEND\xaeB`\x82")
 
 
 def message_examples() -> dict[str, Message]:
@@ -68,6 +73,9 @@ def message_examples() -> dict[str, Message]:
             q_rad=q_rad[0], dq_rad_s=[0.0, 0.01, 0.0, -0.01, 0.0, 0.0, 0.0],
             tau_nm=[1.5, -20.0, 0.25, 10.0, 0.0, 1.0, 0.125], tip_position_m=[0.5, 0.0, 0.25],
             tip_quat_wxyz=[0.0, 1.0, 0.0, 0.0], contacts=["tool_frame"], stamp_s=100.504, seq=252),
+        "snapshot_request": SnapshotRequest(width_px=640, height_px=480),
+        "snapshot_request_defaults": SnapshotRequest(),
+        "snapshot": Snapshot(png=PNG_2X2, width_px=2, height_px=2, stamp_s=0.5, state_seq=250),
     }
 
 

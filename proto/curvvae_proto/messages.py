@@ -17,15 +17,18 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
+import struct
+
 import numpy as np
 
-from .codec import Bool, Float, Floats, Int, Json, ListOf, Message, Record, Str, message, wire
+from .codec import Bool, Bytes, Float, Floats, Int, Json, ListOf, Message, Record, Str, message, wire
 from .keys import NAME_PATTERN
 
 __all__ = [
     "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES",
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
-    "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "MESSAGES",
+    "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
+    "Snapshot", "MESSAGES",
 ]
 
 N_JOINTS = 7  # Kinova Gen3, 7 DoF
@@ -197,7 +200,40 @@ class RobotState(Message):
     seq: int = wire(SEQ)
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+SNAPSHOT_MAX_BYTES = 16 << 20
+
+
+@message
+class SnapshotRequest(Message):
+    """client -> sim robot (``robot/snapshot``): the image size wanted. A query without payload takes the
+    sim's configured size."""
+
+    width_px: int = wire(Int(16, 1920), 320)
+    height_px: int = wire(Int(16, 1080), 240)
+
+
+@message
+class Snapshot(Message):
+    """sim robot -> client (``robot/snapshot``): a PNG of the scene, rendered headless."""
+
+    png: bytes = wire(Bytes(SNAPSHOT_MAX_BYTES, min_len=33))  # signature + IHDR at least
+    width_px: int = wire(Int(1, 1920))
+    height_px: int = wire(Int(1, 1080))
+    stamp_s: float = wire(STAMP_S)  # the sim's state clock (see RobotState from that sim)
+    state_seq: int = wire(SEQ)  # seq of the last RobotState published before the image was taken
+
+    def _check_message(self) -> None:
+        # PNG: 8-byte signature, then the IHDR chunk (length 13, type, width, height as big-endian u32)
+        if self.png[:8] != PNG_SIGNATURE or self.png[12:16] != b"IHDR":
+            self._fail("png", f"expected a PNG (signature and IHDR chunk), got {self.png[:16]!r}")
+        width, height = struct.unpack(">II", self.png[16:24])
+        if (width, height) != (self.width_px, self.height_px):
+            self._fail("png", f"image is {width}x{height} px, width_px x height_px say "
+                              f"{self.width_px}x{self.height_px}")
+
+
 MESSAGES: dict[str, type[Message]] = {cls.__name__: cls for cls in (
     TrajectoryRequest, TrajectoryReply, ModelInfo, ModelList, ErrorReply, Event, LatentCommand,
-    JointTrajectory, ControllerState, RobotEffort, RobotState,
+    JointTrajectory, ControllerState, RobotEffort, RobotState, SnapshotRequest, Snapshot,
 )}

@@ -205,6 +205,13 @@ INVALID = [
     (*_rep("robot_state", tip_position_m=[0.0, 0.0]), "tip_position_m: expected length 3, got 2"),
     (*_rep("robot_state", contacts=["ok", ""]), "contacts: expected 1..64 characters, got 0 at [1]"),
     (*_rep("robot_state", contacts="tool_frame"), "contacts: expected a list, got str"),
+    # SnapshotRequest, Snapshot
+    (*_rep("snapshot_request", width_px=8), "width_px: expected an integer in 16..1920, got 8"),
+    (*_rep("snapshot_request", height_px=4000), "height_px: expected an integer in 16..1080, got 4000"),
+    (*_rep("snapshot", png="iVBORw0KGgo="), "png: expected bytes, got str"),
+    (*_rep("snapshot", png=b"GIF89a" + bytes(40)), "png: expected a PNG (signature and IHDR chunk)"),
+    (*_rep("snapshot", png=b"\x89PNG"), "png: expected 33..16777216 bytes, got 4"),
+    (*_rep("snapshot", width_px=3), "png: image is 2x2 px, width_px x height_px say 3x2"),
 ]
 
 
@@ -269,6 +276,7 @@ WIRE_INVALID = [
     ("trajectory_request", _set_bin("latents", "order", "C"), "latents: expected a typed array map"),
     ("trajectory_request", _set("latents", bin_array([[0.0, np.nan]])), "TrajectoryRequest.latents: expected a finite number, got nan at [0][1]"),
     ("latent_command", _set("duration_s", "6.4"), "LatentCommand.duration_s: expected a number, got str"),
+    ("snapshot", _set("png", "not bin"), "Snapshot.png: expected msgpack bin, got str"),
 ]
 
 
@@ -309,6 +317,17 @@ def test_decode_accepts_bytearray_and_memoryview():
 def test_omitted_defaulted_fields_take_their_defaults():
     msg = TrajectoryRequest.decode(pack({"schema_version": 1, "latents": bin_array([[1.0]])}))
     assert (msg.model, msg.n_waypoints, msg.duration_s, msg.request_id) == ("", 64, 6.4, "")
+
+
+def test_bytes_are_bin_on_the_wire_and_base64_in_the_meaning():
+    snap = EXAMPLES["snapshot"]
+    assert type(wire_of(snap)["png"]) is bytes
+    assert type(snap.png) is bytes and type(snap.to_dict()["png"]) is str
+    assert type(snap).from_dict(snap.to_dict()) == snap
+    with pytest.raises(ProtoError, match="Snapshot.png: expected base64 text"):
+        type(snap).from_dict({**snap.to_dict(), "png": "not base64!"})
+    with pytest.raises(ProtoError, match="Snapshot.png: expected base64 text, got bytes"):
+        type(snap).from_dict({**snap.to_dict(), "png": snap.png})
 
 
 def test_from_dict_is_as_strict_as_decode():
