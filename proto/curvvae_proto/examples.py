@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .messages import (
-    ControllerState, ErrorReply, Event, JointTrajectory, LatentCommand, ModelInfo, ModelList, RobotEffort,
+    ControllerState, ErrorReply, Event, JointTrajectory, LatentCommand, ModelInfo, ModelList, PlanReply, RobotEffort,
     RobotState, Snapshot, SnapshotRequest, TrajectoryReply, TrajectoryRequest,
 )
 from .codec import Message
@@ -76,6 +76,11 @@ def message_examples() -> dict[str, Message]:
         "snapshot_request": SnapshotRequest(width_px=640, height_px=480),
         "snapshot_request_defaults": SnapshotRequest(),
         "snapshot": Snapshot(png=PNG_2X2, width_px=2, height_px=2, stamp_s=0.5, state_seq=250),
+        "plan_reply": PlanReply(
+            command_id="demo-1", model="curvvae", q_rad=q_rad, time_to_goal_s=[0.5, 1.25],
+            tip_position_m=[[0.5, 0.0, 0.25], [0.5, 0.0, 0.125]], position_error_m=[0.0001, 0.0],
+            rotation_error_rad=[0.0005, 0.0], n_approach=1, duration_s=1.25, peak_joint_speed_rad_s=0.5,
+            min_limit_margin_rad=0.25, flags=[], report={"peak_joint": "joint_2", "planning_s": 0.0125}),
     }
 
 

@@ -28,7 +28,7 @@ __all__ = [
     "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES",
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
     "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
-    "Snapshot", "MESSAGES",
+    "Snapshot", "PlanReply", "MESSAGES",
 ]
 
 N_JOINTS = 7  # Kinova Gen3, 7 DoF
@@ -233,7 +233,34 @@ class Snapshot(Message):
                               f"{self.width_px}x{self.height_px}")
 
 
+
+@message
+class PlanReply(Message):
+    """planner -> client (``curvvae/planner/plan``, the dry run): the joint trajectory it would send, and why
+    it is safe. Waypoints 0 .. n_approach-1 bring the fork from the arm's pose down onto the learned
+    trajectory's start; the rest are the learned trajectory's waypoints."""
+
+    DIMS: ClassVar = {"N": (1, 100_000)}
+    model: str = wire(MODEL)
+    q_rad: np.ndarray = wire(Floats(("N", N_JOINTS), wire="bin"))  # (N, 7) joint waypoints
+    time_to_goal_s: np.ndarray = wire(Floats(("N",), wire="bin", lo=0.0, lo_open=True, increasing=True))  # (N,)
+    tip_position_m: np.ndarray = wire(Floats(("N", 3), wire="bin"))  # (N, 3) fork-tip targets, base frame
+    position_error_m: np.ndarray = wire(Floats(("N",), wire="bin", lo=0.0))  # (N,) IK residual per waypoint
+    rotation_error_rad: np.ndarray = wire(Floats(("N",), wire="bin", lo=0.0))  # (N,)
+    n_approach: int = wire(Int(0, 100_000))
+    duration_s: float = wire(Float(0.0, lo_open=True))
+    peak_joint_speed_rad_s: float = wire(Float(0.0))
+    min_limit_margin_rad: float = wire(Float(0.0))
+    flags: list[str] = wire(ListOf(LABEL, max_items=64))  # the model server's flags for the latent
+    report: dict[str, Any] = wire(Json())  # the rest of the report (timings, which joint, ...), JSON values
+    command_id: str = wire(ID, "")  # echoed from the LatentCommand
+
+    def _check_message(self) -> None:
+        if self.n_approach >= len(self.q_rad):
+            self._fail("n_approach", f"expected fewer than the {len(self.q_rad)} waypoints, got {self.n_approach}")
+
+
 MESSAGES: dict[str, type[Message]] = {cls.__name__: cls for cls in (
     TrajectoryRequest, TrajectoryReply, ModelInfo, ModelList, ErrorReply, Event, LatentCommand,
-    JointTrajectory, ControllerState, RobotEffort, RobotState, SnapshotRequest, Snapshot,
+    JointTrajectory, ControllerState, RobotEffort, RobotState, SnapshotRequest, Snapshot, PlanReply,
 )}

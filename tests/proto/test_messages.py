@@ -212,6 +212,12 @@ INVALID = [
     (*_rep("snapshot", png=b"GIF89a" + bytes(40)), "png: expected a PNG (signature and IHDR chunk)"),
     (*_rep("snapshot", png=b"\x89PNG"), "png: expected 33..16777216 bytes, got 4"),
     (*_rep("snapshot", width_px=3), "png: image is 2x2 px, width_px x height_px say 3x2"),
+    # PlanReply
+    (*_rep("plan_reply", time_to_goal_s=[0.5, 0.5]), "time_to_goal_s: expected strictly increasing values"),
+    (*_rep("plan_reply", tip_position_m=[[0.5, 0.0, 0.25]]), "tip_position_m: dimension 1 does not match N = 2"),
+    (*_rep("plan_reply", position_error_m=[-0.1, 0.0]), "position_error_m: expected values in [0, inf]"),
+    (*_rep("plan_reply", n_approach=2), "n_approach: expected fewer than the 2 waypoints, got 2"),
+    (*_rep("plan_reply", duration_s=0.0), "duration_s: expected a number in (0, inf]"),
 ]
 
 
