@@ -38,16 +38,19 @@ class Kinematics:
         if self.model.nv != N_JOINTS:
             raise ValueError(f"expected {N_JOINTS} degrees of freedom, the URDF has {self.model.nv}")
         self._q_pin = pin.neutral(self.model)
+        cont = np.array(self._cont)
+        idx = np.array(self._idx_q)
+        self._rev_j, self._rev_k = np.flatnonzero(~cont), idx[~cont]
+        self._cont_j, self._cos_k = np.flatnonzero(cont), idx[cont]
+        self._sin_k = self._cos_k + 1
 
     def configuration(self, q_rad: np.ndarray) -> np.ndarray:
         """Pinocchio's configuration vector for seven joint angles (a reused buffer: copy to keep it)."""
         qp = self._q_pin
-        for i in range(N_JOINTS):
-            k = self._idx_q[i]
-            if self._cont[i]:
-                qp[k], qp[k + 1] = np.cos(q_rad[i]), np.sin(q_rad[i])
-            else:
-                qp[k] = q_rad[i]
+        q = np.asarray(q_rad, dtype=np.float64)
+        qc = q[self._cont_j]
+        qp[self._cos_k], qp[self._sin_k] = np.cos(qc), np.sin(qc)
+        qp[self._rev_k] = q[self._rev_j]
         return qp
 
     def tip_pose(self, q_rad: np.ndarray) -> pin.SE3:

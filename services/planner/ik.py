@@ -1,0 +1,80 @@
+"""Fork-tip poses -> joint angles: damped least squares on the tip frame, warm-started waypoint by waypoint.
+
+For each target the solver starts from the previous waypoint's solution (so
+consecutive waypoints stay on one IK branch and continuous joints never wrap),
+iterates dq = Jᵀ(JJᵀ + λ²I)⁻¹ e with e = [position error; rotation error]
+in base axes (Pinocchio's LOCAL_WORLD_ALIGNED Jacobian, so the two agree),
+limits each step, and keeps limited joints `margin_rad` inside their range. A
+null-space term nudges limited joints toward mid-range, which keeps margins
+for the next waypoint without disturbing the tip.
+
+The residual of every waypoint is returned; judging it (≤ 1 mm, ≤ 1°) is
+the caller's job, so a failure can name its waypoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pinocchio as pin
+
+from curvvae.robot.kinematics import Kinematics
+
+
+@dataclasses.dataclass(frozen=True)
+class IKConfig:
+    damping: float = 1e-3  # λ: the regularisation that keeps steps finite near singularities
+    max_iterations: int = 60
+    max_step_rad: float = 0.2  # per iteration, largest joint change
+    stop_position_m: float = 1e-5  # iterate until this close ...
+    stop_rotation_rad: float = 1e-4  # ... or out of iterations
+    margin_rad: float = 0.05  # limited joints stay this far inside their limits
+    centring_gain: float = 0.05  # null-space pull of limited joints toward mid-range
+
+
+@dataclasses.dataclass
+class IKResult:
+    q_rad: np.ndarray  # (n, 7)
+    position_error_m: np.ndarray  # (n,) |p_target - p|
+    rotation_error_rad: np.ndarray  # (n,) angle of R_target Rᵀ
+    iterations: np.ndarray  # (n,)
+
+
+def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_start: np.ndarray,
+               config: IKConfig = IKConfig()) -> IKResult:
+    """Joint angles for each (position (3,), rotation (3, 3)) target in turn, from `q_start`."""
+    lo, hi = kin.limits.arrays()["position_lo_rad"], kin.limits.arrays()["position_hi_rad"]
+    limited = np.isfinite(lo) & np.isfinite(hi)
+    lo_m = np.where(limited, lo + config.margin_rad, -np.inf)
+    hi_m = np.where(limited, hi - config.margin_rad, np.inf)
+    lo0, hi0 = np.where(limited, lo, 0.0), np.where(limited, hi, 1.0)
+    mid, span2 = (lo0 + hi0) / 2, (hi0 - lo0) ** 2
+    lam2_I = config.damping ** 2 * np.eye(6)
+    n = len(positions)
+    out = IKResult(np.zeros((n, 7)), np.zeros(n), np.zeros(n), np.zeros(n, dtype=int))
+    q = np.clip(np.asarray(q_start, dtype=np.float64).copy(), lo_m, hi_m)
+    e = np.zeros(6)
+    for i in range(n):
+        p_t, R_t = positions[i], rotations[i]
+        it = 0
+        while True:
+            M, J = kin.tip_jacobian(q)
+            e[:3] = p_t - M.translation
+            e[3:] = pin.log3(R_t @ M.rotation.T)
+            ep, er = math.sqrt(e[:3] @ e[:3]), math.sqrt(e[3:] @ e[3:])
+            if (ep <= config.stop_position_m and er <= config.stop_rotation_rad) or it >= config.max_iterations:
+                break
+            J_pinv = J.T @ np.linalg.inv(J @ J.T + lam2_I)  # (7, 6) damped pseudo-inverse
+            # the tip task, plus in its null space a pull of limited joints toward mid-range
+            # that grows as they near a limit
+            pull = config.centring_gain * np.where(limited, (mid - q) * ((q - mid) ** 2 / span2) * 4, 0.0)
+            dq = J_pinv @ (e - J @ pull) + pull
+            step = np.abs(dq).max()
+            if step > config.max_step_rad:
+                dq *= config.max_step_rad / step
+            q = np.clip(q + dq, lo_m, hi_m)
+            it += 1
+        out.q_rad[i], out.position_error_m[i], out.rotation_error_rad[i], out.iterations[i] = q, ep, er, it
+    return out

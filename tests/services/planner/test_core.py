@@ -1,0 +1,142 @@
+"""The planner without Zenoh: placement, approach, IK residuals, speed limits, Ruckig timing, refusals."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import curvvae
+from curvvae import artifact
+from curvvae.robot import GEN3_LIMITS, HOME_Q_RAD
+from curvvae.robot.kinematics import Kinematics
+from services.planner.core import PlanError, Planner, PlannerConfig
+from services.planner.ik import solve_path
+from services.planner.placement import approach, place, quat_wxyz_to_matrix
+from services.planner.timing import time_path
+
+MODEL = Path(curvvae.__file__).parent / "default_models" / "curvvae"
+V_MAX = np.array(GEN3_LIMITS.velocity_rad_s)
+A_MAX = np.array(GEN3_LIMITS.acceleration_rad_s2)
+
+
+@pytest.fixture(scope="module")
+def kin():
+    return Kinematics()
+
+
+@pytest.fixture(scope="module")
+def learned():
+    m = artifact.load(MODEL)
+    return {z: m.decode(np.array([z]), 64)[0] for z in [(0.0, -1.2, 0.1), (0.0, -2.3, -1.5), (0.0, -3.4, -3.1)]}
+
+
+T64 = np.linspace(0.0, 6.4, 64)
+HOME = np.array(HOME_Q_RAD)
+
+
+@pytest.mark.parametrize("z", [(0.0, -1.2, 0.1), (0.0, -2.3, -1.5), (0.0, -3.4, -3.1)])
+def test_learned_trajectories_plan_within_residual_speed_and_limit_checks(kin, learned, z):
+    plan = Planner(kin).plan(learned[z], T64, HOME)
+    r = plan.report
+    assert r.position_error_m.max() <= 1e-4 and r.rotation_error_rad.max() <= math.radians(0.05)
+    # every waypoint really puts the fork tip on its target
+    for i in range(0, len(plan.q_rad), 7):
+        M = kin.tip_pose(plan.q_rad[i])
+        assert np.linalg.norm(M.translation - plan.tip_position_m[i]) <= 1e-3
+    prev = np.vstack([HOME, plan.q_rad[:-1]])
+    seg = np.diff(np.r_[0.0, plan.time_to_goal_s])
+    assert (np.abs(plan.q_rad - prev) / seg[:, None] <= V_MAX).all()
+    assert r.peak_joint_speed_rad_s <= V_MAX.max() and r.min_limit_margin_rad >= 0.02
+    assert r.duration_s == pytest.approx(plan.time_to_goal_s[-1])
+    # the learned part keeps its nominal pace; Ruckig may only stretch where the arm must speed up or stop
+    learned_seg = seg[r.n_approach + 1:]
+    assert (learned_seg >= np.diff(T64) - 1e-12).all()
+    assert np.isclose(learned_seg, np.diff(T64), rtol=1e-6).mean() >= 0.9
+
+
+def test_the_learned_motion_is_placed_at_the_food_in_the_base_frame(learned):
+    poses = learned[(0.0, -1.2, 0.1)]
+    p, R = place(poses, (0.5, 0.1, 0.02), math.pi / 2)
+    c, s = 0.0, 1.0
+    x, y, zc = poses[0, :3]
+    assert np.allclose(p[0], [0.5 + c * x - s * y, 0.1 + s * x + c * y, 0.02 + zc])
+    assert np.allclose(R[0], pin.rpy.rpyToMatrix(0, 0, math.pi / 2) @ quat_wxyz_to_matrix(poses[0, 3:7]))
+    assert np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-12)
+
+
+def test_the_approach_comes_down_onto_the_start_from_above(kin, learned):
+    M = kin.tip_pose(HOME)
+    p_start, R_start = np.array([0.45, 0.05, 0.03]), pin.rpy.rpyToMatrix(0.6, 0.2, 0.0) @ M.rotation
+    p, R = approach(M.translation, M.rotation, p_start, R_start, height_m=0.08, step_m=0.01,
+                    step_rad=math.radians(3))
+    steps = np.linalg.norm(np.diff(np.vstack([M.translation, p, p_start]), axis=0), axis=1)
+    assert steps.max() <= 0.01 + 1e-12
+    down = p[-7:]  # the last leg: straight down over the start, orientation already there
+    assert np.allclose(down[:, :2], p_start[:2]) and (np.diff(down[:, 2]) < 0).all()
+    assert np.allclose(R[-7:], R_start)
+    assert p[-8][2] == pytest.approx(p_start[2] + 0.08)
+
+
+def test_ruckig_never_shortens_the_nominal_spacing_and_stretches_what_is_too_fast(kin, learned):
+    planner = Planner(kin)
+    fast = planner.plan(learned[(0.0, -3.4, -3.1)], T64 / 10, HOME)  # 0.64 s: ten times too fast for the arm
+    seg = np.diff(np.r_[0.0, fast.time_to_goal_s])
+    n = fast.report.n_approach
+    assert (seg[n + 1:] >= np.diff(T64 / 10) - 1e-12).all()
+    assert fast.report.duration_s > fast.report.n_approach * 0.1 + 0.64
+    prev = np.vstack([HOME, fast.q_rad[:-1]])
+    assert (np.abs(fast.q_rad - prev) / seg[:, None] <= V_MAX + 1e-9).all()
+
+
+def test_time_path_chains_segments_state_to_state_under_the_limits():
+    rng = np.random.default_rng(3)
+    q0 = HOME.copy()
+    q = q0 + np.cumsum(rng.uniform(-0.03, 0.03, size=(40, 7)), axis=0)
+    nominal = np.full(40, 0.1)
+    t = time_path(q0, q, nominal, V_MAX, A_MAX)
+    assert (t.segment_s >= nominal - 1e-12).all() and (np.diff(t.time_to_goal_s) > 0).all()
+    assert t.time_to_goal_s[-1] == pytest.approx(t.segment_s.sum())
+    big = q0 + np.array([0.5, 0, 0, 0, 0, 0, 0.0])  # one joint, 0.5 rad in a nominal 0.1 s
+    t2 = time_path(q0, big[None, :], np.array([0.1]), V_MAX, A_MAX)
+    assert t2.scaled[0] and t2.segment_s[0] >= 0.5 / V_MAX[0]
+
+
+def test_an_unreachable_placement_is_refused_naming_the_waypoint(kin, learned):
+    planner = Planner(kin, PlannerConfig(food_xyz_m=(1.6, 0.0, 0.02)))  # beyond the arm's reach
+    with pytest.raises(PlanError, match=r"waypoint \d+ .*: the fork tip stays .* mm .* out of reach") as e:
+        planner.plan(learned[(0.0, -1.2, 0.1)], T64, HOME)
+    assert e.value.code == "ik_residual" and e.value.details["value_m"] > 1e-3
+
+
+def test_an_arm_outside_its_limits_is_refused_naming_the_joint(kin, learned):
+    q = HOME.copy()
+    q[3] = -2.7  # joint_4's limit is -2.66
+    with pytest.raises(PlanError, match=r"the arm's current pose, joint_4: -2.7000 rad .* limit -2.6600") as e:
+        Planner(kin).plan(learned[(0.0, -1.2, 0.1)], T64, q)
+    assert e.value.details["joint"] == "joint_4"
+
+
+def test_a_plan_that_would_need_a_joint_past_its_margin_is_refused(kin, learned):
+    tight = PlannerConfig(min_limit_margin_rad=2.0)  # no pose of this arm keeps 2 rad of room everywhere
+    with pytest.raises(PlanError, match=r"waypoint \d+ .*, joint_\d: .* within 2 rad of its limit") as e:
+        Planner(kin, tight).plan(learned[(0.0, -1.2, 0.1)], T64, HOME)
+    assert e.value.code == "joint_limit"
+
+
+def test_malformed_poses_are_refused(kin):
+    with pytest.raises(PlanError, match="expected"):
+        Planner(kin).plan(np.zeros((5, 6)), np.arange(5.0), HOME)
+
+
+def test_ik_warm_start_keeps_consecutive_waypoints_on_one_branch(kin, learned):
+    p, R = place(learned[(0.0, -2.3, -1.5)], (0.5, 0.0, 0.02), 0.0)
+    M = kin.tip_pose(HOME)
+    pa, Ra = approach(M.translation, M.rotation, p[0], R[0], height_m=0.08, step_m=0.01, step_rad=0.05)
+    res = solve_path(kin, np.concatenate([pa, p]), np.concatenate([Ra, R]), HOME)
+    assert np.abs(np.diff(res.q_rad, axis=0)).max() < 0.1  # no branch flips between neighbours
+    assert res.iterations.max() <= 20
