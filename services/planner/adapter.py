@@ -1,0 +1,264 @@
+"""The planner's Zenoh side: fork/latent in, model server out and back, joint trajectory to the controller.
+
+  fork/latent                 subscriber   text (z_put) or msgpack LatentCommand -> execute
+  <prefix>/planner/plan       queryable    the same latent forms -> PlanReply (dry run, nothing moves)
+  <prefix>/robot/state        subscriber   latest RobotState: where the arm is now
+  <prefix>/controller/state   subscriber   latest ControllerState: is a trajectory executing?
+  <prefix>/model/<m>/trajectory  querier   TrajectoryRequest -> TrajectoryReply
+  <prefix>/controller/trajectory publisher JointTrajectory
+
+Zenoh callbacks only decode and hand over: a latent or a dry-run query goes
+to one worker thread, which queries the model server, plans and publishes, so
+Zenoh's threads never block on the model server or on planning. Every refusal
+is an event (and an error reply for the dry run) naming what was wrong;
+nothing is published to the controller then.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from curvvae_proto.codec import ProtoError
+from curvvae_proto.keys import KEYS, Keys
+from curvvae_proto.latent import parse_latent_command
+from curvvae_proto.messages import (ControllerState, ErrorReply, JointTrajectory, LatentCommand, PlanReply,
+                                    RobotState, TrajectoryReply, TrajectoryRequest)
+from services.model_server.core import FLAG_OUTSIDE_DISTRIBUTION
+
+from .config import PlannerSettings
+from .core import Plan, PlanError, Planner
+from .metrics import PlannerMetrics
+
+log = logging.getLogger(__name__)
+
+
+class Refused(Exception):
+    """A latent the planner will not execute: `code` for machines, the message for people."""
+
+    def __init__(self, code: str, message: str, **details: Any):
+        super().__init__(message)
+        self.code, self.message, self.details = code, message, details
+
+
+@dataclasses.dataclass
+class _Latest:
+    """A single slot written by a Zenoh callback and read by the worker (latest wins)."""
+
+    message: Any = None
+    at_s: float = 0.0  # time.monotonic() of arrival
+
+    def fresh(self, max_age_s: float) -> Any:
+        m, at = self.message, self.at_s
+        return m if m is not None and time.monotonic() - at <= max_age_s else None
+
+
+class PlannerAdapter:
+    def __init__(self, session, planner: Planner, settings: PlannerSettings, events, metrics: PlannerMetrics,
+                 keys: Keys = KEYS):
+        self.session, self.planner, self.settings = session, planner, settings
+        self.events, self.metrics, self.keys = events, metrics, keys
+        self._robot, self._controller = _Latest(), _Latest()
+        self._jobs: queue.Queue = queue.Queue(maxsize=16)
+        self._seq = 0
+        self._stop = threading.Event()
+        self._traj_pub = session.declare_publisher(keys.controller_trajectory)
+        self._entities = [
+            self._traj_pub,
+            session.declare_subscriber(keys.robot_state, self._on_robot_state),
+            session.declare_subscriber(keys.controller_state, self._on_controller_state),
+            session.declare_subscriber(keys.fork_latent, self._on_latent),
+            session.declare_queryable(keys.planner_plan, self._on_plan_query),
+        ]
+        self._worker = threading.Thread(target=self._work, name="planner-worker", daemon=True)
+        self._worker.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._worker.join(timeout=5.0)
+        for e in self._entities:
+            try:
+                e.undeclare()
+            except Exception as exc:  # the session may already be closing
+                log.debug("undeclare failed: %s", exc)
+        self._entities = []
+
+    # --- Zenoh callbacks: decode, hand over, never block ---------------------------------------------
+
+    def _on_robot_state(self, sample) -> None:
+        self._keep(self._robot, RobotState, sample, self.keys.robot_state)
+
+    def _on_controller_state(self, sample) -> None:
+        self._keep(self._controller, ControllerState, sample, self.keys.controller_state)
+
+    def _keep(self, slot: _Latest, cls, sample, key: str) -> None:
+        try:
+            msg = cls.decode(sample.payload.to_bytes())
+        except ProtoError as e:
+            self.metrics.bad_messages.labels(key).inc()  # the controller judges bad state; here it is only ignored
+            log.debug("ignored a bad message on %s: %s", key, e)
+            return
+        slot.message, slot.at_s = msg, time.monotonic()
+
+    def _on_latent(self, sample) -> None:
+        self._submit(("latent", sample.payload.to_bytes(), _encoding(sample.encoding), time.monotonic()),
+                     "latent", None)
+
+    def _on_plan_query(self, query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        encoding = _encoding(query.encoding) if query.payload is not None else None
+        self._submit(("dry_run", payload, encoding, query), "dry_run", query)
+
+    def _submit(self, job, source: str, query) -> None:
+        try:
+            self._jobs.put_nowait(job)
+        except queue.Full:
+            message = "planner busy: too many latents waiting; this one was dropped"
+            self.metrics.plans.labels(source, "busy").inc()
+            self.events.reject("planner_busy", message)
+            if query is not None:
+                _reply_err(query, "busy", message)
+
+    # --- the worker -----------------------------------------------------------------------------------
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            try:
+                kind, payload, encoding, extra = self._jobs.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                if kind == "latent":
+                    self._execute(payload, encoding, extra)
+                else:
+                    self._dry_run(payload, encoding, extra)
+            except Exception as e:  # a bug must not stop the planner: report it and keep going
+                log.exception("planner job failed")
+                self.events.fault("internal_error", f"{kind} failed: {type(e).__name__}: {e}")
+
+    def _execute(self, payload: bytes, encoding: str | None, t_arrival: float) -> None:
+        try:
+            command = self._parse(payload, encoding)
+            self._check_idle()
+            model, plan, flags = self._plan(command)
+        except Refused as r:
+            self.metrics.plans.labels("latent", r.code).inc()
+            self.events.reject(r.code, r.message, **r.details)
+            return
+        self._seq += 1
+        trajectory_id = command.command_id or f"plan-{self._seq}"
+        msg = JointTrajectory.trusted(trajectory_id=trajectory_id, q_rad=plan.q_rad,
+                                      time_to_goal_s=plan.time_to_goal_s, stamp_s=time.monotonic(), seq=self._seq)
+        self._traj_pub.put(msg.encode())
+        self.metrics.latency.observe(time.monotonic() - t_arrival)
+        self.metrics.plans.labels("latent", "sent").inc()
+        r = plan.report
+        self.events.accept("trajectory_sent", f"latent {command.latent.tolist()} ({model}) -> {trajectory_id}: "
+                           f"{len(plan.q_rad)} waypoints in {r.duration_s:.2f} s, peak {r.peak_joint_speed_rad_s:.2f} "
+                           f"rad/s ({r.peak_joint}), IK residual {r.position_error_m.max() * 1e3:.3f} mm",
+                           trajectory_id=trajectory_id, command_id=command.command_id, model=model,
+                           latent=command.latent.tolist(), flags=flags, **r.summary())
+
+    def _dry_run(self, payload: bytes, encoding: str | None, query) -> None:
+        try:
+            command = self._parse(payload, encoding)
+            model, plan, flags = self._plan(command)
+        except Refused as r:
+            self.metrics.plans.labels("dry_run", r.code).inc()
+            _reply_err(query, r.code, r.message)
+            return
+        r = plan.report
+        extra = {k: v for k, v in r.summary().items() if isinstance(v, (int, float, str))}
+        reply = PlanReply(model=model, q_rad=plan.q_rad, time_to_goal_s=plan.time_to_goal_s,
+                          tip_position_m=plan.tip_position_m, position_error_m=r.position_error_m,
+                          rotation_error_rad=r.rotation_error_rad, n_approach=r.n_approach, duration_s=r.duration_s,
+                          peak_joint_speed_rad_s=r.peak_joint_speed_rad_s,
+                          min_limit_margin_rad=r.min_limit_margin_rad, flags=flags, report=extra,
+                          command_id=command.command_id)
+        try:
+            query.reply(query.key_expr, reply.encode())
+        except Exception as e:
+            log.warning("could not send the dry-run reply: %s", e)
+        self.metrics.plans.labels("dry_run", "ok").inc()
+
+    # --- steps -------------------------------------------------------------------------------------------
+
+    def _parse(self, payload: bytes, encoding: str | None) -> LatentCommand:
+        try:
+            return parse_latent_command(payload, encoding)
+        except ProtoError as e:
+            raise Refused("bad_latent", f"latent refused, nothing moved: {e}") from None
+
+    def _check_idle(self) -> None:
+        state = self._controller.fresh(self.settings.state_timeout_s)
+        if state is not None and state.mode == "TRACKING" and self.settings.busy_policy == "refuse":
+            raise Refused("busy", f"latent refused: trajectory {state.trajectory_id!r} is executing "
+                                  f"({state.progress:.0%} done); busy_policy is 'refuse'",
+                          trajectory_id=state.trajectory_id)
+
+    def _plan(self, command: LatentCommand) -> tuple[str, Plan, list[str]]:
+        state = self._robot.fresh(self.settings.state_timeout_s)
+        if state is None:
+            raise Refused("no_robot_state", f"latent refused: no robot state in the last "
+                                            f"{self.settings.state_timeout_s:g} s (is the robot up?)")
+        reply = self._trajectory(command)
+        flags = reply.flags[0]
+        if FLAG_OUTSIDE_DISTRIBUTION in flags and not self.settings.allow_out_of_distribution:
+            raise Refused("latent_out_of_distribution",
+                          f"latent {command.latent.tolist()} refused: {reply.latent_mahalanobis[0]:.1f} Mahalanobis "
+                          f"units from model {reply.model!r}'s training latents (flags: {', '.join(flags)}); "
+                          "set allow_out_of_distribution to execute such latents",
+                          mahalanobis=float(reply.latent_mahalanobis[0]), flags=flags)
+        try:
+            plan = self.planner.plan(reply.poses[0], reply.t_s, state.q_rad)
+        except PlanError as e:
+            raise Refused(e.code, f"latent {command.latent.tolist()} refused: {e.message}", **e.details) from None
+        self.metrics.planning.observe(plan.report.planning_s)
+        self.metrics.ruckig.observe(plan.report.ruckig_s)
+        self.metrics.ik_residual.observe(float(plan.report.position_error_m.max()))
+        return reply.model, plan, list(flags)
+
+    def _trajectory(self, command: LatentCommand) -> TrajectoryReply:
+        model = command.model or self.settings.model
+        key = self.keys.model_trajectory(model)
+        request = TrajectoryRequest(latents=command.latent[None, :], model=model,
+                                    n_waypoints=self.settings.n_waypoints,
+                                    duration_s=command.duration_s or self.settings.duration_s,
+                                    request_id=command.command_id)
+        t0 = time.perf_counter()
+        try:
+            replies = list(self.session.get(key, payload=request.encode(), timeout=self.settings.model_timeout_s))
+        finally:
+            self.metrics.model_query.observe(time.perf_counter() - t0)
+        for r in replies:
+            if r.ok is not None:
+                try:
+                    return TrajectoryReply.decode(r.ok.payload.to_bytes())
+                except ProtoError as e:
+                    raise Refused("model_server_error", f"latent refused: the model server's reply is invalid: "
+                                                        f"{e}") from None
+            try:
+                err = ErrorReply.decode(r.err.payload.to_bytes())
+                raise Refused(f"model_{err.code}", f"latent {command.latent.tolist()} refused by the model "
+                                                   f"server: {err.message}")
+            except ProtoError as e:
+                raise Refused("model_server_error", f"latent refused: unreadable model server error: {e}") from None
+        raise Refused("model_server_unavailable", f"latent refused: no model server answered on {key} within "
+                                                  f"{self.settings.model_timeout_s:g} s")
+
+
+def _encoding(encoding) -> str | None:
+    return None if encoding is None else str(encoding)
+
+
+def _reply_err(query, code: str, message: str) -> None:
+    try:
+        query.reply_err(ErrorReply(code=code, message=message[:4000]).encode())
+    except Exception as e:
+        log.warning("could not send the error reply: %s", e)

@@ -1,0 +1,62 @@
+"""Settings of the planner (layered: defaults -> TOML [planner] -> CURVVAE_* env -> flags)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+from services.runtime.config import ServiceSettings, setting
+from services.runtime.robot import RobotSettings
+
+from .core import PlannerConfig
+from .ik import IKConfig
+from .timing import TimingConfig
+
+
+def _n(k: int):
+    return lambda v: None if len(v) == k else f"expected {k} numbers, got {len(v)}"
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerSettings(ServiceSettings):
+    """curvvae-planner: fork/latent -> model server -> checked, timed joint trajectory -> rt controller."""
+
+    name: str = setting("planner", help="service name: liveliness key, event key and metric prefix")
+    robot: RobotSettings = setting(default_factory=RobotSettings, help="the arm's description (fork mounting)")
+    model: str = setting("curvvae", help="model used when a command names none")
+    n_waypoints: int = setting(64, help="fork-tip waypoints asked of the model server", min=2, max=4096)
+    duration_s: float = setting(6.4, help="duration of the learned motion when a command gives none",
+                                min=0.1, max=600.0)
+    food_xyz_m: tuple[float, ...] = setting((0.5, 0.0, 0.015), help="where the trajectories' origin (impact "
+                                            "point, lowest Z) goes in the robot base frame (m): the plate's top "
+                                            "under the food", check=_n(3))
+    food_yaw_deg: float = setting(0.0, help="heading of the demonstrations' frame about the base's vertical (deg)",
+                                  min=-180.0, max=180.0)
+    approach_height_m: float = setting(0.08, help="come down onto the trajectory's start from this far above it",
+                                       min=0.0, max=0.5)
+    approach_speed_m_s: float = setting(0.1, help="nominal fork-tip speed of the approach", min=0.005, max=1.0)
+    max_position_error_mm: float = setting(1.0, help="IK residual a waypoint may keep (mm)", min=0.01, max=50.0)
+    max_rotation_error_deg: float = setting(1.0, help="IK rotation residual a waypoint may keep (deg)",
+                                            min=0.01, max=30.0)
+    min_limit_margin_rad: float = setting(0.02, help="limited joints stay this far inside their range",
+                                          min=0.0, max=1.0)
+    speed_fraction: float = setting(0.9, help="fraction of each joint's velocity limit the plan may use",
+                                    min=0.05, max=1.0)
+    jerk_rad_s3: float = setting(50.0, help="Ruckig's jerk limit for every joint", min=0.1, max=10000.0)
+    busy_policy: Literal["refuse", "preempt"] = setting("refuse", help="a latent that arrives while a trajectory "
+                                                        "executes: refuse it (event) or replace the motion")
+    allow_out_of_distribution: bool = setting(False, help="execute latents the model server flags as outside "
+                                              "its training distribution")
+    model_timeout_s: float = setting(2.0, help="how long to wait for the model server", min=0.05, max=60.0)
+    state_timeout_s: float = setting(0.5, help="robot state older than this is no basis for a plan",
+                                     min=0.01, max=60.0)
+
+    def planner_config(self) -> PlannerConfig:
+        return PlannerConfig(
+            food_xyz_m=tuple(self.food_xyz_m), food_yaw_rad=math.radians(self.food_yaw_deg),
+            approach_height_m=self.approach_height_m, approach_speed_m_s=self.approach_speed_m_s,
+            max_position_error_m=self.max_position_error_mm * 1e-3,
+            max_rotation_error_rad=math.radians(self.max_rotation_error_deg),
+            min_limit_margin_rad=self.min_limit_margin_rad, ik=IKConfig(),
+            timing=TimingConfig(speed_fraction=self.speed_fraction, jerk_rad_s3=self.jerk_rad_s3))
