@@ -143,13 +143,15 @@ class PlannerAdapter:
                 self.events.fault("internal_error", f"{kind} failed: {type(e).__name__}: {e}")
 
     def _execute(self, payload: bytes, encoding: str | None, t_arrival: float) -> None:
+        command = None
         try:
             command = self._parse(payload, encoding)
             self._check_idle()
             model, plan, flags = self._plan(command)
         except Refused as r:
             self.metrics.plans.labels("latent", r.code).inc()
-            self.events.reject(r.code, r.message, **r.details)
+            ids = {"command_id": command.command_id} if command is not None else {}
+            self.events.reject(r.code, r.message, **{**r.details, **ids})
             return
         self._seq += 1
         trajectory_id = command.command_id or f"plan-{self._seq}"

@@ -14,7 +14,7 @@
 
 `Service` installs SIGTERM/SIGINT handlers that only set a stop flag (a second
 signal interrupts with KeyboardInterrupt), opens the Zenoh session, declares
-`curvvae/alive/<service>` while running, and talks to systemd (READY, WATCHDOG,
+`curvvae/alive/<service>` once ready (wiring done) until it stops, and talks to systemd (READY, WATCHDOG,
 STOPPING) when `$NOTIFY_SOCKET` is set. Leaving the `with` block always undeclares
 the token and closes the session, whatever happened inside.
 
@@ -117,9 +117,16 @@ class Service:
         return self._events
 
     def ready(self, status: str = "") -> None:
-        """Tell systemd (and the log) that wiring is done. Idempotent."""
+        """Wiring is done: declare the liveliness token, tell systemd and the log. Idempotent.
+
+        The token comes only now, so a peer that sees `curvvae/alive/<service>` can rely on
+        the service's subscribers and queryables being declared.
+        """
         if not self._ready:
             self._ready = True
+            if self._session is not None:
+                token = self._session.liveliness().declare_token(self.keys.alive(self.name))
+                self._stack.callback(_quietly, token.undeclare)
             self.notifier.ready(status)
             log.info("%s ready", self.name)
 
@@ -158,8 +165,6 @@ class Service:
                     ) from None
                 self._stack.callback(self.metrics.stop)
             self._session = self._stack.enter_context(open_session(self.settings))
-            token = self._session.liveliness().declare_token(self.keys.alive(self.name))
-            self._stack.callback(_quietly, token.undeclare)
             self._events = EventLog(self._session, self.name, keys=self.keys)
             self._stack.callback(self._events.close)
             interval = self.notifier.watchdog_interval_s

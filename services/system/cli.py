@@ -1,0 +1,141 @@
+"""The system commands of the `curvvae` CLI: up, send, demo.
+
+    curvvae up                      # all four services on this machine, until Ctrl-C
+    curvvae send 0 -1.2 0.1 --wait  # what z_put would send, then follow the execution
+    curvvae demo                    # the README's main job: 30/45/60 degree latents end to end
+
+Registered by curvvae/cli.py; nothing here runs at import time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+def add_system_commands(sub) -> None:
+    up = sub.add_parser("up", help="start model server, sim robot, rt controller and planner on this machine")
+    up.add_argument("--port-offset", type=int, default=0,
+                    help="shift every mesh and metrics port (run a second stack beside a first)")
+    up.add_argument("--metrics-base-port", type=int, default=9460,
+                    help="metrics on base+1..base+4 (model server, sim, controller, planner); 0 = any free port")
+    up.add_argument("--log-dir", type=Path, default=Path("runs/up"), help="one log file per service")
+    up.add_argument("--sim-mode", choices=("free", "lockstep"), default="free")
+    up.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    up.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for every service")
+    up.set_defaults(func=run_up)
+
+    send = sub.add_parser("send", help="put a latent on fork/latent exactly as z_put would")
+    send.add_argument("latent", type=float, nargs="+", help="latent values, e.g. 0 -1.2 0.1")
+    send.add_argument("--model", default="", help="served model name (default: the planner's)")
+    send.add_argument("--duration", type=float, default=None, help="seconds for the learned motion")
+    send.add_argument("--id", default="", help="command id (default: a fresh one when --wait)")
+    send.add_argument("--wait", action="store_true", help="follow the execution and print its result")
+    send.add_argument("--timeout", type=float, default=60.0, help="seconds to wait with --wait")
+    send.add_argument("--port-offset", type=int, default=0, help="the stack's port offset (see `up`)")
+    send.set_defaults(func=run_send)
+
+
+def _error(message: str) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def run_up(args) -> int:
+    from services.runtime.session import StartupError
+
+    from .stack import Stack, StackError
+
+    stack = Stack(port_offset=args.port_offset, metrics_base_port=args.metrics_base_port, log_dir=args.log_dir,
+                  log_level=args.log_level, args={"sim_robot": ["--mode", args.sim_mode]})
+    stopping = []
+    old = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
+    try:
+        stack.start()
+        print(f"starting {', '.join(stack.procs)} (logs in {args.log_dir})", flush=True)
+        with stack.session("up") as session:
+            stack.wait_ready(session, args.timeout)
+        print("all services up. metrics:")
+        for name, port in stack.metrics.items():
+            print(f"  {name:<14} http://127.0.0.1:{port}/metrics" if port else f"  {name:<14} (see its log)")
+        print(f"try: curvvae send 0 -1.2 0.1 --wait{f' --port-offset {args.port_offset}' if args.port_offset else ''}"
+              "   (Ctrl-C stops everything)", flush=True)
+        while not stopping:
+            died = stack.dead()
+            if died:
+                print(f"error: {stack.death_report(died)}", file=sys.stderr)
+                print("stopping everything", file=sys.stderr)
+                code = 1
+                break
+            time.sleep(0.2)
+    except (StackError, StartupError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        code = 1
+    finally:
+        codes = stack.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
+    print("stopped: " + ", ".join(f"{n} ({c})" for n, c in codes.items()))
+    return code
+
+
+def run_send(args) -> int:
+    from services.runtime.session import StartupError
+
+    from .send import Execution, latent_text, new_command_id, put_latent
+    from .stack import Stack
+
+    command_id = args.id or (new_command_id() if args.wait else "")
+    text = latent_text(args.latent, args.model, args.duration, command_id)
+    stack = Stack(port_offset=args.port_offset)
+    try:
+        with stack.session("send") as session:
+            if not args.wait:
+                _wait_for_planner(session, stack, 5.0)
+                put_latent(session, text)
+                print(f"put on fork/latent: {text}")
+                return 0
+            with Execution(session, command_id) as ex:
+                if not _wait_for_planner(session, stack, 5.0):
+                    return _error("no planner is up (start the system with `curvvae up`)")
+                ex.mark_sent()
+                put_latent(session, text)
+                print(f"put on fork/latent: {text}", flush=True)
+                out = ex.wait(args.timeout)
+    except StartupError as e:
+        return _error(str(e))
+    if out.ok:
+        print(f"done: {out.message}; planned {out.planned_duration_s:.2f} s, executed "
+              f"{(out.finished_at_s or 0) - (out.started_at_s or out.sent_at_s):.2f} s")
+        return 0
+    print(f"failed at the {out.stage}: {out.message}", file=sys.stderr)
+    return 1
+
+
+def _wait_for_planner(session, stack, timeout_s: float) -> bool:
+    """Peers connect in the background: give the mesh a moment to see the planner before putting."""
+    key = stack.keys.alive("planner")
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+            time.sleep(0.05)  # its subscriber is declared with its token; let the declaration reach us
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def main(argv=None) -> int:  # for `python -m services.system.cli`
+    parser = argparse.ArgumentParser(prog="curvvae")
+    add_system_commands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,140 @@
+"""`curvvae send 0 -1.2 0.1 [--wait]`: put a latent on fork/latent exactly as z_put would, and follow it.
+
+The payload is UTF-8 text with encoding `zenoh/bytes` (z_put's): the bare
+list `[0,-1.2,0.1]`, or the JSON object form when a model, duration or id is
+given. With `wait`, `Execution` follows what happens to it: the planner's
+event for this command id (sent, or refused and why), then the controller's
+state for the trajectory it became, until it holds at the end (done) or
+faults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+import time
+import uuid
+from collections.abc import Sequence
+
+import zenoh
+
+from curvvae_proto.codec import ProtoError
+from curvvae_proto.keys import KEYS, Keys
+from curvvae_proto.messages import ControllerState, Event
+
+
+def latent_text(latent: Sequence[float], model: str = "", duration_s: float | None = None, command_id: str = "") -> str:
+    """What a person would type after `z_put -k fork/latent -p`."""
+    values = [float(v) for v in latent]
+    if not (model or duration_s or command_id):
+        return "[" + ",".join(repr(v) for v in values) + "]"
+    obj: dict = {"latent": values}
+    if model:
+        obj["model"] = model
+    if duration_s:
+        obj["duration_s"] = float(duration_s)
+    if command_id:
+        obj["id"] = command_id
+    return json.dumps(obj)
+
+
+def put_latent(session, text: str, keys: Keys = KEYS) -> None:
+    session.put(keys.fork_latent, text.encode("utf-8"), encoding=zenoh.Encoding.ZENOH_BYTES)
+
+
+@dataclasses.dataclass
+class Outcome:
+    ok: bool
+    stage: str  # "planner", "controller", "timeout"
+    message: str
+    trajectory_id: str = ""
+    planned_duration_s: float | None = None
+    sent_at_s: float = 0.0  # monotonic: the put
+    started_at_s: float | None = None  # first controller state TRACKING this trajectory
+    finished_at_s: float | None = None
+    plan: dict = dataclasses.field(default_factory=dict)  # the planner's accept-event details
+
+
+class Execution:
+    """Subscribes before the put, so no event about this command can be missed."""
+
+    def __init__(self, session, command_id: str, keys: Keys = KEYS):
+        self.session, self.command_id, self.keys = session, command_id, keys
+        self._cv = threading.Condition()
+        self._outcome: Outcome | None = None
+        self._trajectory_id = ""
+        self._sent_at = 0.0
+        self._started_at: float | None = None
+        self._plan: dict = {}
+        self._subs = [session.declare_subscriber(keys.events_all, self._on_event),
+                      session.declare_subscriber(keys.controller_state, self._on_state)]
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._subs = []
+
+    def __enter__(self) -> Execution:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def mark_sent(self) -> None:
+        self._sent_at = time.monotonic()
+
+    def _finish(self, ok: bool, stage: str, message: str) -> None:
+        with self._cv:
+            if self._outcome is None:
+                self._outcome = Outcome(ok, stage, message, self._trajectory_id, self._plan.get("duration_s"),
+                                        self._sent_at, self._started_at,
+                                        time.monotonic() if ok else None, dict(self._plan))
+                self._cv.notify_all()
+
+    def _on_event(self, sample) -> None:
+        try:
+            ev = Event.decode(sample.payload.to_bytes())
+        except ProtoError:
+            return
+        d = ev.details
+        if ev.service == "planner" and d.get("command_id") == self.command_id:
+            if ev.code == "trajectory_sent":
+                with self._cv:
+                    self._trajectory_id, self._plan = str(d.get("trajectory_id", "")), dict(d)
+            elif ev.level != "info":
+                self._finish(False, "planner", f"{ev.code}: {ev.message}")
+        elif ev.service != "planner" and self._trajectory_id and d.get("trajectory_id") == self._trajectory_id \
+                and ev.level != "info":
+            self._finish(False, ev.service, f"{ev.code}: {ev.message}")
+
+    def _on_state(self, sample) -> None:
+        tid = self._trajectory_id
+        if not tid:
+            return
+        try:
+            st = ControllerState.decode(sample.payload.to_bytes())
+        except ProtoError:
+            return
+        if st.trajectory_id != tid:
+            return
+        if st.mode == "TRACKING" and self._started_at is None:
+            self._started_at = time.monotonic()
+        elif st.mode == "FAULT":
+            self._finish(False, "controller", f"controller fault: {st.reason}")
+        elif st.mode in ("HOLD", "IDLE") and st.progress >= 1.0:
+            self._finish(True, "controller", f"trajectory {tid} done: {st.reason}")
+
+    def wait(self, timeout_s: float) -> Outcome:
+        with self._cv:
+            self._cv.wait_for(lambda: self._outcome is not None, timeout=timeout_s)
+            if self._outcome is None:
+                stage = "controller" if self._trajectory_id else "planner"
+                self._outcome = Outcome(False, "timeout", f"no result within {timeout_s:g} s (waiting on the "
+                                        f"{stage})", self._trajectory_id, self._plan.get("duration_s"), self._sent_at,
+                                        self._started_at, None, dict(self._plan))
+            return self._outcome
+
+
+def new_command_id() -> str:
+    return f"send-{uuid.uuid4().hex[:12]}"

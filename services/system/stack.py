@@ -1,0 +1,160 @@
+"""The whole system on one machine: four service processes, started, watched and stopped together.
+
+`Stack` starts model_server, sim_robot, rt_controller and planner as separate
+processes (`python -m services.<name>.main`), each a Zenoh peer on the
+embedded loopback mesh (no router), with its stderr in a log file. It waits
+until every liveliness token `curvvae/alive/<service>` is up, and stops
+everything - planner first, the model server last - on `stop()`, or when
+one service dies (`watch()` says which and why).
+
+`port_offset` moves every mesh port (and the metrics ports) so a second stack,
+a test or the demo never meets a stack that is already running.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+
+from curvvae_proto.keys import KEYS, Keys
+from services.runtime.config import EMBEDDED_PORTS, ServiceSettings, ZenohSettings
+from services.runtime.session import open_session
+
+SERVICES = ("model_server", "sim_robot", "rt_controller", "planner")  # start order; stopped in reverse
+METRICS_BASE_PORT = 9460  # + 1..4 in SERVICES order: what deploy/prometheus scrapes on one host
+
+
+class StackError(RuntimeError):
+    pass
+
+
+def metrics_ports(base: int) -> dict[str, int]:
+    """Metrics port per service for a base port (0: each picks a free one)."""
+    return {name: (base + i + 1 if base else 0) for i, name in enumerate(SERVICES)}
+
+
+def free_offset(candidates: Sequence[int] = range(100, 20000, 97)) -> int:
+    """A port offset whose mesh ports (and metrics ports) are all free on loopback now."""
+    for off in candidates:
+        ports = [p + off for p in EMBEDDED_PORTS.values()] + [METRICS_BASE_PORT + off + i for i in range(5)]
+        if all(_port_free(p) for p in ports):
+            return off
+    raise StackError("no free port offset for a private stack")
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+class Stack:
+    def __init__(self, *, port_offset: int = 0, metrics_base_port: int = METRICS_BASE_PORT,
+                 args: Mapping[str, Sequence[str]] | None = None, log_dir: str | os.PathLike = ".",
+                 log_level: str = "info", keys: Keys = KEYS, env: Mapping[str, str] | None = None):
+        self.port_offset, self.keys = port_offset, keys
+        self.metrics = metrics_ports(metrics_base_port + port_offset if metrics_base_port else 0)
+        self.args = {name: list((args or {}).get(name, ())) for name in SERVICES}
+        self.log_dir = Path(log_dir)
+        self.log_level = log_level
+        self.env = dict(os.environ if env is None else env)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs: dict[str, object] = {}
+
+    # --- the client side -----------------------------------------------------------------------
+
+    def zenoh(self) -> ZenohSettings:
+        """Settings for a client process (CLI, tests, demo) joining this stack's mesh."""
+        return ZenohSettings(embedded_port_offset=self.port_offset)
+
+    @contextlib.contextmanager
+    def session(self, name: str = "cli") -> Iterator:
+        with open_session(ServiceSettings(name=name, zenoh=self.zenoh())) as s:
+            yield s
+
+    def log_path(self, name: str) -> Path:
+        return self.log_dir / f"{name}.log"
+
+    # --- life ------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        env = {k: v for k, v in self.env.items() if not k.startswith(("NOTIFY_", "WATCHDOG_"))}
+        env["PYTHONUNBUFFERED"] = "1"
+        for name in SERVICES:
+            cmd = [sys.executable, "-m", f"services.{name}.main", "--zenoh-embedded-port-offset",
+                   str(self.port_offset), "--metrics-port", str(self.metrics[name]), "--log-level", self.log_level,
+                   *self.args[name]]
+            log = open(self.log_path(name), "w")
+            self._logs[name] = log
+            self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                                start_new_session=True)  # Ctrl-C reaches only `up`, which stops us
+
+    def wait_ready(self, session, timeout_s: float = 60.0) -> None:
+        """Block until every service's liveliness token is up; StackError if one dies or time runs out."""
+        deadline = time.monotonic() + timeout_s
+        missing = set(SERVICES)
+        while missing:
+            died = self.dead()
+            if died:
+                raise StackError(self.death_report(died))
+            for reply in session.liveliness().get(self.keys.alive_all, timeout=0.5):
+                if reply.ok is not None:
+                    with contextlib.suppress(Exception):
+                        missing.discard(self.keys.service_name(str(reply.ok.key_expr)))
+            if missing and time.monotonic() > deadline:
+                raise StackError(f"not up within {timeout_s:g} s: {', '.join(sorted(missing))} "
+                                 f"(logs in {self.log_dir})")
+            if missing:
+                time.sleep(0.1)
+
+    def dead(self) -> str | None:
+        """The first service whose process has exited, if any."""
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                return name
+        return None
+
+    def death_report(self, name: str) -> str:
+        code = self.procs[name].returncode
+        tail = ""
+        with contextlib.suppress(OSError):
+            tail = "".join(self.log_path(name).read_text(errors="replace").splitlines(True)[-15:])
+        return f"{name} exited with code {code}; last lines of {self.log_path(name)}:\n{tail}"
+
+    def stop(self, timeout_s: float = 10.0) -> dict[str, int | None]:
+        """SIGTERM in reverse start order, SIGKILL what is left after `timeout_s`; exit codes by service."""
+        for name in reversed(SERVICES):
+            p = self.procs.get(name)
+            if p is not None and p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.send_signal(signal.SIGTERM)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(timeout=timeout_s / len(SERVICES))
+        deadline = time.monotonic() + timeout_s
+        for p in self.procs.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        for log in self._logs.values():
+            log.close()
+        return {name: p.returncode for name, p in self.procs.items()}
+
+    def __enter__(self) -> Stack:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
