@@ -5,10 +5,16 @@
   curvvae train --data clean.npz --model curvvae|betavae|pca [...] -o ARTIFACT_DIR
   curvvae evaluate ARTIFACT --data clean.npz
   curvvae pipeline [--out runs/pipeline]        synthesise -> clean -> train -> evaluate
+  curvvae plot latents ARTIFACT [--out PNG]      Fig. 5: the fork's start pose as each latent is swept
+  curvvae analyse latents ARTIFACT... [--data clean.npz [--truth truth.json]]
+                                                 rotation axis/angle per latent; latent/style correlations
+  curvvae latent-search ARTIFACT --tilt 30 45 60 [--store]
+                                                 latents whose start pose tilts the prongs that far
 
 Every command accepts --json and then prints a one-line JSON summary last.
 Bad input exits 2 with `error: <what was wrong>` on stderr and no traceback;
-nothing is written unless the whole step succeeded.
+nothing is written unless the whole step succeeded. `latent-search` exits 1
+when a target tilt cannot be reached (the others are still reported).
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from curvvae.fit import fit, save_fit
 from curvvae.train import TrainConfig
 
 EXIT_USAGE = 2
+EXIT_UNREACHED = 1  # latent-search: a target tilt the model cannot reach
 USER_ERRORS = (DataError, ArtifactError, ValueError, OSError, FloatingPointError)
 
 
@@ -106,7 +113,52 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--quiet", action="store_true")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=run_pipeline)
+    _add_latent_commands(sub)
     return parser
+
+
+def _add_latent_commands(sub) -> None:
+    """plot latents, analyse latents, latent-search: what the latents mean, and which one to execute."""
+    plot = sub.add_parser("plot", help="figures of an artifact").add_subparsers(dest="figure", required=True)
+    pl = plot.add_parser("latents", help="Fig. 5: the fork's start pose as each latent is swept (PNG)")
+    pl.add_argument("artifact", type=Path)
+    pl.add_argument("--out", type=Path, default=None, help="PNG to write (default latents_<family>.png)")
+    pl.add_argument("--range", type=float, default=3.0, dest="latent_range",
+                    help="sweep each latent over its training mean +- this many latent units (default 3)")
+    pl.add_argument("--steps", type=int, default=7, help="forks per panel (default 7)")
+    pl.add_argument("--delta", type=float, default=1.0, help="half-width for the rotation in the titles")
+    pl.add_argument("--json", action="store_true")
+    pl.set_defaults(func=run_plot_latents)
+
+    analyse = sub.add_parser("analyse", help="numbers about an artifact").add_subparsers(dest="what", required=True)
+    an = analyse.add_parser("latents", help="per latent: the start-pose rotation it makes; with --data: "
+                                            "correlation of latents with the true synthetic styles")
+    an.add_argument("artifacts", type=Path, nargs="+", help="one or more artifacts, compared side by side")
+    an.add_argument("--data", type=Path, default=None, help="clean demonstrations (.npz) for the correlations")
+    an.add_argument("--truth", type=Path, default=None,
+                    help="the synthetic raw set's truth.json (default: the styles stored in --data by cleaning)")
+    an.add_argument("--delta", type=float, default=1.0,
+                    help="rotation between the training mean -+ delta along each latent (default 1)")
+    an.add_argument("--json", action="store_true")
+    an.set_defaults(func=run_analyse_latents)
+
+    ls = sub.add_parser("latent-search", help="latents whose start pose puts the prongs T degrees off vertical "
+                                              "(same approach direction, prongs level)")
+    ls.add_argument("artifact", type=Path)
+    ls.add_argument("--tilt", type=float, nargs="+", required=True, metavar="DEG", help="target tilts, degrees")
+    ls.add_argument("--tilt-tol", type=float, default=1.0, help="allowed tilt error, degrees (default 1)")
+    ls.add_argument("--azimuth-tol", type=float, default=5.0,
+                    help="allowed change of approach direction from the reference, degrees (default 5)")
+    ls.add_argument("--level-tol", type=float, default=2.0, help="allowed prong-line slope, degrees (default 2)")
+    ls.add_argument("--bound", type=float, default=3.0, help="search |z_i| <= bound (default 3)")
+    ls.add_argument("--reference", type=float, nargs="+", default=None, metavar="Z",
+                    help="latent whose approach direction to keep (default: the training latents' mean)")
+    ls.add_argument("--prong-axis", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                    help="fork-frame axis the prongs spread along (default: the one the model keeps level)")
+    ls.add_argument("--store", action="store_true",
+                    help="write the latents into the artifact's model.json (tilt_latents), only if all are reached")
+    ls.add_argument("--json", action="store_true")
+    ls.set_defaults(func=run_latent_search)
 
 
 def _train_config(args) -> TrainConfig:
@@ -265,6 +317,122 @@ def run_pipeline(args) -> int:
                            "seconds": r.seconds, "artifact": str(p)} for f, r, p in rows},
             "figure": str(figure), "seconds": seconds}))
     return 0
+
+
+def run_plot_latents(args) -> int:
+    from curvvae.interpret import latent_rotations
+    from curvvae.plots import latent_sweep
+
+    try:
+        model = artifact.load(args.artifact)
+        out = args.out or Path(f"latents_{model.family}.png")
+        rotations = latent_rotations(model, args.delta)
+        path = latent_sweep(model, out, args.latent_range, args.steps, rotations)
+    except USER_ERRORS as e:
+        return _error(e)
+    print(f"wrote {path}")
+    if args.json:
+        print(json.dumps({"artifact": str(args.artifact), "figure": str(path), "range": args.latent_range,
+                          "rotations": [r.to_dict() for r in rotations]}))
+    return 0
+
+
+def run_analyse_latents(args) -> int:
+    """Per artifact the rotation of each latent; with --data the latent/style correlation tables side by side."""
+    from curvvae.data.clean import TRUTH_FILE
+    from curvvae.interpret import STYLE_FACTORS, STYLE_MEANINGS, demo_styles, latent_rotations, style_correlation
+
+    if args.truth is not None and args.data is None:
+        return _error("--truth needs --data (the demonstrations whose styles it holds)")
+    try:
+        models = [(str(p), artifact.load(p)) for p in args.artifacts]
+        rotations = {name: latent_rotations(m, args.delta) for name, m in models}
+        tables = {}
+        if args.data is not None:
+            demos = DemoSet.load(args.data)
+            truth = None
+            if args.truth is not None:
+                truth_path = args.truth / TRUTH_FILE if args.truth.is_dir() else args.truth
+                try:
+                    truth = json.loads(truth_path.read_text())
+                except json.JSONDecodeError as e:
+                    raise DataError(f"{truth_path}: not valid JSON ({e})") from None
+            styles = demo_styles(demos, truth)
+            tables = {name: style_correlation(m, demos, styles) for name, m in models}
+    except USER_ERRORS as e:
+        return _error(e)
+    for name, m in models:
+        print(f"{name} ({m.family}): start-pose rotation from the training mean -{args.delta:g} to +{args.delta:g}")
+        print(f"  {'latent':<7}{'angle':>7}  {'axis (world x, y, z)':<24}{'nearest':<15}{'off':>5}"
+              f"{'tilt':>14}{'azimuth':>16}{'prong line':>16}")
+        for r in rotations[name]:
+            axis = " ".join(f"{v:+.2f}" for v in r.axis)
+            print(f"  z{r.latent + 1:<6}{r.angle_deg:>6.1f}°  [{axis}]{'':<6}{r.nearest_axis:<15}{r.off_axis_deg:>4.0f}°"
+                  f"{r.tilt_deg[0]:>7.1f}→{r.tilt_deg[1]:<5.1f}{r.azimuth_deg[0]:>+8.1f}→{r.azimuth_deg[1]:<+6.1f}"
+                  f"{r.prong_line_deg[0]:>+8.1f}→{r.prong_line_deg[1]:<+6.1f}")
+    if tables:
+        print("correlation (Pearson r) of each latent with the generator's true style factors, noiseless embedding of "
+              "the training demonstrations:")
+        for f in STYLE_FACTORS:
+            print(f"  {f}: {STYLE_MEANINGS[f]}")
+        width = 7 * len(STYLE_FACTORS) + 3
+        names = [name for name, _ in models]
+        heads = [f"{m.family} ({tables[n].which} {tables[n].n})" for n, m in models]
+        print("        " + "".join(f"{h[:width - 1]:<{width}}" for h in heads))
+        print("        " + "".join("".join(f"{f:>7}" for f in STYLE_FACTORS) + "   " for _ in names))
+        for i in range(max(m.latent_dim for _, m in models)):
+            cells = []
+            for n, m in models:
+                row = tables[n].corr[i] if i < m.latent_dim else None
+                cells.append("".join(f"{v:>+7.2f}" for v in row) + "   " if row else " " * width)
+            print(f"  z{i + 1:<5}" + "".join(cells))
+        print("  R²    " + "".join("".join(f"{v:>7.3f}" for v in tables[n].r2) + "   " for n in names)
+              + " (each factor regressed on all latents)")
+    if args.json:
+        print(json.dumps({"models": [{"artifact": name, "family": m.family,
+                                      "rotations": [r.to_dict() for r in rotations[name]],
+                                      "correlation": tables[name].to_dict() if name in tables else None}
+                                     for name, m in models], "delta": args.delta}))
+    return 0
+
+
+def run_latent_search(args) -> int:
+    from curvvae import latent_search
+    from curvvae.latent_search import LatentSearchError, SearchConfig, search_tilts
+
+    try:
+        model = artifact.load(args.artifact)
+        cfg = SearchConfig(tilt_tol_deg=args.tilt_tol, azimuth_tol_deg=args.azimuth_tol, level_tol_deg=args.level_tol,
+                           bound=args.bound, reference_latent=tuple(args.reference) if args.reference else None,
+                           prong_axis_fork=tuple(args.prong_axis) if args.prong_axis else None)
+        result = search_tilts(model, args.tilt, cfg)
+    except (LatentSearchError, *USER_ERRORS) as e:
+        return _error(e)
+    axis = " ".join(f"{v:+.3f}" for v in result.prong_axis_fork)
+    print(f"{model.family}: reference latent {[round(v, 3) for v in result.reference_latent]} approaches from "
+          f"azimuth {result.reference_azimuth_deg:+.1f}°; prong line along fork-frame [{axis}]; "
+          f"box |z_i| <= {cfg.bound:g}; {result.seconds:.2f} s")
+    print(f"  {'target':>7}{'tilt':>9}{'error':>8}{'azimuth err':>13}{'prong line':>12}{'Mahalanobis':>13}  latent")
+    for r in result.results:
+        latent = "(" + ", ".join(f"{v:+.3f}" for v in r.latent) + ")"
+        print(f"  {r.target_tilt_deg:>6g}°{r.tilt_deg:>8.2f}°{r.tilt_error_deg:>+8.2f}°{r.azimuth_error_deg:>+12.2f}°"
+              f"{r.prong_line_deg:>+11.2f}°{r.mahalanobis:>13.2f}  {latent}{'' if r.reached else '  NOT REACHED'}")
+    stored = False
+    code = 0
+    if result.all_reached and args.store:
+        try:
+            latent_search.store(args.artifact, result)
+        except (LatentSearchError, *USER_ERRORS) as e:
+            return _error(e)
+        stored = True
+        print(f"stored tilt_latents {sorted(latent_search.tilt_key(t) for t in args.tilt)} in "
+              f"{args.artifact}/{artifact.META}")
+    for r in result.unreached():
+        print(f"error: {r.note}" + (" (nothing stored)" if args.store else ""), file=sys.stderr)
+        code = EXIT_UNREACHED
+    if args.json:
+        print(json.dumps({"artifact": str(args.artifact), **result.to_dict(), "stored": stored}))
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -40,6 +40,21 @@ def add_system_commands(sub) -> None:
     send.add_argument("--port-offset", type=int, default=0, help="the stack's port offset (see `up`)")
     send.set_defaults(func=run_send)
 
+    demo = sub.add_parser("demo", help="start the system, execute the 30/45/60 degree latents, measure, plot, stop")
+    demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="table, plots, snapshots and logs")
+    demo.add_argument("--model", default="curvvae", help="served model whose stored tilt latents to execute")
+    demo.add_argument("--models-dir", type=Path, default=None, help="artifact folder (default: the shipped models)")
+    demo.add_argument("--tilts", type=float, nargs="+", default=[30.0, 45.0, 60.0], help="start tilts (deg)")
+    demo.add_argument("--timeout", type=float, default=90.0, help="seconds allowed for start-up and each execution")
+    demo.add_argument("--json", action="store_true")
+    demo.set_defaults(func=run_demo)
+
+
+def run_demo(args) -> int:
+    from .demo import run_demo as run
+
+    return run(args)
+
 
 def _error(message: str) -> int:
     print(f"error: {message}", file=sys.stderr)

@@ -84,6 +84,22 @@ class Execution:
     def mark_sent(self) -> None:
         self._sent_at = time.monotonic()
 
+    @property
+    def trajectory_id(self) -> str:
+        """The controller trajectory this command became ('' until the planner says)."""
+        return self._trajectory_id
+
+    @property
+    def plan(self) -> dict:
+        """The planner's report for it (the accept event's details)."""
+        return dict(self._plan)
+
+    def wait_for_trajectory(self, timeout_s: float) -> str:
+        """Block until the planner has sent the trajectory (its id) or refused / timed out ('')."""
+        with self._cv:
+            self._cv.wait_for(lambda: self._trajectory_id or self._outcome is not None, timeout=timeout_s)
+            return self._trajectory_id
+
     def _finish(self, ok: bool, stage: str, message: str) -> None:
         with self._cv:
             if self._outcome is None:
@@ -102,6 +118,7 @@ class Execution:
             if ev.code == "trajectory_sent":
                 with self._cv:
                     self._trajectory_id, self._plan = str(d.get("trajectory_id", "")), dict(d)
+                    self._cv.notify_all()
             elif ev.level != "info":
                 self._finish(False, "planner", f"{ev.code}: {ev.message}")
         elif ev.service != "planner" and self._trajectory_id and d.get("trajectory_id") == self._trajectory_id \
