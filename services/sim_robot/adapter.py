@@ -1,0 +1,129 @@
+"""The sim robot's Zenoh side: efforts in, states out, snapshots on request.
+
+  <prefix>/robot/effort    subscriber   RobotEffort -> core.EffortInbox (validated here, in Zenoh's thread)
+  <prefix>/robot/state     publisher    RobotState from the physics loop (express, real-time priority)
+  <prefix>/robot/snapshot  queryable    SnapshotRequest or no payload -> Snapshot / ErrorReply
+                                        (the arm as in the last published state, rendered in a child process)
+
+A refused effort (garbage bytes, wrong schema, NaN, wrong length) changes
+nothing: it never reaches the inbox, so the previous effort stays in force (free
+mode) or no step is taken (lockstep). It is counted by reason, and reported as a
+reject event at most once per second per reason with the count so far, so a
+500 Hz stream of garbage cannot flood the event stream. Callbacks never raise.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import zenoh
+
+from curvvae_proto.codec import ProtoError
+from curvvae_proto.keys import KEYS, Keys
+from curvvae_proto.messages import ErrorReply, RobotEffort, RobotState, Snapshot, SnapshotRequest
+
+from .core import EffortInbox, EventThrottle, SnapshotRenderer, reject_reason
+from .metrics import SimRobotMetrics
+
+log = logging.getLogger(__name__)
+
+
+class SimRobotAdapter:
+    def __init__(self, session: Any, inbox: EffortInbox, renderer: SnapshotRenderer, events: Any,
+                 metrics: SimRobotMetrics, keys: Keys = KEYS) -> None:
+        self.inbox, self.renderer, self.events, self.metrics, self.keys = inbox, renderer, events, metrics, keys
+        self._throttle = EventThrottle(1.0)
+        self._bad = {}  # (key, reason) -> labelled counter child, looked up once
+        self._last_state: RobotState | None = None
+        self._declared: list[Any] = []
+        self._state_pub = self._declare(session.declare_publisher(
+            keys.robot_state, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME,
+            express=True))
+        self._declare(session.declare_subscriber(keys.robot_effort, self._on_effort))
+        self._declare(session.declare_queryable(keys.robot_snapshot, self._on_snapshot))
+
+    def _declare(self, entity: Any) -> Any:
+        self._declared.append(entity)
+        return entity
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception as e:  # the session may already be closing
+                log.debug("undeclare failed: %s", e)
+        self._declared = []
+
+    # -- out
+
+    def publish_state(self, msg: RobotState) -> None:
+        """The physics loop's publish callable."""
+        self._state_pub.put(msg.encode())
+        self._last_state = msg
+
+    # -- in
+
+    def _on_effort(self, sample: Any) -> None:
+        try:
+            effort = RobotEffort.decode(sample.payload.to_bytes())
+        except ProtoError as e:
+            self._refused(self.keys.robot_effort, e, "RobotEffort refused, nothing applied")
+            return
+        except Exception as e:  # a bug must not kill Zenoh's thread; still nothing applied
+            log.exception("effort handling failed")
+            self.events.fault("internal_error", f"effort on {self.keys.robot_effort} not handled: "
+                              f"{type(e).__name__}: {e}")
+            return
+        self.inbox.put(effort.tau_nm, effort.seq)
+        self.metrics.efforts.inc()
+
+    def _refused(self, key: str, error: ProtoError, what: str) -> None:
+        reason = reject_reason(error)
+        counter = self._bad.get((key, reason))
+        if counter is None:
+            counter = self._bad[key, reason] = self.metrics.bad_messages.labels(key, reason)
+        counter.inc()
+        n = self._throttle((key, reason))
+        if n is not None:  # at most one event per second per (key, reason), with the count so far
+            self.events.reject("bad_message", f"{what} ({n} so far on {key} for {reason!r}): {error}",
+                               key=key, reason=reason, count=n)
+
+    def _on_snapshot(self, query: Any) -> None:
+        key = self.keys.robot_snapshot
+        t0 = time.perf_counter()
+        outcome = "ok"
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            if payload:
+                request = SnapshotRequest.decode(payload)
+                width, height = request.width_px, request.height_px
+            else:
+                width, height = self.renderer.camera.width_px, self.renderer.camera.height_px
+            last = self._last_state
+            if last is None:
+                raise RuntimeError("no state published yet")
+            png = self.renderer.render(last.q_rad, width, height)  # exactly the pose of that state
+            reply = Snapshot(png=png, width_px=width, height_px=height, stamp_s=last.stamp_s, state_seq=last.seq)
+            query.reply(key, reply.encode())
+        except ProtoError as e:
+            outcome = "bad_request"
+            self._reply_err(query, "bad_request", f"snapshot query refused: {e}")
+            self._refused(key, e, "SnapshotRequest refused")
+        except Exception as e:  # answer, report, keep serving
+            outcome = "internal"
+            log.exception("snapshot failed")
+            self._reply_err(query, "internal", f"snapshot failed: {type(e).__name__}: {e}")
+            self.events.fault("internal_error", f"snapshot on {key} failed: {type(e).__name__}: {e}")
+        finally:
+            self.metrics.snapshots.labels(outcome).inc()
+            if outcome == "ok":
+                self.metrics.snapshot_time.observe(time.perf_counter() - t0)
+
+    @staticmethod
+    def _reply_err(query: Any, code: str, message: str) -> None:
+        try:
+            query.reply_err(ErrorReply(code=code, message=message[:4000]).encode())
+        except Exception as e:
+            log.warning("could not send the error reply: %s", e)

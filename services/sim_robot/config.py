@@ -1,0 +1,125 @@
+"""Settings of the sim robot (layered: defaults -> TOML [sim_robot] -> CURVVAE_* env -> flags).
+
+The scene is in the robot base frame (x forward, z up, metres). The arm stands on
+the table (top at z = 0); the home pose puts the fork tip about 0.5 m in front of
+the base at 0.25 m height, right above the plate with the banana slice at x = 0.5.
+
+This module only declares settings: no pybullet, no zenoh.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Literal
+
+from curvvae.robot.gen3 import GEN3_LIMITS, HOME_Q_RAD, JOINT_NAMES
+from services.runtime.config import ServiceSettings, setting
+from services.runtime.robot import RobotSettings
+
+
+def _n(n: int):
+    def check(values: tuple[float, ...]) -> str | None:
+        if len(values) != n:
+            return f"expected {n} numbers, got {len(values)}"
+        if not all(math.isfinite(v) for v in values):
+            return "expected finite numbers"
+        return None
+    return check
+
+
+def _positive(n: int):
+    count = _n(n)
+
+    def check(values: tuple[float, ...]) -> str | None:
+        return count(values) or (None if all(v > 0 for v in values) else "expected positive numbers")
+    return check
+
+
+def _joint_angles(q: tuple[float, ...]) -> str | None:
+    reason = _n(len(JOINT_NAMES))(q)
+    if reason:
+        return reason
+    for name, v, lo, hi in zip(JOINT_NAMES, q, GEN3_LIMITS.position_lo_rad, GEN3_LIMITS.position_hi_rad):
+        if not lo <= v <= hi:
+            return f"{name} = {v} rad is outside its limits [{lo}, {hi}]"
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneSettings:
+    """Static obstacles in front of the arm (primitive shapes; they stop the arm and show up as contacts)."""
+
+    table_xyz_m: tuple[float, ...] = setting((0.3, 0.0, 0.0), help="centre of the table's top surface (m); the "
+                                             "arm's base stands on it (a fixed base never collides with static bodies)",
+                                             check=_n(3))
+    table_size_m: tuple[float, ...] = setting((1.2, 1.0, 0.04), help="table length (x), width (y), thickness (m)",
+                                              check=_positive(3))
+    plate_xyz_m: tuple[float, ...] = setting((0.5, 0.0, 0.0), help="centre of the plate's underside (m)", check=_n(3))
+    plate_radius_m: float = setting(0.11, help="plate radius (m)", min=0.005, max=1.0)
+    plate_height_m: float = setting(0.015, help="plate thickness (m)", min=0.001, max=0.2)
+    banana_xyz_m: tuple[float, ...] = setting((0.5, 0.0, 0.015), help="centre of the banana slice's underside (m)",
+                                              check=_n(3))
+    banana_radius_m: float = setting(0.016, help="banana slice radius (m)", min=0.002, max=0.2)
+    banana_height_m: float = setting(0.012, help="banana slice thickness (m)", min=0.001, max=0.2)
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraSettings:
+    """The snapshot camera: an orbit around a target point, rendered headless (pybullet's tiny renderer)."""
+
+    width_px: int = setting(320, help="snapshot width when a query asks for no size", min=16, max=1920)
+    height_px: int = setting(240, help="snapshot height when a query asks for no size", min=16, max=1080)
+    target_m: tuple[float, ...] = setting((0.3, 0.0, 0.2), help="point the camera looks at (m)", check=_n(3))
+    distance_m: float = setting(1.5, help="camera distance from the target (m)", min=0.1, max=20.0)
+    yaw_deg: float = setting(50.0, help="camera yaw about the vertical (deg)", min=-360.0, max=360.0)
+    pitch_deg: float = setting(-25.0, help="camera pitch (deg, negative looks down)", min=-89.0, max=89.0)
+    fov_deg: float = setting(55.0, help="vertical field of view (deg)", min=5.0, max=150.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimRobotSettings(ServiceSettings):
+    """curvvae-sim-robot: a pybullet Kinova Gen3 that takes joint efforts and publishes joint state."""
+
+    name: str = setting("sim_robot", help="service name: liveliness key, event key and metric prefix")
+    mode: Literal["free", "lockstep"] = setting(
+        "free", help="free: real time at physics_hz, applying the latest effort like the hardware; "
+        "lockstep: each effort message advances physics_hz/state_hz steps, then one state is published "
+        "(deterministic, as fast as the messages come)")
+    physics_hz: int = setting(1000, help="physics steps per simulated second (fixed time step)", min=100, max=10000)
+    state_hz: int = setting(500, help="RobotState messages per simulated second; must divide physics_hz",
+                            min=1, max=10000)
+    effort_timeout_s: float = setting(
+        0.05, help="free mode: with no effort for this long the brake holds the joints where they are "
+        "(like the Gen3's safety stop) until efforts arrive again", min=0.001, max=60.0)
+    republish_s: float = setting(
+        0.05, help="lockstep: while no effort comes, re-send the latest state (same seq, same stamp) this often",
+        min=0.005, max=10.0)
+    spin_us: int = setting(150, help="free mode: busy-wait this long before each step's deadline instead of "
+                           "sleeping (sleep wake-up jitter is ~50-100 µs)", min=0, max=5000)
+    initial_q_rad: tuple[float, ...] = setting(HOME_Q_RAD, help="joint angles at start (rad, joint_1..joint_7)",
+                                               check=_joint_angles)
+    joint_damping_nm_s_rad: float = setting(
+        0.05, help="viscous damping in every joint (N·m·s/rad), a stand-in for the gearboxes' losses; "
+        "applied explicitly by pybullet, so values above ~0.5 make the light wrist joints unstable at 1 kHz",
+        min=0.0, max=0.5)
+    brake_torque_scale: float = setting(
+        4.0, help="the brake holds with up to this many times each joint's effort limit (brakes outhold motors)",
+        min=1.0, max=100.0)
+    record_path: Path | None = setting(None, help="write the run (t, q, dq, tau, tip pose at state rate) to this "
+                                       ".npz file at shutdown")
+    record_max_s: float = setting(600.0, help="stop recording after this much simulated time (bounds memory: "
+                                  "~230 B per state)", min=0.0, max=86400.0)
+    scene: SceneSettings = setting(default_factory=SceneSettings, help="table, plate and banana slice")
+    camera: CameraSettings = setting(default_factory=CameraSettings, help="snapshot camera")
+    robot: RobotSettings = setting(default_factory=RobotSettings, help="the arm's description (fork mount)")
+
+    def __post_init__(self) -> None:
+        if self.physics_hz % self.state_hz:
+            raise ValueError(f"state_hz {self.state_hz} must divide physics_hz {self.physics_hz} "
+                             "(a whole number of physics steps per state)")
+
+    @property
+    def steps_per_state(self) -> int:
+        return self.physics_hz // self.state_hz
