@@ -606,18 +606,20 @@ class LoopStats:
 
 
 class _RealTimeFactor:
-    """Simulated seconds per wall second, over windows of about `window_s`."""
+    """Simulated seconds per wall second over the current window (0.1 s to `window_s` long)."""
 
-    def __init__(self, stats: LoopStats, window_s: float = 1.0) -> None:
-        self.stats, self.window_s = stats, window_s
+    def __init__(self, stats: LoopStats, window_s: float = 1.0, min_window_s: float = 0.1) -> None:
+        self.stats, self.window_s, self.min_window_s = stats, window_s, min_window_s
         self._wall0 = time.monotonic()
         self._sim0 = 0.0
 
     def update(self, now: float, sim_time_s: float) -> None:
         self.stats.sim_time_s = sim_time_s
-        if now - self._wall0 >= self.window_s:
-            self.stats.real_time_factor = (sim_time_s - self._sim0) / (now - self._wall0)
-            self._wall0, self._sim0 = now, sim_time_s
+        elapsed = now - self._wall0
+        if elapsed >= self.min_window_s:
+            self.stats.real_time_factor = (sim_time_s - self._sim0) / elapsed
+            if elapsed >= self.window_s:
+                self._wall0, self._sim0 = now, sim_time_s
 
 
 class _Runner:
@@ -632,7 +634,7 @@ class _Runner:
         self.recorder = recorder
         self.events = events
         self.seq = 0  # of the next new state
-        self._rtf = _RealTimeFactor(self.stats)
+        self._rtf = _RealTimeFactor(self.stats)  # restarted when a loop starts
         self._throttle = EventThrottle()
 
     def _timed_step(self, tau: np.ndarray | None) -> bool:
@@ -670,6 +672,7 @@ class LockstepRunner(_Runner):
         self.republish_s = republish_s
 
     def run(self, stop: threading.Event) -> None:
+        self._rtf = _RealTimeFactor(self.stats)
         last = self._publish_new(self.arm.sim_time_s)
         while not stop.is_set():
             now = time.monotonic()
@@ -706,6 +709,7 @@ class FreeRunner(_Runner):
         log.info("free running at %.0f Hz; holding the initial pose until the first effort", 1.0 / dt)
         self._publish_new(time.monotonic())
         start = time.monotonic()
+        self._rtf = _RealTimeFactor(self.stats)
         k = 1  # index of the next step on the schedule: its deadline is start + k * dt
         while not stop.is_set():
             deadline = start + k * dt
