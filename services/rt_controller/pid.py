@@ -1,0 +1,151 @@
+"""Per-joint PID with gravity feed-forward, scaled by the joint-space inertia, for the 500 Hz tick.
+
+Each joint has its own PID on its own error; its output is a joint
+*acceleration*, which the arm's joint-space inertia M(q) turns into efforts:
+
+    u   = Kp·e + I + Kd·(ff·dq_ref − dq)            (rad/s², one PID per joint)
+    I  += Ki·e·dt                                   (clamped to ±i_limit)
+    tau = clip( g(q) + M(q)·u,  ±effort_limit )     (N·m, applied and published)
+    e   = q_ref − q
+
+Why M(q): the simulated Gen3 (like any rigid-body model without actuator
+inertia) is badly conditioned for independent torque loops. Joints 1, 3 and 5
+are nearly parallel at the home pose, so their joint-space inertia has strong
+off-diagonal terms (M[0,2] = 0.44 kg·m² against M[2,2] = 0.27) and modes as
+light as 0.007 kg·m²; the wrist's last joint is 0.0014 kg·m². Torque gains high
+enough for the heavy modes make the light ones unstable at 500 Hz, and gains
+stable for the light ones leave the heavy ones sluggish (measured: > 0.2 rad
+errors on the 64-waypoint test trajectory). Scaling the per-joint PID outputs
+by M(q) from Pinocchio gives every joint the same closed-loop dynamics at every
+pose, so one set of gains holds everywhere. `inertia=None` gives the textbook
+per-joint torque PID (identity inertia; gains are then in N·m units).
+
+- Derivative on measurement: the D term acts on the measured joint velocity
+  `dq`, never on a differentiated reference, so reference steps (a new segment
+  starting from the measured angles, a new hold pose) never kick. `ff·dq_ref`
+  is a velocity feed-forward of the reference's known slope (`ff` = 1 by
+  default): without it the damping would drag every moving joint behind its
+  reference by Kd·v/Kp.
+- Anti-windup by clamping: the integral is bounded by `i_limit`, and where a
+  joint's effort is clipped at its limit the integral of that joint is not
+  moved further in the direction that pushes into the limit (conditional
+  integration).
+- Bumpless re-basing: when the reference jumps by Δ (the paper's re-basing onto
+  the measured angles, a preemption, a new hold pose), `rebase(Δ)` moves −Kp·Δ
+  into the integral so the commanded effort does not step.
+
+Never allocates in `update` (preallocated buffers, numpy `out=`), never raises
+in the loop, never imports zenoh.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["PidGains", "JointPid"]
+
+
+class PidGains:
+    """Per-joint gains and limits as float64 arrays (index i = joint_{i+1}); validated once, at load.
+
+    Units with an inertia: kp 1/s², ki 1/s³, kd 1/s, i_limit rad/s² (the PID's output is an
+    acceleration). Without one (`inertia=None` in `update`), multiply by N·m·s²/rad.
+    """
+
+    def __init__(self, kp, ki, kd, i_limit, effort_limit_nm, velocity_feedforward: float = 1.0) -> None:
+        arrays = {}
+        for name, values in (("kp", kp), ("ki", ki), ("kd", kd), ("i_limit", i_limit),
+                             ("effort_limit_nm", effort_limit_nm)):
+            a = np.array(values, dtype=np.float64).reshape(-1)
+            if not np.isfinite(a).all() or (a < 0).any():
+                bad = int(np.flatnonzero(~np.isfinite(a) | (a < 0))[0])
+                raise ValueError(f"PID {name} of joint_{bad + 1}: must be finite and >= 0, got {a[bad]!r}")
+            arrays[name] = a
+        lengths = {k: len(a) for k, a in arrays.items()}
+        if len(set(lengths.values())) != 1:
+            raise ValueError(f"PID gains and limits must all have one value per joint, got lengths {lengths}")
+        if not np.isfinite(velocity_feedforward) or not 0.0 <= velocity_feedforward <= 1.0:
+            raise ValueError(f"velocity_feedforward must be in [0, 1], got {velocity_feedforward!r}")
+        self.kp, self.ki, self.kd = arrays["kp"], arrays["ki"], arrays["kd"]
+        self.i_limit, self.effort_limit_nm = arrays["i_limit"], arrays["effort_limit_nm"]
+        self.velocity_feedforward = float(velocity_feedforward)
+        self.n_joints = len(self.kp)
+
+    @classmethod
+    def from_bandwidth(cls, bandwidth_rad_s, i_limit, effort_limit_nm, velocity_feedforward: float = 1.0):
+        """Gains that put each joint's three closed-loop poles at −ω: (s + ω)³ = s³ + 3ω s² + 3ω² s + ω³."""
+        w = np.asarray(bandwidth_rad_s, dtype=np.float64)
+        return cls(3 * w**2, w**3, 3 * w, i_limit, effort_limit_nm, velocity_feedforward)
+
+
+class JointPid:
+    """The controller's effort law; one instance per loop, state in preallocated arrays."""
+
+    def __init__(self, gains: PidGains) -> None:
+        self.gains = gains
+        n = gains.n_joints
+        self.integral = np.zeros(n)  # the I term (rad/s² with an inertia)
+        self.u = np.zeros(n)  # the PID's output before the inertia
+        self.raw_nm = np.zeros(n)  # g + M·u before clipping
+        self.saturated = np.zeros(n, dtype=bool)
+        self._a = np.zeros(n)
+        self._prev_i = np.zeros(n)
+        self._m = [np.zeros(n, dtype=bool) for _ in range(3)]
+        self._neg_limit = -gains.effort_limit_nm
+
+    def reset(self) -> None:
+        """Forget the integral (a fault, a fresh start)."""
+        self.integral.fill(0.0)
+
+    def rebase(self, jump_rad: np.ndarray) -> None:
+        """The reference jumped by `jump_rad`: keep Kp·e + I continuous across the jump."""
+        g = self.gains
+        np.multiply(g.kp, jump_rad, out=self._a)
+        np.subtract(self.integral, self._a, out=self.integral)
+        np.clip(self.integral, -g.i_limit, g.i_limit, out=self.integral)
+
+    def update(self, error_rad: np.ndarray, dq_ref_rad_s: np.ndarray, dq_rad_s: np.ndarray,
+               gravity_nm: np.ndarray, inertia: np.ndarray | None, dt_s: float,
+               tau_out: np.ndarray) -> np.ndarray:
+        """One step: write the clipped effort into `tau_out` and return it.
+
+        `inertia` is M(q) (n, n), or None for identity.
+        """
+        g = self.gains
+        np.copyto(self._prev_i, self.integral)
+        np.multiply(g.ki, error_rad, out=self._a)  # I += Ki * e * dt, clamped
+        self._a *= dt_s
+        self.integral += self._a
+        np.clip(self.integral, -g.i_limit, g.i_limit, out=self.integral)
+        self._output(error_rad, dq_ref_rad_s, dq_rad_s, gravity_nm, inertia)
+        # conditional integration: where the effort is clipped and the error pushes further into the limit,
+        # keep that joint's previous integral (then recompute the output with it)
+        hi, lo, tmp = self._m
+        np.greater(self.raw_nm, g.effort_limit_nm, out=hi)
+        np.greater(error_rad, 0.0, out=tmp)
+        np.logical_and(hi, tmp, out=hi)
+        np.less(self.raw_nm, self._neg_limit, out=lo)
+        np.less(error_rad, 0.0, out=tmp)
+        np.logical_and(lo, tmp, out=lo)
+        np.logical_or(hi, lo, out=hi)
+        if hi.any():
+            np.copyto(self.integral, self._prev_i, where=hi)
+            self._output(error_rad, dq_ref_rad_s, dq_rad_s, gravity_nm, inertia)
+        np.clip(self.raw_nm, self._neg_limit, g.effort_limit_nm, out=tau_out)
+        np.not_equal(tau_out, self.raw_nm, out=self.saturated)
+        return tau_out
+
+    def _output(self, error_rad, dq_ref_rad_s, dq_rad_s, gravity_nm, inertia) -> None:
+        g = self.gains
+        u, a = self.u, self._a
+        np.multiply(g.kp, error_rad, out=u)  # P
+        u += self.integral  # I
+        np.multiply(dq_ref_rad_s, g.velocity_feedforward, out=a)  # D on measurement + velocity feed-forward
+        np.subtract(a, dq_rad_s, out=a)
+        a *= g.kd
+        u += a
+        if inertia is None:
+            np.copyto(self.raw_nm, u)
+        else:
+            np.matmul(inertia, u, out=self.raw_nm)
+        self.raw_nm += gravity_nm

@@ -1,0 +1,89 @@
+"""Operating-system settings for the loop thread: SCHED_FIFO, CPU affinity, mlockall, gc, GIL hand-off.
+
+All optional and never required: each one that the OS refuses (no
+CAP_SYS_NICE / rtprio limit, a CPU that does not exist, RLIMIT_MEMLOCK) is
+returned as a warning line and the loop runs without it.
+
+- `sched_fifo(priority)` and `pin_cpus(cpus)` act on the *calling thread*
+  (Linux: pid 0 = this thread), so call them from the loop thread, after the
+  Zenoh session (and its threads) exist: Zenoh's own threads must not inherit
+  the realtime policy and starve everything else.
+- `lock_memory()` is process-wide (mlockall(MCL_CURRENT | MCL_FUTURE)): no page
+  fault in the loop.
+- `GcPause`: gc.freeze() what exists (it is never collected again, so a
+  collection never walks it) and gc.disable() while the loop runs. Process-
+  wide: other threads' cyclic garbage waits until the loop stops; the steady
+  state creates none.
+- `set_switch_interval(s)`: how long another Python thread may hold the GIL
+  before the waking loop thread gets it (CPython's default is 5 ms, more than
+  two periods).
+
+Never imports zenoh.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+import sys
+
+__all__ = ["sched_fifo", "pin_cpus", "lock_memory", "set_switch_interval", "GcPause"]
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+def sched_fifo(priority: int) -> str | None:
+    """SCHED_FIFO at `priority` (1..99) for the calling thread; a warning if refused, None if done."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError, ValueError) as e:
+        return (f"SCHED_FIFO priority {priority} refused ({getattr(e, 'strerror', None) or e}): running "
+                "without a realtime policy (grant CAP_SYS_NICE or an rtprio limit, e.g. LimitRTPRIO= in the unit)")
+    return None
+
+
+def pin_cpus(cpus: tuple[int, ...]) -> str | None:
+    """Run the calling thread on `cpus` only; a warning if refused."""
+    try:
+        os.sched_setaffinity(0, set(cpus))
+    except (OSError, AttributeError, ValueError) as e:
+        return f"CPU affinity {list(cpus)} refused ({getattr(e, 'strerror', None) or e}): running unpinned"
+    return None
+
+
+def lock_memory() -> str | None:
+    """mlockall(MCL_CURRENT | MCL_FUTURE); a warning if refused."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+            err = ctypes.get_errno()
+            return (f"mlockall refused ({os.strerror(err)}): memory may page (raise RLIMIT_MEMLOCK, e.g. "
+                    "LimitMEMLOCK=infinity in the unit)")
+    except (OSError, AttributeError) as e:
+        return f"mlockall unavailable ({e}): memory may page"
+    return None
+
+
+def set_switch_interval(seconds: float) -> float:
+    """Set CPython's GIL switch interval; returns the previous one."""
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(seconds)
+    return previous
+
+
+class GcPause:
+    """`with GcPause():` freeze what exists and keep the collector off; restored on exit."""
+
+    def __enter__(self) -> GcPause:
+        self._was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        gc.unfreeze()
+        if self._was_enabled:
+            gc.enable()
