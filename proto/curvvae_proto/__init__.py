@@ -10,8 +10,8 @@ from .keys import KEYS, Keys, check_name
 from .latent import parse_latent_command
 from .messages import (
     CONTROLLER_MODES, ERROR_CODES, EVENT_LEVELS, MESSAGES, N_JOINTS, ControllerState, ErrorReply, Event,
-    JointTrajectory, LatentCommand, ModelInfo, ModelList, PlanReply, RobotEffort, RobotState, Snapshot, SnapshotRequest,
-    TrajectoryReply, TrajectoryRequest,
+    JointTrajectory, LatentCommand, LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, PlanReply,
+    RobotEffort, RobotState, Snapshot, SnapshotRequest, TrajectoryReply, TrajectoryRequest,
 )
 
 __all__ = [
@@ -19,5 +19,5 @@ __all__ = [
     "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES", "MESSAGES",
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
     "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
-    "Snapshot", "PlanReply",
+    "Snapshot", "PlanReply", "LatentSearchRequest", "LatentSearchReply",
 ]

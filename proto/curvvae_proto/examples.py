@@ -10,8 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 from .messages import (
-    ControllerState, ErrorReply, Event, JointTrajectory, LatentCommand, ModelInfo, ModelList, PlanReply, RobotEffort,
-    RobotState, Snapshot, SnapshotRequest, TrajectoryReply, TrajectoryRequest,
+    ControllerState, ErrorReply, Event, JointTrajectory, LatentCommand, LatentSearchReply, LatentSearchRequest,
+    ModelInfo, ModelList, PlanReply, RobotEffort, RobotState, Snapshot, SnapshotRequest, TrajectoryReply,
+    TrajectoryRequest,
 )
 from .codec import Message
 
@@ -52,6 +53,16 @@ def message_examples() -> dict[str, Message]:
             {"name": "pca-pose", "family": "pca", "setting": "pose", "latent_dim": 2, "data_dim": 7,
              "default": False, "explained_variance": 0.875},
         ]),
+        "latent_search_request": LatentSearchRequest(
+            tilt_deg=[30.0, 45.0, 170.0], model="curvvae", tilt_tol_deg=0.5, azimuth_tol_deg=10.0, level_tol_deg=2.5,
+            latent_bound=2.5, reference_latent=[0.25, 0.0, -0.125], request_id="req-3"),
+        "latent_search_request_defaults": LatentSearchRequest(tilt_deg=[60.0]),
+        "latent_search_reply": LatentSearchReply(
+            model="curvvae", target_tilt_deg=[30.0, 170.0], reached=[True, False],
+            latents=[[-0.25, -0.125, -1.0], [2.5, 0.25, 2.5]], tilt_deg=[30.25, 85.5],
+            azimuth_error_deg=[0.0, -1.25], prong_line_deg=[0.125, -6.5], latent_mahalanobis=[1.5, 5.5],
+            notes=["", "tilt 170 deg is not reachable with |z_i| <= 2.5"], reference_azimuth_deg=-1.5,
+            prong_axis_fork=[0.6, -0.8, 0.0], request_id="req-3"),
         "error_reply": ErrorReply(code="unknown_model", message="no model 'foo'; known: curvvae, pca-pose",
                                   request_id="req-2"),
         "event": Event(service="planner", code="latent_rejected", level="warning",

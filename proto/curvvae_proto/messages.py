@@ -28,7 +28,7 @@ __all__ = [
     "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES",
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
     "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
-    "Snapshot", "PlanReply", "MESSAGES",
+    "Snapshot", "PlanReply", "LatentSearchRequest", "LatentSearchReply", "MESSAGES",
 ]
 
 N_JOINTS = 7  # Kinova Gen3, 7 DoF
@@ -106,6 +106,49 @@ class ModelList(Message):
         if len(defaults) > 1:
             self._fail("models", f"expected at most one default model, got {len(defaults)}",
                        f"[{defaults[1]}]['default']")
+
+
+@message
+class LatentSearchRequest(Message):
+    """client -> model server (``model/<model>/latent_search``): latents whose decoded start pose puts the
+    prongs ``tilt_deg`` off vertical, approaching from the reference latent's direction with the prongs level
+    (curvvae.latent_search). ``reference_latent`` empty: the training latents' mean."""
+
+    DIMS: ClassVar = {"K": (1, 16), "R": (0, 64)}
+    tilt_deg: np.ndarray = wire(Floats(("K",), lo=0.0, hi=180.0))  # (K,) targets, degrees off vertical
+    model: str = wire(MODEL_OR_DEFAULT, "")
+    tilt_tol_deg: float = wire(Float(0.0, 10.0, lo_open=True), 1.0)
+    azimuth_tol_deg: float = wire(Float(0.0, 180.0, lo_open=True), 5.0)
+    level_tol_deg: float = wire(Float(0.0, 90.0, lo_open=True), 2.0)
+    latent_bound: float = wire(Float(0.0, 100.0, lo_open=True), 3.0)  # search |z_i| <= latent_bound
+    reference_latent: np.ndarray = wire(Floats(("R",)), ())  # (R,): R = 0 or the model's latent size
+    request_id: str = wire(ID, "")
+
+
+@message
+class LatentSearchReply(Message):
+    """model server -> client: per target the latent found (the closest miss where ``reached`` is false,
+    ``notes`` saying why) and what its start pose achieves."""
+
+    DIMS: ClassVar = {"K": (1, 16), "L": (1, 64)}
+    model: str = wire(MODEL)
+    target_tilt_deg: np.ndarray = wire(Floats(("K",), lo=0.0, hi=180.0))  # (K,)
+    reached: list[bool] = wire(ListOf(Bool(), length="K"))
+    latents: np.ndarray = wire(Floats(("K", "L"), wire="bin"))  # (K, L)
+    tilt_deg: np.ndarray = wire(Floats(("K",), lo=0.0, hi=180.0))  # (K,) achieved
+    azimuth_error_deg: np.ndarray = wire(Floats(("K",), lo=-180.0, hi=180.0))  # (K,) vs the reference
+    prong_line_deg: np.ndarray = wire(Floats(("K",), lo=-90.0, hi=90.0))  # (K,) 0 = prongs level
+    latent_mahalanobis: np.ndarray = wire(Floats(("K",), lo=0.0))  # (K,) distance to the training latents
+    notes: list[str] = wire(ListOf(TEXT, length="K"))  # why a target was missed; "" where reached
+    reference_azimuth_deg: float = wire(Float(-180.0, 180.0))
+    prong_axis_fork: np.ndarray = wire(Floats((3,), unit_norm_tol=1e-6))  # the prong line, fork frame
+    request_id: str = wire(ID, "")
+
+    def _check_message(self) -> None:
+        for i, (ok, note) in enumerate(zip(self.reached, self.notes)):
+            if ok == bool(note):
+                self._fail("notes", "expected a note exactly where a target was not reached, got "
+                                    f"{note!r} for reached={ok}", f"[{i}]")
 
 
 @message
@@ -263,4 +306,5 @@ class PlanReply(Message):
 MESSAGES: dict[str, type[Message]] = {cls.__name__: cls for cls in (
     TrajectoryRequest, TrajectoryReply, ModelInfo, ModelList, ErrorReply, Event, LatentCommand,
     JointTrajectory, ControllerState, RobotEffort, RobotState, SnapshotRequest, Snapshot, PlanReply,
+    LatentSearchRequest, LatentSearchReply,
 )}

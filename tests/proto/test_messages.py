@@ -218,6 +218,23 @@ INVALID = [
     (*_rep("plan_reply", position_error_m=[-0.1, 0.0]), "position_error_m: expected values in [0, inf]"),
     (*_rep("plan_reply", n_approach=2), "n_approach: expected fewer than the 2 waypoints, got 2"),
     (*_rep("plan_reply", duration_s=0.0), "duration_s: expected a number in (0, inf]"),
+    # LatentSearchRequest, LatentSearchReply
+    (*_rep("latent_search_request", tilt_deg=[]), "tilt_deg: length K = 0 is outside 1..16"),
+    (*_rep("latent_search_request", tilt_deg=[30.0] * 17), "tilt_deg: length K = 17 is outside 1..16"),
+    (*_rep("latent_search_request", tilt_deg=[30.0, 190.0]), "tilt_deg: expected values in [0, 180], got 190.0 at [1]"),
+    (*_rep("latent_search_request", tilt_deg=[-5.0]), "tilt_deg: expected values in [0, 180], got -5.0 at [0]"),
+    (*_rep("latent_search_request", tilt_tol_deg=0.0), "tilt_tol_deg: expected a number in (0, 10], got 0.0"),
+    (*_rep("latent_search_request", latent_bound=-3.0), "latent_bound: expected a number in (0, 100], got -3.0"),
+    (*_rep("latent_search_request", reference_latent=[0.0, math.nan]), "reference_latent: expected a finite number, got nan at [1]"),
+    (*_rep("latent_search_reply", reached=[True]), "reached: length 1 does not match K = 2"),
+    (*_rep("latent_search_reply", reached=[True, 1]), "reached: expected a bool, got int 1 at [1]"),
+    (*_rep("latent_search_reply", latents=[[0.0, 0.0, 0.0]]), "latents: dimension 1 does not match K = 2 set by an earlier field (axis 0)"),
+    (*_rep("latent_search_reply", tilt_deg=[30.0, 181.0]), "tilt_deg: expected values in [0, 180], got 181.0 at [1]"),
+    (*_rep("latent_search_reply", prong_line_deg=[0.0, 95.0]), "prong_line_deg: expected values in [-90, 90], got 95.0 at [1]"),
+    (*_rep("latent_search_reply", latent_mahalanobis=[-1.0, 0.0]), "latent_mahalanobis: expected values in [0, inf], got -1.0 at [0]"),
+    (*_rep("latent_search_reply", notes=["", ""]), "notes: expected a note exactly where a target was not reached, got '' for reached=False at [1]"),
+    (*_rep("latent_search_reply", notes=["why", "x"]), "notes: expected a note exactly where a target was not reached, got 'why' for reached=True at [0]"),
+    (*_rep("latent_search_reply", prong_axis_fork=[1.0, 1.0, 0.0]), "prong_axis_fork: expected a unit vector"),
 ]
 
 
@@ -283,6 +300,8 @@ WIRE_INVALID = [
     ("trajectory_request", _set("latents", bin_array([[0.0, np.nan]])), "TrajectoryRequest.latents: expected a finite number, got nan at [0][1]"),
     ("latent_command", _set("duration_s", "6.4"), "LatentCommand.duration_s: expected a number, got str"),
     ("snapshot", _set("png", "not bin"), "Snapshot.png: expected msgpack bin, got str"),
+    ("latent_search_request", _set("tilt_deg", bin_array([30.0])), "LatentSearchRequest.tilt_deg: expected a msgpack array of numbers, got dict"),
+    ("latent_search_reply", _set("latents", [[0.0, 0.0, 0.0]] * 2), "LatentSearchReply.latents: expected a typed array map"),
 ]
 
 
