@@ -13,6 +13,12 @@ name, shape, dtype and finiteness against the architecture. Any failure is an
 `ArtifactError` naming the file and the problem. Saving writes a sibling temp
 folder and renames it into place, so a reader never sees a half-written
 artifact and a failed save leaves the old one untouched.
+
+After training, an artifact may gain metadata that is computed from the
+finished model, e.g. the latents found for target start tilts
+(`curvvae latent-search --store`). Only the keys in `EXTRA_META` can be added
+this way (`update_meta`), each with its own check that `load` also runs; the
+weights are never rewritten, so their checksum stays valid.
 """
 
 from __future__ import annotations
@@ -45,6 +51,44 @@ CURVE_PNG = "loss_curve.png"
 
 class ArtifactError(ValueError):
     """An artifact that cannot be loaded or written; the message names the file and the problem."""
+
+
+def _check_tilt_latents(value, meta: dict) -> None:
+    """{"30": [z1, z2, z3], ...}: canonical tilt keys (degrees in [0, 180]) -> latent_dim finite numbers."""
+    latent_dim = meta["architecture"]["latent_dim"]
+    if not isinstance(value, dict):
+        raise ValueError(f"expected a table of tilt (degrees) -> latent, got {type(value).__name__}")
+    for key, z in value.items():
+        try:
+            tilt = float(key)
+        except ValueError:
+            tilt = float("nan")
+        if not (0.0 <= tilt <= 180.0) or key != format(tilt, "g"):
+            raise ValueError(f"key {key!r}: expected a tilt in degrees written like '30' or '22.5', in [0, 180]")
+        if (not isinstance(z, list) or len(z) != latent_dim
+                or not all(type(v) in (int, float) and np.isfinite(v) for v in z)):
+            raise ValueError(f"tilt {key}: expected a list of {latent_dim} finite numbers, got {z!r}")
+
+
+def _check_json_table(value, meta: dict) -> None:
+    if not isinstance(value, dict):
+        raise ValueError(f"expected a JSON object, got {type(value).__name__}")
+
+
+# key -> check(value, full metadata): the metadata an artifact may gain after training (update_meta)
+EXTRA_META = {
+    "tilt_latents": _check_tilt_latents,  # target start tilt -> latent (curvvae.latent_search)
+    "tilt_latent_search": _check_json_table,  # how they were found and what they achieve
+}
+
+
+def _check_extra(meta: dict, where: Path) -> None:
+    for key, check in EXTRA_META.items():
+        if key in meta:
+            try:
+                check(meta[key], meta)
+            except (ValueError, TypeError, KeyError) as e:
+                raise ArtifactError(f"{where}: bad {key} ({e})") from None
 
 
 def _sha256(path: Path) -> str:
@@ -147,6 +191,7 @@ def load(path: str | os.PathLike) -> LatentModel:
         raise ArtifactError(f"{meta_path}: bad metadata ({type(e).__name__}: {e})") from None
     if normaliser.mean.shape != (config.data_dim,) or len(names) != config.data_dim or len(kinds) != config.data_dim:
         raise ArtifactError(f"{meta_path}: normalisation/pose layout does not match data_dim {config.data_dim}")
+    _check_extra(meta, meta_path)
     try:
         tensors = load_safetensors(blob)
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
@@ -168,6 +213,40 @@ def load(path: str | os.PathLike) -> LatentModel:
         net.load_state_dict(tensors)
         net.eval()
     return LatentModel(family=family, net=net, normaliser=normaliser, names=names, kinds=kinds, meta=meta)
+
+
+def update_meta(path: str | os.PathLike, updates: dict) -> dict:
+    """Add or replace post-training metadata (the keys of EXTRA_META) in an artifact; returns the new metadata.
+
+    The artifact is loaded and fully checked first, and the new model.json is checked before it
+    replaces the old one (temp file + rename in the same folder: a reader sees the old or the new file,
+    never half of one). The weights are not touched, so weights_sha256 stays valid.
+    """
+    root = Path(path)
+    root = root.parent if root.name == META else root
+    load(root)  # refuses a damaged or foreign artifact before anything is written
+    unknown = sorted(set(updates) - set(EXTRA_META))
+    if unknown:
+        raise ArtifactError(f"{root / META}: {', '.join(map(repr, unknown))} cannot be changed after training "
+                            f"(only {', '.join(EXTRA_META)} can)")
+    meta = json.loads((root / META).read_text())
+    meta.update(updates)
+    try:
+        text = json.dumps(meta, indent=1, allow_nan=False)
+    except (TypeError, ValueError) as e:
+        raise ArtifactError(f"{root / META}: the new metadata is not plain JSON ({e})") from None
+    _check_extra(json.loads(text), root / META)
+    tmp = root / f".{META}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, root / META)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return json.loads(text)
 
 
 def plot_loss_curve(curve: dict, path: Path, title: str = "training") -> None:

@@ -114,6 +114,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=run_pipeline)
     _add_latent_commands(sub)
+
+    from services.system.cli import add_system_commands  # up, send, demo: the robot system
+
+    add_system_commands(sub)
     return parser
 
 
@@ -136,7 +140,8 @@ def _add_latent_commands(sub) -> None:
     an.add_argument("artifacts", type=Path, nargs="+", help="one or more artifacts, compared side by side")
     an.add_argument("--data", type=Path, default=None, help="clean demonstrations (.npz) for the correlations")
     an.add_argument("--truth", type=Path, default=None,
-                    help="the synthetic raw set's truth.json (default: the styles stored in --data by cleaning)")
+                    help="the synthetic raw set's truth.json, or the raw folder holding it "
+                         "(default: the styles cleaning stored in --data)")
     an.add_argument("--delta", type=float, default=1.0,
                     help="rotation between the training mean -+ delta along each latent (default 1)")
     an.add_argument("--json", action="store_true")

@@ -177,3 +177,51 @@ def test_a_failed_save_leaves_the_previous_artifact_intact(copy, tiny_fits):
     assert {p.name: p.read_bytes() for p in copy.iterdir()} == before
     assert artifact.load(copy).family == "curvvae"
     assert not [p for p in copy.parent.iterdir() if p.name.startswith(".")]
+
+
+# --- metadata added after training (update_meta)
+
+def test_update_meta_adds_tilt_latents_and_the_artifact_still_loads(copy):
+    weights = (copy / WEIGHTS).read_bytes()
+    old = json.loads((copy / META).read_text())
+    new = artifact.update_meta(copy, {"tilt_latents": {"30": [0.0, -1.2, 0.1], "22.5": [1, 2, 3]}})
+    loaded = artifact.load(copy)
+    assert loaded.meta["tilt_latents"] == {"30": [0.0, -1.2, 0.1], "22.5": [1, 2, 3]} == new["tilt_latents"]
+    assert (copy / WEIGHTS).read_bytes() == weights and loaded.meta["weights_sha256"] == old["weights_sha256"]
+    assert {k: v for k, v in loaded.meta.items() if k != "tilt_latents"} == old  # nothing else changed
+    assert not [p for p in copy.iterdir() if p.name.startswith(".")]  # no temp file left behind
+
+
+@pytest.mark.parametrize("updates, words", [
+    ({"weights_sha256": "0" * 64}, "'weights_sha256' cannot be changed after training"),
+    ({"architecture": {}}, "'architecture' cannot be changed after training"),
+    ({"tilt_latents": {"30": [0.0, 1.0]}}, "bad tilt_latents (tilt 30: expected a list of 3 finite numbers"),
+    ({"tilt_latents": {"30": [0.0, 1.0, True]}}, "expected a list of 3 finite numbers"),
+    ({"tilt_latents": {"30.0": [0.0, 1.0, 2.0]}}, "key '30.0': expected a tilt in degrees written like '30'"),
+    ({"tilt_latents": {"190": [0.0, 1.0, 2.0]}}, "in [0, 180]"),
+    ({"tilt_latents": [[0.0, 1.0, 2.0]]}, "bad tilt_latents (expected a table of tilt (degrees) -> latent, got list)"),
+    ({"tilt_latents": {"30": [0.0, float("nan"), 2.0]}}, "not plain JSON"),
+    ({"tilt_latent_search": "found"}, "bad tilt_latent_search (expected a JSON object, got str)"),
+])
+def test_update_meta_refuses_bad_or_forbidden_changes_and_writes_nothing(copy, updates, words):
+    before = (copy / META).read_bytes()
+    with pytest.raises(ArtifactError) as e:
+        artifact.update_meta(copy, updates)
+    assert words in str(e.value) and str(copy / META) in str(e.value)
+    assert (copy / META).read_bytes() == before
+
+
+def test_update_meta_refuses_a_damaged_artifact(copy):
+    (copy / WEIGHTS).write_bytes((copy / WEIGHTS).read_bytes()[:-8])
+    before = (copy / META).read_bytes()
+    with pytest.raises(ArtifactError, match="checksum"):
+        artifact.update_meta(copy, {"tilt_latents": {}})
+    assert (copy / META).read_bytes() == before
+
+
+def test_a_hand_edited_bad_tilt_latents_table_fails_the_load(copy):
+    meta = json.loads((copy / META).read_text())
+    meta["tilt_latents"] = {"45": [0.0, 1.0]}
+    (copy / META).write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match=r"bad tilt_latents \(tilt 45: expected a list of 3 finite numbers"):
+        artifact.load(copy)

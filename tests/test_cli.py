@@ -145,3 +145,106 @@ def test_installed_console_script_prints_help():
     assert exe, "the curvvae console script is not installed in this environment"
     r = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "train" in r.stdout and "evaluate" in r.stdout and r.stderr == ""
+
+
+# --- plot latents, analyse latents, latent-search (on the shipped artifacts)
+
+DEFAULT_MODELS = Path(__file__).resolve().parents[1] / "curvvae" / "default_models"
+
+
+def test_plot_latents_writes_a_png_with_one_panel_per_latent(tmp_path, capsys):
+    png = tmp_path / "fig5.png"
+    code, out, err = _run(capsys, "plot", "latents", DEFAULT_MODELS / "curvvae", "--out", png, "--range", "2",
+                          "--json")
+    assert code == 0, err
+    summary = _last_json(out)
+    assert summary["figure"] == str(png) and len(summary["rotations"]) == 3
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--range", "0"], ["latent range: expected a positive number"]),
+    (["--steps", "1"], ["steps: expected 2..15"]),
+    (["--delta", "-1"], ["delta"]),
+])
+def test_plot_latents_refuses_bad_settings_and_writes_nothing(tmp_path, capsys, args, words):
+    _assert_user_error(*_run(capsys, "plot", "latents", DEFAULT_MODELS / "pca", "--out", tmp_path / "f.png", *args),
+                       *words)
+    assert _listing(tmp_path) == []
+
+
+def test_analyse_latents_prints_rotations_and_the_correlation_table_side_by_side(clean_npz, capsys):
+    arts = [DEFAULT_MODELS / m for m in ("curvvae", "betavae", "pca")]
+    code, out, err = _run(capsys, "analyse", "latents", *arts, "--data", clean_npz, "--json")
+    assert code == 0, err
+    assert "correlation (Pearson r)" in out and "R²" in out and "z (vertical)" in out
+    summary = _last_json(out)
+    assert [m["family"] for m in summary["models"]] == ["curvvae", "betavae", "pca"]
+    for m in summary["models"]:
+        assert len(m["rotations"]) == 3 and all(0 < r["angle_deg"] < 180 for r in m["rotations"])
+        corr = m["correlation"]
+        assert corr["which"] == "all" and corr["factors"] == ["s0", "s1", "s2"]  # not the data they trained on
+        assert len(corr["corr"]) == 3 and all(abs(v) <= 1 for row in corr["corr"] for v in row)
+
+
+def test_analyse_latents_reads_styles_from_a_truth_file(small_raw, clean_npz, capsys):
+    code, out, err = _run(capsys, "analyse", "latents", DEFAULT_MODELS / "pca", "--data", clean_npz,
+                          "--truth", small_raw / "truth.json", "--json")
+    assert code == 0, err
+    by_meta = _run(capsys, "analyse", "latents", DEFAULT_MODELS / "pca", "--data", clean_npz, "--json")[1]
+    assert _last_json(out)["models"][0]["correlation"] == _last_json(by_meta)["models"][0]["correlation"]
+
+
+def test_analyse_latents_user_errors(clean_npz, tmp_path, capsys):
+    _assert_user_error(*_run(capsys, "analyse", "latents", tmp_path / "none"), "no such artifact folder")
+    _assert_user_error(*_run(capsys, "analyse", "latents", DEFAULT_MODELS / "pca", "--truth", tmp_path / "t.json"),
+                       "--truth needs --data")
+    (tmp_path / "t.json").write_text("{not json")
+    _assert_user_error(*_run(capsys, "analyse", "latents", DEFAULT_MODELS / "pca", "--data", clean_npz,
+                             "--truth", tmp_path / "t.json"), "not valid JSON")
+    (tmp_path / "t.json").write_text('{"recordings": {}}')
+    _assert_user_error(*_run(capsys, "analyse", "latents", DEFAULT_MODELS / "pca", "--data", clean_npz,
+                             "--truth", tmp_path / "t.json"), "no style for demonstration")
+
+
+def test_latent_search_prints_the_achieved_angles_and_latents(capsys):
+    code, out, err = _run(capsys, "latent-search", DEFAULT_MODELS / "curvvae", "--tilt", "30", "45", "60", "--json")
+    assert code == 0 and err == ""
+    summary = _last_json(out)
+    assert summary["all_reached"] and not summary["stored"]
+    for r, want in zip(summary["results"], (30, 45, 60)):
+        assert r["target_tilt_deg"] == want and abs(r["tilt_error_deg"]) <= 1.0 and len(r["latent"]) == 3
+        assert f"{want}°" in out
+
+
+def test_latent_search_exits_1_naming_an_unreachable_tilt_and_still_reports_the_others(tmp_path, capsys):
+    art = shutil.copytree(DEFAULT_MODELS / "pca", tmp_path / "pca")
+    before = (art / "model.json").read_bytes()
+    code, out, err = _run(capsys, "latent-search", art, "--tilt", "30", "170", "--store", "--json")
+    assert code == 1
+    assert "error: tilt 170 deg is not reachable with |z_i| <= 3" in err and "(nothing stored)" in err
+    summary = _last_json(out)
+    assert [r["reached"] for r in summary["results"]] == [True, False] and not summary["stored"]
+    assert (art / "model.json").read_bytes() == before
+
+
+def test_latent_search_store_writes_tilt_latents_into_the_artifact(tmp_path, capsys):
+    from curvvae import artifact
+
+    art = shutil.copytree(DEFAULT_MODELS / "betavae", tmp_path / "b")
+    code, out, err = _run(capsys, "latent-search", art, "--tilt", "35", "50", "--store", "--json")
+    assert code == 0, err
+    assert _last_json(out)["stored"] and "stored tilt_latents ['35', '50']" in out
+    meta = artifact.load(art).meta
+    assert sorted(meta["tilt_latents"]) == ["35", "50"]
+    assert meta["tilt_latents"]["35"] == _last_json(out)["results"][0]["latent"]
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--tilt", "200"], ["tilt: expected angles in [0, 180] degrees off vertical, got 200.0"]),
+    (["--tilt", "30", "--tilt-tol", "0"], ["tilt_tol_deg: expected a number in (0, 10], got 0.0"]),
+    (["--tilt", "30", "--reference", "0", "1"], ["reference_latent: expected 3 numbers for this model, got 2"]),
+    (["--tilt", "30", "--prong-axis", "0", "0", "1"], ["prong axis", "perpendicular to the prongs"]),
+])
+def test_latent_search_bad_input_exits_2(capsys, args, words):
+    _assert_user_error(*_run(capsys, "latent-search", DEFAULT_MODELS / "curvvae", *args), *words)

@@ -1,0 +1,181 @@
+"""Are the latents interpretable (Fig. 5)? Numbers for what the latent-sweep plot shows.
+
+  latent_rotations   for each latent direction, the rotation it applies to the
+                     fork's start pose: the relative rotation R+ R-^T between the
+                     start orientations at centre - delta and centre + delta
+                     (world frame), as an axis and an angle, plus the start tilt,
+                     azimuth and prong line at both ends
+  style_correlation  on synthetic data: Pearson correlation between each learned
+                     latent (noiseless embedding of the training demonstrations)
+                     and each of the generator's style factors (synth.py), and the
+                     R^2 of each factor regressed linearly on all latents
+
+Pure: takes loaded models and demonstration sets, never reads files itself
+(`demo_styles` takes an already parsed truth.json).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from curvvae import fork
+from curvvae.data.demos import DataError, DemoSet
+from curvvae.data.geometry import quat_conjugate, quat_multiply
+from curvvae.evaluate import Split
+from curvvae.model import LatentModel
+
+# The synthetic generator's style vector (synth.py): what each component does to the start pose.
+STYLE_FACTORS = ("s0", "s1", "s2")
+STYLE_MEANINGS = {"s0": "rotation about the vertical (yaw = 40 deg * s0)",
+                  "s1": "tilt toward/away (42 + 25 * s1 deg, about y)",
+                  "s2": "tilt left/right (25 deg * s2, about x)"}
+
+
+@dataclass(frozen=True)
+class LatentRotation:
+    latent: int  # 0-based
+    delta: float  # latent units either side of the centre
+    axis: tuple[float, float, float]  # unit rotation axis, world frame
+    angle_deg: float  # rotation from centre - delta to centre + delta, in [0, 180]
+    nearest_axis: str  # the world axis the rotation axis is closest to
+    off_axis_deg: float  # angle between the rotation axis and that world axis
+    tilt_deg: tuple[float, float]  # start tilt at centre - delta, centre + delta
+    azimuth_deg: tuple[float, float]
+    prong_line_deg: tuple[float, float]
+    start_shift_mm: float  # distance between the two start positions
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def relative_rotation(q_from: np.ndarray, q_to: np.ndarray) -> tuple[np.ndarray, float]:
+    """Axis (world frame, unit) and angle (deg, [0, 180]) of R with R(q_to) = R R(q_from)."""
+    rel = quat_multiply(q_to, quat_conjugate(q_from))
+    rel = rel if rel[0] >= 0 else -rel  # the short way round
+    s = float(np.linalg.norm(rel[1:]))
+    angle = math.degrees(2.0 * math.atan2(s, float(rel[0])))
+    axis = rel[1:] / s if s > 0 else np.array([0.0, 0.0, 1.0])
+    return axis, angle
+
+
+def latent_rotations(model: LatentModel, delta: float = 1.0, centre: np.ndarray | None = None,
+                     prong_axis_fork: np.ndarray | None = None) -> list[LatentRotation]:
+    """One LatentRotation per latent; centre defaults to the training latents' mean."""
+    if not (math.isfinite(delta) and delta > 0):
+        raise ValueError(f"delta: expected a positive number of latent units, got {delta!r}")
+    L = model.latent_dim
+    mean, _ = fork.latent_gaussian(model)
+    c = mean if centre is None else np.asarray(centre, dtype=np.float64)
+    if c.shape != (L,):
+        raise ValueError(f"centre: expected {L} numbers, got shape {c.shape}")
+    axis_fork = fork.model_prong_axis(model) if prong_axis_fork is None else fork.check_axis(prong_axis_fork)
+    ends = np.repeat(c[None], 2 * L, axis=0)  # rows 2i, 2i+1: latent i at centre - delta, centre + delta
+    for i in range(L):
+        ends[2 * i, i] -= delta
+        ends[2 * i + 1, i] += delta
+    poses = fork.start_poses(model, ends)
+    q = poses[:, model.quat_slice]
+    tilt, az, level = fork.tilt_deg(q), fork.azimuth_deg(q), fork.prong_line_deg(q, axis_fork)
+    pos = [k for k, kind in enumerate(model.kinds) if kind == "position"]
+    out = []
+    for i in range(L):
+        a, b = 2 * i, 2 * i + 1
+        axis, angle = relative_rotation(q[a], q[b])
+        name, off = fork.describe_axis(axis)
+        shift = float(np.linalg.norm(poses[b, pos] - poses[a, pos])) * 1000.0 if pos else 0.0
+        out.append(LatentRotation(latent=i, delta=float(delta), axis=tuple(axis.tolist()), angle_deg=angle,
+                                  nearest_axis=name, off_axis_deg=off, tilt_deg=(float(tilt[a]), float(tilt[b])),
+                                  azimuth_deg=(float(az[a]), float(az[b])),
+                                  prong_line_deg=(float(level[a]), float(level[b])), start_shift_mm=shift))
+    return out
+
+
+def demo_styles(demos: DemoSet, truth: dict | None = None) -> np.ndarray:
+    """(N, 3) true style vectors of the demonstrations, from truth.json (by recording) or the set's metadata.
+
+    A demonstration's id is "<recording>#<attempt>"; its style is the recording's (a second attempt in the
+    same recording differs from it by ~0.05, see synth.py).
+    """
+    if truth is not None:
+        recs = truth.get("recordings") if isinstance(truth, dict) else None
+        if not isinstance(recs, dict):
+            raise DataError("truth: expected a synth truth.json with a 'recordings' table")
+        styles = []
+        for demo_id in demos.ids:
+            key = demo_id.split("#")[0]
+            if key not in recs or "style" not in recs[key]:
+                raise DataError(f"truth: no style for demonstration {demo_id!r} (recording {key!r} not in truth.json;"
+                                f" is it the truth of the raw data these demonstrations were cleaned from?)")
+            styles.append(recs[key]["style"])
+    else:
+        styles = demos.meta.get("style_truth")
+        if not styles or any(s is None for s in styles):
+            raise DataError("these demonstrations carry no true styles (not cleaned from synthetic data with its "
+                            "truth.json); pass --truth RAW_DIR/truth.json")
+    a = np.asarray(styles, dtype=np.float64)
+    if a.shape != (len(demos.ids), len(STYLE_FACTORS)) or not np.all(np.isfinite(a)):
+        raise DataError(f"true styles: expected ({len(demos.ids)}, {len(STYLE_FACTORS)}) finite numbers, got {a.shape}")
+    return a
+
+
+@dataclass(frozen=True)
+class StyleCorrelation:
+    family: str
+    n: int  # demonstrations used
+    which: str  # "train" (the model's training split) or "all" (data it was not trained on)
+    corr: tuple[tuple[float, ...], ...]  # (L, 3): corr[i][j] = Pearson r of latent i and factor j
+    r2: tuple[float, ...]  # (3,): R^2 of factor j regressed on all latents (with intercept)
+
+    def best(self) -> list[tuple[str, float]]:
+        """Per latent: the factor it correlates with most, and that r."""
+        c = np.asarray(self.corr)
+        return [(STYLE_FACTORS[int(np.argmax(np.abs(row)))], float(row[np.argmax(np.abs(row))])) for row in c]
+
+    def to_dict(self) -> dict:
+        return {"family": self.family, "n": self.n, "which": self.which, "factors": list(STYLE_FACTORS),
+                "corr": [list(r) for r in self.corr], "r2": list(self.r2),
+                "best": [{"factor": f, "r": r} for f, r in self.best()]}
+
+
+def _pearson(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, A), (N, B) -> (A, B) Pearson r; 0 where a column is constant."""
+    a = a - a.mean(0)
+    b = b - b.mean(0)
+    na, nb = np.linalg.norm(a, axis=0), np.linalg.norm(b, axis=0)
+    denom = np.outer(na, nb)
+    return np.divide(a.T @ b, denom, out=np.zeros((a.shape[1], b.shape[1])), where=denom > 0)
+
+
+def style_correlation(model: LatentModel, demos: DemoSet, styles: np.ndarray) -> StyleCorrelation:
+    """Correlate the model's latents of its training demonstrations with their true styles (N, 3).
+
+    On the data the model was trained on (same fingerprint) only its training split is used;
+    on any other set every demonstration is.
+    """
+    if not model.is_trajectory_model:
+        raise ValueError(f"{model.family}: a pose model has one latent per pose, not per demonstration; "
+                         f"correlating with demonstration styles needs a trajectory model")
+    styles = np.asarray(styles, dtype=np.float64)
+    if styles.shape[0] != demos.poses.shape[0]:
+        raise ValueError(f"styles: {styles.shape[0]} rows for {demos.poses.shape[0]} demonstrations")
+    if model.meta.get("data", {}).get("fingerprint") == demos.fingerprint() and "split" in model.meta:
+        idx, which = np.asarray(Split.from_dict(model.meta["split"]).train, dtype=int), "train"
+    else:
+        idx, which = np.arange(demos.poses.shape[0]), "all"
+    if len(idx) < 3:
+        raise ValueError(f"need at least 3 demonstrations to correlate, got {len(idx)}")
+    z = model.trajectory_latents(model.normaliser.forward(demos.poses[idx]), demos.t)  # (N, L) noiseless
+    s = styles[idx]
+    corr = _pearson(z, s)
+    X = np.concatenate([np.ones((len(z), 1)), z], axis=1)
+    coef, *_ = np.linalg.lstsq(X, s, rcond=None)
+    resid = s - X @ coef
+    var = ((s - s.mean(0)) ** 2).sum(0)
+    r2 = np.where(var > 0, 1.0 - (resid ** 2).sum(0) / np.where(var > 0, var, 1.0), 0.0)
+    return StyleCorrelation(family=model.family, n=int(len(idx)), which=which,
+                            corr=tuple(tuple(float(v) for v in row) for row in corr),
+                            r2=tuple(float(v) for v in r2))

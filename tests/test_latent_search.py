@@ -1,0 +1,164 @@
+"""Latent search for a start tilt, on the shipped artifacts: reaches 30/45/60 deg, deterministic, refuses what
+it cannot reach, and what it stores with an artifact is what the artifact then decodes to."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import curvvae
+from curvvae import artifact, fork
+from curvvae.fit import fit, latent_stats
+from curvvae.latent_search import (LatentSearchError, SearchConfig, search_tilts, store, stored_tilt_latents,
+                                   tilt_key)
+
+DEFAULTS = Path(curvvae.__file__).parent / "default_models"
+TILTS = (30.0, 45.0, 60.0)
+
+
+@pytest.fixture(scope="module")
+def models():
+    return {name: artifact.load(DEFAULTS / name) for name in ("curvvae", "betavae", "pca")}
+
+
+@pytest.fixture(scope="module")
+def shipped(models):
+    return search_tilts(models["curvvae"], TILTS)
+
+
+def _check_pose(model, result, r, cfg=SearchConfig()):
+    """Decode the latent afresh and measure it: the search's report must be what the model does."""
+    z = np.asarray(r.latent)[None]
+    q = fork.start_quats(model, z)
+    tilt = fork.tilt_deg(q)[0]
+    az_err = fork.wrap_deg(fork.azimuth_deg(q)[0] - result.reference_azimuth_deg)
+    level = fork.prong_line_deg(q, result.prong_axis_fork)[0]
+    assert abs(tilt - r.target_tilt_deg) <= cfg.tilt_tol_deg and tilt == pytest.approx(r.tilt_deg, abs=1e-9)
+    assert abs(az_err) <= cfg.azimuth_tol_deg and abs(level) <= cfg.level_tol_deg
+    assert np.abs(z).max() <= cfg.bound
+
+
+def test_the_shipped_curvvae_reaches_30_45_and_60_degrees_within_a_degree(models, shipped):
+    assert shipped.all_reached and [r.target_tilt_deg for r in shipped.results] == list(TILTS)
+    for r in shipped.results:
+        _check_pose(models["curvvae"], shipped, r)
+        assert r.note == "" and r.mahalanobis < 3.0  # in distribution
+    # a steeper target needs a start pose further from the mean's ~42 deg
+    assert shipped.results[0].tilt_deg < shipped.results[1].tilt_deg < shipped.results[2].tilt_deg
+
+
+@pytest.mark.parametrize("name", ["betavae", "pca"])
+def test_the_other_shipped_models_reach_them_too(models, name):
+    result = search_tilts(models[name], TILTS)
+    assert result.all_reached
+    for r in result.results:
+        _check_pose(models[name], result, r)
+
+
+def test_the_search_is_deterministic_and_each_target_independent_of_the_others(models, shipped):
+    again = search_tilts(models["curvvae"], TILTS)
+    assert again == shipped  # dataclass equality: every latent and angle bit for bit (timing excluded)
+    alone = search_tilts(models["curvvae"], [45.0])
+    assert alone.results[0] == shipped.results[1]
+
+
+def test_an_unreachable_tilt_is_reported_with_the_closest_miss_and_why(models):
+    result = search_tilts(models["curvvae"], [45.0, 170.0])
+    ok, miss = result.results
+    assert ok.reached and not miss.reached and not result.all_reached and result.unreached() == [miss]
+    assert "tilt 170 deg is not reachable with |z_i| <= 3" in miss.note and "needs 170 +- 1" in miss.note
+    assert miss.tilt_deg < 120 and np.abs(miss.latent).max() <= 3.0
+
+
+def test_where_the_criterion_leaves_freedom_the_search_takes_the_latent_nearest_the_training_data(small_demos):
+    """A 5-latent PCA has two latent directions the three criteria do not pin down."""
+    result = fit(small_demos, "pca", "trajectory", latent_dim=5, progress=False)
+    m = result.model
+    m.meta = {"latent_stats": latent_stats(m, small_demos, result.split)}
+    near = search_tilts(m, TILTS)
+    anywhere = search_tilts(m, TILTS, SearchConfig(mahalanobis_weight=0.0))  # criteria only
+    assert near.all_reached and anywhere.all_reached
+    for a, b in zip(near.results, anywhere.results):
+        _check_pose(m, near, a)
+        assert a.mahalanobis < b.mahalanobis - 0.1
+
+
+def test_a_reference_latent_sets_the_approach_direction(models):
+    m = models["pca"]  # PCA latent 1 turns the fork about the vertical
+    ref = np.array([1.0, 0.0, 0.0])
+    result = search_tilts(m, [45.0], SearchConfig(reference_latent=tuple(ref)))
+    want = fork.azimuth_deg(fork.start_quats(m, ref[None]))[0]
+    assert result.reference_azimuth_deg == pytest.approx(want) and abs(want) > 10
+    assert result.results[0].reached and abs(result.results[0].azimuth_error_deg) <= 5.0
+
+
+@pytest.mark.parametrize("tilts, words", [
+    ([200.0], r"tilt: expected angles in \[0, 180\] degrees off vertical, got 200.0"),
+    ([-1.0], "got -1.0"),
+    ([float("nan")], "got nan"),
+    ([], "expected 1..16 target angles, got 0"),
+    ([30.0] * 17, "expected 1..16 target angles, got 17"),
+    (["thirty"], "tilt: expected angles in degrees"),
+])
+def test_bad_targets_are_refused_naming_the_value(models, tilts, words):
+    with pytest.raises(LatentSearchError, match=words):
+        search_tilts(models["pca"], tilts)
+
+
+@pytest.mark.parametrize("changes, words", [
+    ({"tilt_tol_deg": 0.0}, r"tilt_tol_deg: expected a number in \(0, 10\], got 0.0"),
+    ({"azimuth_tol_deg": float("inf")}, "azimuth_tol_deg"),
+    ({"bound": -3}, "bound"),
+    ({"starts": 2.5}, "starts: expected an integer"),
+    ({"prong_axis_fork": (0.0, 0.0, 1.0)}, "perpendicular to the prongs"),
+    ({"reference_latent": (0.0, float("nan"), 0.0)}, "reference_latent: expected finite numbers"),
+])
+def test_bad_configs_are_refused_naming_the_setting(changes, words):
+    with pytest.raises(LatentSearchError, match=words):
+        SearchConfig(**changes)
+
+
+def test_a_reference_latent_of_the_wrong_size_is_refused(models):
+    with pytest.raises(LatentSearchError, match="reference_latent: expected 3 numbers for this model, got 2"):
+        search_tilts(models["pca"], [30.0], SearchConfig(reference_latent=(0.0, 0.0)))
+
+
+def test_store_writes_the_latents_into_the_metadata_and_keeps_the_weights_checksum(models, shipped, tmp_path):
+    art = shutil.copytree(DEFAULTS / "curvvae", tmp_path / "a")
+    before = (art / artifact.WEIGHTS).read_bytes()
+    store(art, shipped)
+    loaded = artifact.load(art)  # the full check still passes
+    assert (art / artifact.WEIGHTS).read_bytes() == before
+    stored = stored_tilt_latents(loaded)
+    assert sorted(stored) == list(TILTS)
+    for r in shipped.results:
+        assert stored[r.target_tilt_deg].tolist() == list(r.latent)
+        prov = loaded.meta["tilt_latent_search"]["results"][tilt_key(r.target_tilt_deg)]
+        assert prov["tilt_deg"] == r.tilt_deg and prov["reached"]
+    assert loaded.meta["tilt_latent_search"]["config"] == shipped.config.to_dict()
+
+
+def test_store_refuses_a_search_with_a_miss_and_writes_nothing(models, tmp_path):
+    art = shutil.copytree(DEFAULTS / "pca", tmp_path / "p")
+    before = (art / artifact.META).read_bytes()
+    result = search_tilts(models["pca"], [30.0, 170.0])
+    with pytest.raises(LatentSearchError, match="nothing stored: tilt 170 deg is not reachable"):
+        store(art, result)
+    assert (art / artifact.META).read_bytes() == before
+
+
+@pytest.mark.parametrize("name", ["curvvae", "betavae", "pca"])
+def test_the_shipped_artifacts_carry_latents_for_30_45_and_60_degrees(models, name):
+    """scripts/make_default_models.sh stores them; each must decode to its tilt (what `curvvae demo` runs)."""
+    m = models[name]
+    stored = stored_tilt_latents(m)
+    assert sorted(stored) == list(TILTS)
+    info = m.meta["tilt_latent_search"]
+    for tilt, z in stored.items():
+        q = fork.start_quats(m, z[None])
+        assert abs(fork.tilt_deg(q)[0] - tilt) <= 1.0
+        assert abs(fork.prong_line_deg(q, info["prong_axis_fork"])[0]) <= 2.0
+        assert abs(fork.wrap_deg(fork.azimuth_deg(q)[0] - info["reference_azimuth_deg"])) <= 5.0
+    json.dumps(m.meta["tilt_latents"], allow_nan=False)
