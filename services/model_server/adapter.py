@@ -1,8 +1,12 @@
-"""The model server's Zenoh side: three queryables in front of `core.ModelService`.
+"""The model server's Zenoh side: four queryables in front of `core.ModelService`.
 
-  <prefix>/model/*/trajectory   TrajectoryRequest -> TrajectoryReply
-  <prefix>/model/*/info         (no payload)      -> ModelInfo
-  <prefix>/model/list           (no payload)      -> ModelList
+  <prefix>/model/*/trajectory      TrajectoryRequest   -> TrajectoryReply
+  <prefix>/model/*/latent_search   LatentSearchRequest -> LatentSearchReply
+  <prefix>/model/*/info            (no payload)        -> ModelInfo
+  <prefix>/model/list              (no payload)        -> ModelList
+
+A target tilt the model cannot reach is an answer, not an error: the reply
+says so per target (`reached`, `notes`), and the outcome is counted.
 
 Every bad request is answered with `reply_err(ErrorReply)` naming what was
 wrong, counted, and logged as a reject event; the queryables keep serving.
@@ -16,7 +20,7 @@ import time
 
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import KEYS, Keys
-from curvvae_proto.messages import ErrorReply, TrajectoryRequest
+from curvvae_proto.messages import ErrorReply, LatentSearchRequest, TrajectoryRequest
 
 from .core import ModelService, RequestError
 from .metrics import ModelServerMetrics
@@ -28,10 +32,12 @@ class ModelServerAdapter:
     def __init__(self, session, service: ModelService, events, metrics: ModelServerMetrics, keys: Keys = KEYS):
         self.service, self.events, self.metrics, self.keys = service, events, metrics, keys
         # labelled children looked up once: `labels()` takes a lock and a dict lookup per call
-        self._ok = {e: metrics.requests.labels(e, "ok") for e in ("trajectory", "info", "list")}
-        self._latency = {e: metrics.latency.labels(e) for e in ("trajectory", "info", "list")}
+        endpoints = ("trajectory", "latent_search", "info", "list")
+        self._ok = {e: metrics.requests.labels(e, "ok") for e in endpoints}
+        self._latency = {e: metrics.latency.labels(e) for e in endpoints}
         self._queryables = [
             session.declare_queryable(keys.model_trajectory_all, self._on_trajectory),
+            session.declare_queryable(keys.model_latent_search_all, self._on_latent_search),
             session.declare_queryable(keys.model_info_all, self._on_info),
             session.declare_queryable(keys.model_list, self._on_list),
         ]
@@ -89,6 +95,22 @@ class ModelServerAdapter:
                 self.metrics.flagged.labels(f).inc(flagged.count(f))
             self.events.accept("latent_flagged", f"served {n} trajectories from {reply.model}; "
                                f"flags: {sorted(set(flagged))}", model=reply.model,
+                               request_id=request.request_id)
+        return reply
+
+    def _on_latent_search(self, query) -> None:
+        self._answer(query, "latent_search", self._latent_search)
+
+    def _latent_search(self, key: str, payload: bytes):
+        request = LatentSearchRequest.decode(payload)
+        reply = self.service.latent_search(request, self.keys.model_name(key))
+        n_reached = sum(reply.reached)
+        self.metrics.search_targets.labels("reached").inc(n_reached)
+        if n_reached < len(reply.reached):
+            self.metrics.search_targets.labels("unreachable").inc(len(reply.reached) - n_reached)
+            missed = [f"{t:g}" for t, ok in zip(reply.target_tilt_deg.tolist(), reply.reached) if not ok]
+            self.events.accept("tilt_unreachable", f"model {reply.model}: no latent for tilt(s) {', '.join(missed)} "
+                               f"deg; {[n for n in reply.notes if n][0]}", model=reply.model,
                                request_id=request.request_id)
         return reply
 

@@ -4,8 +4,9 @@
                    checked; `reload()` picks up changed, new and removed
                    artifacts and swaps the whole set atomically, keeping the
                    old model when a new file is broken
-  ModelService     answers trajectory / info / list requests against a store,
-                   raising `RequestError` (code + message) for bad requests
+  ModelService     answers trajectory / latent-search / info / list requests
+                   against a store, raising `RequestError` (code + message) for
+                   bad requests
 
 Never raises anything but RequestError for a request, and never lets a bad
 request or a broken artifact take the served models down.
@@ -24,9 +25,12 @@ import numpy as np
 
 from curvvae import artifact
 from curvvae.artifact import ArtifactError
-from curvvae.data.geometry import rotate
+from curvvae import fork
+from curvvae.latent_search import LatentSearchError, SearchConfig, SearchResult, search_tilts
 from curvvae.model import LatentModel
-from curvvae_proto.messages import ModelInfo, ModelList, TrajectoryReply, TrajectoryRequest
+from curvvae_proto.codec import ProtoError
+from curvvae_proto.messages import (LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, TrajectoryReply,
+                                    TrajectoryRequest)
 
 log = logging.getLogger(__name__)
 
@@ -141,12 +145,16 @@ class ServiceConfig:
     default_model: str = "curvvae"
     ood_mahalanobis: float = 3.0  # flag latents farther than this from the training latents
     max_latents: int = 10000  # per request
+    search_cache: int = 256  # latent-search answers kept (searches are deterministic: a hit is exact)
 
 
 class ModelService:
     def __init__(self, store: ModelStore, config: ServiceConfig | None = None):
         self.store = store
         self.config = config or ServiceConfig()
+        # (model name, artifact signature, search config, target) -> TiltLatent; a reloaded artifact
+        # has a new signature, so its old answers are never served
+        self._searches: dict[tuple, object] = {}
 
     def _served(self, name: str) -> Served:
         models = self.store.models
@@ -179,6 +187,51 @@ class ModelService:
                                        pose_names=m.names, flags=self._flags(served, z, dist),
                                        latent_mahalanobis=dist, request_id=request.request_id)
 
+    def latent_search(self, request: LatentSearchRequest, model_name: str = "") -> LatentSearchReply:
+        """Latents for target start tilts (curvvae.latent_search), one answer per target, misses included."""
+        served = self._served(model_name or request.model)
+        m = served.model
+        ref = request.reference_latent  # the codec guarantees 0..64 finite numbers
+        if len(ref) not in (0, m.latent_dim):
+            raise RequestError("bad_request", f"reference_latent must be empty (the training mean) or have "
+                                              f"{m.latent_dim} entries for model {served.name!r}, got {len(ref)}")
+        try:
+            cfg = SearchConfig(tilt_tol_deg=request.tilt_tol_deg, azimuth_tol_deg=request.azimuth_tol_deg,
+                               level_tol_deg=request.level_tol_deg, bound=request.latent_bound,
+                               reference_latent=tuple(ref.tolist()) if len(ref) else None)
+            result = self._search(served, request.tilt_deg.tolist(), cfg)
+        except LatentSearchError as e:
+            raise RequestError("bad_request", f"latent search on model {served.name!r}: {e}") from None
+        rs = result.results
+        try:  # checked construction: a search is not the hot path, and a model's NaN must not reach the wire
+            return LatentSearchReply(
+                model=served.name, target_tilt_deg=[r.target_tilt_deg for r in rs], reached=[r.reached for r in rs],
+                latents=np.array([r.latent for r in rs]), tilt_deg=[r.tilt_deg for r in rs],
+                azimuth_error_deg=[r.azimuth_error_deg for r in rs], prong_line_deg=[r.prong_line_deg for r in rs],
+                latent_mahalanobis=[r.mahalanobis for r in rs], notes=[r.note for r in rs],
+                reference_azimuth_deg=result.reference_azimuth_deg, prong_axis_fork=list(result.prong_axis_fork),
+                request_id=request.request_id)
+        except ProtoError as e:
+            raise RequestError("internal", f"model {served.name!r}: the search produced an invalid answer ({e})") from None
+
+    def _search(self, served: Served, targets: list[float], cfg: SearchConfig) -> SearchResult:
+        """search_tilts, one target at a time through the cache (targets are searched independently anyway)."""
+        key = (served.name, served.signature, cfg)
+        cache = self._searches  # queries may run on several threads: work on one table, replace it whole
+        found = {t: cache[(*key, t)] for t in dict.fromkeys(targets) if (*key, t) in cache}
+        missing = [t for t in dict.fromkeys(targets) if t not in found]
+        if missing:
+            fresh = search_tilts(served.model, missing, cfg)
+            if len(cache) + len(missing) > self.config.search_cache:
+                cache = self._searches = {}  # rare and cheap to refill: no LRU bookkeeping on every hit
+            for r in fresh.results:
+                found[r.target_tilt_deg] = cache[(*key, r.target_tilt_deg)] = (r, fresh)
+        hits = [found[t] for t in targets]
+        first = hits[0][1]
+        return SearchResult(family=first.family, config=cfg, reference_latent=first.reference_latent,
+                            reference_azimuth_deg=first.reference_azimuth_deg,
+                            prong_axis_fork=first.prong_axis_fork, results=tuple(r for r, _ in hits))
+
     @staticmethod
     def _mahalanobis(served: Served, z: np.ndarray) -> np.ndarray:
         if served.latent_prec is None:
@@ -199,7 +252,7 @@ class ModelService:
         served = self._served(model_name)
         meta = served.model.meta
         keep = ("family", "setting", "architecture", "normalisation", "pose_names", "pose_kinds", "training",
-                "metrics", "latent_stats", "created", "library_version", "weights_sha256")
+                "metrics", "latent_stats", "tilt_latents", "created", "library_version", "weights_sha256")
         info = {k: meta[k] for k in keep if k in meta}
         info["data"] = {k: v for k, v in meta.get("data", {}).items() if k != "times"}
         info["path"] = str(served.path)
@@ -225,6 +278,4 @@ def _times(n: int, duration_s: float) -> np.ndarray:
 
 def start_tilt_deg(poses: np.ndarray, quat: slice = slice(3, 7)) -> float:
     """Angle between the fork's prongs (+z of the fork frame) and straight down at the first waypoint."""
-    prongs = rotate(poses[0, quat], np.array([0.0, 0.0, 1.0]))
-    cos = float(np.clip(-prongs[2] / np.linalg.norm(prongs), -1.0, 1.0))
-    return math.degrees(math.acos(cos))
+    return float(fork.tilt_deg(poses[0, quat]))

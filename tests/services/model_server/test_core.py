@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 import curvvae
-from curvvae_proto.messages import TrajectoryReply, TrajectoryRequest
+from curvvae import fork
+from curvvae_proto.messages import LatentSearchReply, LatentSearchRequest, TrajectoryReply, TrajectoryRequest
 from services.model_server.core import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_RANGE, ModelService, ModelStore,
-                                        RequestError, ServiceConfig)
+                                        RequestError, ServiceConfig, start_tilt_deg)
 
 DEFAULTS = Path(curvvae.__file__).parent / "default_models"
 
@@ -58,3 +59,73 @@ def test_bad_requests_raise_request_errors_naming_the_problem(service, latents, 
 def test_pca_and_vae_answer_through_the_same_path(service):
     reply = service.trajectory(TrajectoryRequest(latents=np.zeros((1, 3))), "pca")
     assert TrajectoryReply.decode(reply.encode()).poses.shape == (1, 64, 7)
+
+
+# --- latent search
+
+
+def test_latent_search_finds_the_tilts_and_the_reply_survives_the_strict_decoder(service):
+    reply = service.latent_search(LatentSearchRequest(tilt_deg=[30.0, 45.0, 60.0], request_id="s1"))
+    back = LatentSearchReply.decode(reply.encode())
+    assert back == reply and back.model == "curvvae" and back.request_id == "s1"
+    assert back.reached == [True, True, True] and back.notes == ["", "", ""]
+    assert np.abs(back.tilt_deg - [30.0, 45.0, 60.0]).max() <= 1.0
+    assert np.abs(back.azimuth_error_deg).max() <= 5.0 and np.abs(back.prong_line_deg).max() <= 2.0
+    # the trajectory endpoint decodes the found latents to that start tilt
+    traj = service.trajectory(TrajectoryRequest(latents=back.latents))
+    assert [start_tilt_deg(p) for p in traj.poses] == pytest.approx([30.0, 45.0, 60.0], abs=1.0)
+    assert traj.flags == [[], [], []]  # in distribution
+
+
+def test_an_unreachable_tilt_is_an_answer_with_a_note_not_an_error(service):
+    reply = service.latent_search(LatentSearchRequest(tilt_deg=[170.0, 45.0]), "pca")
+    assert reply.reached == [False, True] and "tilt 170 deg is not reachable" in reply.notes[0]
+    assert reply.notes[1] == "" and reply.tilt_deg[0] < 120
+
+
+def test_search_settings_reach_the_search(service):
+    ref = [1.0, 0.0, 0.0]
+    loose = service.latent_search(LatentSearchRequest(tilt_deg=[45.0], reference_latent=ref, latent_bound=1.5), "pca")
+    m = service.store.models["pca"].model
+    assert loose.reference_azimuth_deg == pytest.approx(fork.azimuth_deg(fork.start_quats(m, np.array([ref])))[0])
+    assert np.abs(loose.latents).max() <= 1.5
+
+
+def test_repeated_searches_come_from_the_cache_and_a_reloaded_artifact_is_searched_afresh(tmp_path, monkeypatch):
+    import services.model_server.core as core
+
+    root = tmp_path / "models"
+    shutil.copytree(DEFAULTS / "pca", root / "pca")
+    store = ModelStore(root)
+    store.reload()
+    svc = ModelService(store, ServiceConfig(default_model="pca"))
+    first = svc.latent_search(LatentSearchRequest(tilt_deg=[30.0, 45.0]))
+    searched = []
+    real = core.search_tilts
+    monkeypatch.setattr(core, "search_tilts", lambda model, tilts, cfg: searched.append(tilts) or real(model, tilts, cfg))
+    again = svc.latent_search(LatentSearchRequest(tilt_deg=[45.0, 30.0, 60.0]))
+    assert searched == [[60.0]]  # only the new target was searched
+    assert again.latents[0].tolist() == first.latents[1].tolist()
+    # the same artifact folder now holds another model: its answers must not come from the old one
+    shutil.rmtree(root / "pca")
+    shutil.copytree(DEFAULTS / "curvvae", root / "pca")
+    assert store.reload().loaded == ["pca"]
+    fresh = svc.latent_search(LatentSearchRequest(tilt_deg=[30.0]))
+    assert searched[-1] == [30.0] and fresh.latents.tolist() != first.latents[:1].tolist()
+
+
+@pytest.mark.parametrize("request_fields, model, code, words", [
+    ({"tilt_deg": [30.0], "reference_latent": [0.0, 1.0]}, "", "bad_request",
+     "reference_latent must be empty (the training mean) or have 3 entries for model 'curvvae', got 2"),
+    ({"tilt_deg": [30.0]}, "nope", "unknown_model", "unknown model 'nope'"),
+    # a reference whose prongs point straight down (found by a grid search on the shipped PCA)
+    ({"tilt_deg": [30.0], "reference_latent": [1.25, 4.5, -2.75]}, "pca", "bad_request", "no approach direction"),
+])
+def test_bad_searches_raise_request_errors_naming_the_problem(service, request_fields, model, code, words):
+    with pytest.raises(RequestError) as e:
+        service.latent_search(LatentSearchRequest(**request_fields), model)
+    assert e.value.code == code and words in e.value.message
+
+
+def test_info_shows_the_stored_tilt_latents(service):
+    assert sorted(service.info("curvvae").info["tilt_latents"]) == ["30", "45", "60"]

@@ -3,8 +3,9 @@
 Scenario: copy the shipped default artifacts to a temp folder, start
 `python -m services.model_server.main` on a free loopback port (mesh and
 multicast off), and talk to it from a Zenoh session in this process: good and
-bad requests, info and list, hot reload of a changed and of a broken
-artifact, SIGTERM shutdown, and the liveliness token after a SIGKILL.
+bad requests, latent searches for a start tilt, info and list, hot reload of a
+changed and of a broken artifact, SIGTERM shutdown, and the liveliness token
+after a SIGKILL.
 """
 
 from __future__ import annotations
@@ -21,7 +22,9 @@ import pytest
 
 import curvvae
 from curvvae_proto.keys import KEYS
-from curvvae_proto.messages import ErrorReply, ModelInfo, ModelList, TrajectoryReply, TrajectoryRequest
+from curvvae_proto.messages import (ErrorReply, LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList,
+                                    TrajectoryReply, TrajectoryRequest)
+from services.model_server.core import start_tilt_deg
 from services.runtime.session import open_session
 from tests.services.runtime.helpers import free_port, isolated_flags, isolated_settings, spawn, wait_until
 
@@ -147,6 +150,25 @@ def test_bad_requests_get_a_clear_error_and_the_server_keeps_serving(client, pay
 def test_unknown_model_is_named_in_the_error(client):
     err = _err(client, KEYS.model_trajectory("nope"), TrajectoryRequest(latents=np.zeros((1, 3))).encode())
     assert err.code == "unknown_model" and "'nope'" in err.message and "curvvae" in err.message
+
+
+def test_latent_search_finds_latents_for_target_tilts_and_says_which_it_cannot_reach(client):
+    reply = LatentSearchReply.decode(_ok(client, KEYS.model_latent_search("curvvae"), LatentSearchRequest(
+        tilt_deg=[30.0, 45.0, 60.0, 170.0], request_id="tilts").encode()))
+    assert reply.model == "curvvae" and reply.request_id == "tilts" and reply.reached == [True, True, True, False]
+    assert np.abs(reply.tilt_deg[:3] - [30.0, 45.0, 60.0]).max() <= 1.0 and reply.latents.shape == (4, 3)
+    assert "tilt 170 deg is not reachable" in reply.notes[3]
+    # what it found is what the trajectory endpoint then serves: the start tilts match
+    traj = TrajectoryReply.decode(_ok(client, KEYS.model_trajectory("curvvae"),
+                                      TrajectoryRequest(latents=reply.latents[:3]).encode()))
+    assert [start_tilt_deg(p) for p in traj.poses] == pytest.approx([30.0, 45.0, 60.0], abs=1.0)
+
+
+def test_a_bad_latent_search_gets_a_clear_error(client):
+    err = _err(client, KEYS.model_latent_search("pca"), msgpack.packb({"schema_version": 1, "tilt_deg": [200.0]}))
+    assert err.code == "bad_request" and "LatentSearchRequest.tilt_deg: expected values in [0, 180]" in err.message
+    err = _err(client, KEYS.model_latent_search("nope"), LatentSearchRequest(tilt_deg=[30.0]).encode())
+    assert err.code == "unknown_model" and "'nope'" in err.message
 
 
 def test_info_and_list_describe_the_served_models(client):
