@@ -31,7 +31,8 @@ class PlannerSettings(ServiceSettings):
     food_xyz_m: tuple[float, ...] = setting((0.5, 0.0, 0.015), help="where the trajectories' origin (impact "
                                             "point, lowest Z) goes in the robot base frame (m): the plate's top "
                                             "under the food", check=_n(3))
-    food_yaw_deg: float = setting(0.0, help="heading of the demonstrations' frame about the base's vertical (deg)",
+    food_yaw_deg: float = setting(90.0, help="heading of the demonstrations' frame about the base's vertical (deg); "
+                                  "90 leans the fork handle to the arm's side, where the wrist has room for 60° tilts",
                                   min=-180.0, max=180.0)
     approach_height_m: float = setting(0.08, help="come down onto the trajectory's start from this far above it",
                                        min=0.0, max=0.5)

@@ -21,8 +21,8 @@ import numpy as np
 from curvvae.robot.gen3 import GEN3_LIMITS, JOINT_NAMES, JointLimits
 from curvvae.robot.kinematics import Kinematics
 
-from .ik import IKConfig, solve_path
-from .placement import approach, place
+from .ik import IKConfig, IKResult, solve_path
+from .placement import descent, place, transfer, unwrap
 from .timing import TimingConfig, TimingError, time_path
 
 
@@ -37,11 +37,17 @@ class PlanError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
     food_xyz_m: tuple[float, float, float] = (0.5, 0.0, 0.02)  # where the data frame's origin goes in base
-    food_yaw_rad: float = 0.0  # heading of the data frame about the base's z
+    # Heading of the data frame about the base's z. The demonstrations' handle leans toward their -x; at
+    # +90° it leans to the arm's side, where the Gen3's wrist (joint 6, ±128°) has room for 60° tilts.
+    # Toward the base or away from it, tilts beyond ~30° / 0° run joint 6 into its limit.
+    food_yaw_rad: float = math.pi / 2
     approach_height_m: float = 0.08  # come down onto the start from this far above it
     approach_step_m: float = 0.01  # approach waypoint spacing: travel ...
     approach_step_rad: float = math.radians(3.0)  # ... and rotation
     approach_speed_m_s: float = 0.1  # nominal approach speed (sets the approach waypoints' nominal spacing)
+    transfer_step_rad: float = 0.05  # joint-space transfer: largest joint change per waypoint
+    clearance_m: float = 0.04  # the transfer keeps the fork tip this far above the learned start
+    start_seeds: int = 12  # IK starts tried for the learned trajectory's first pose
     max_position_error_m: float = 1e-3  # IK residual a waypoint may keep
     max_rotation_error_rad: float = math.radians(1.0)
     min_limit_margin_rad: float = 0.02  # every limited joint stays this far inside its range
@@ -106,19 +112,26 @@ class Planner:
         self._check_inside(q_now[None, :], "the arm's current pose", 0.0)
 
         p_traj, R_traj = place(poses, c.food_xyz_m, c.food_yaw_rad)
-        M_now = self.kin.tip_pose(q_now)
-        p_app, R_app = approach(M_now.translation, M_now.rotation, p_traj[0], R_traj[0], height_m=c.approach_height_m,
-                                step_m=c.approach_step_m, step_rad=c.approach_step_rad)
-        positions, rotations = np.concatenate([p_app, p_traj]), np.concatenate([R_app, R_traj])
-        m = len(p_app)
+        t_ik = time.perf_counter()
+        # the descent onto the start is solved upward from the learned start's solution, then reversed
+        p_down, R_down = descent(p_traj[0], R_traj[0], height_m=c.approach_height_m, step_m=c.approach_step_m)
+        learned, up = self._solve_learned(p_traj, R_traj, p_down, R_down, q_now)
+        q_above = up.q_rad[-1] if len(p_down) else learned.q_rad[0]
+        # the transfer from the arm's pose to above the start, in joint space (any path in free space will do)
+        q_transfer = transfer(q_now, q_above, c.transfer_step_rad)
+        ik_s = time.perf_counter() - t_ik
+        q_all = np.concatenate([q_transfer, up.q_rad[::-1], learned.q_rad])
+        positions = np.concatenate([self._fk_positions(q_transfer), p_down, p_traj])
+        rotations = np.concatenate([self._fk_rotations(q_transfer), R_down, R_traj])
+        ep = np.concatenate([np.zeros(len(q_transfer)), up.position_error_m[::-1], learned.position_error_m])
+        er = np.concatenate([np.zeros(len(q_transfer)), up.rotation_error_rad[::-1], learned.rotation_error_rad])
+        m = len(q_transfer) + len(p_down)
+        self._check_residuals(ep, er, m)
+        margin, margin_joint = self._check_inside(q_all, "waypoint", c.min_limit_margin_rad, m)
+        self._check_clearance(positions[:len(q_transfer)], p_traj[0][2])
         step_s = c.approach_step_m / c.approach_speed_m_s
         nominal = np.concatenate([np.full(m + 1, step_s), np.diff(np.asarray(t_s, dtype=np.float64))])
-
-        t_ik = time.perf_counter()
-        ik = solve_path(self.kin, positions, rotations, q_now, c.ik)
-        ik_s = time.perf_counter() - t_ik
-        self._check_residuals(ik.position_error_m, ik.rotation_error_rad, m)
-        margin, margin_joint = self._check_inside(ik.q_rad, "waypoint", c.min_limit_margin_rad, m)
+        ik = IKResult(q_all, ep, er, np.zeros(len(q_all), dtype=int))
 
         try:
             timing = time_path(q_now, ik.q_rad, nominal, self._v_max, self._a_max, c.timing)
@@ -136,7 +149,63 @@ class Planner:
                             ik_s, timing.ruckig_s, time.perf_counter() - t_start)
         return Plan(ik.q_rad, timing.time_to_goal_s, positions, rotations, report)
 
+    # --- steps -------------------------------------------------------------------------------------
+
+    def _solve_learned(self, p: np.ndarray, R: np.ndarray, p_down: np.ndarray, R_down: np.ndarray,
+                       q_now: np.ndarray) -> tuple[IKResult, IKResult]:
+        """The descent and the learned waypoints in joint space, from the best of several IK starts.
+
+        Which IK branch the learned start lands on decides whether the motion (and the descent onto
+        it, solved upward from there) stays inside the joint limits, so candidates - from the arm's
+        pose, then seeded random ones - are tried in turn and the first that passes the residual
+        check everywhere wins. If none does, the one with the smallest worst residual is returned
+        and the check refuses it, naming the waypoint.
+        """
+        c = self.config
+        rng = np.random.default_rng(0)  # deterministic: the same request always gets the same plan
+        lo = np.where(np.isfinite(self._lo), self._lo, -np.pi)
+        hi = np.where(np.isfinite(self._hi), self._hi, np.pi)
+        seeds = [q_now] + [rng.uniform(lo, hi) for _ in range(c.start_seeds)]
+        best, best_err = None, math.inf
+        for seed in seeds:
+            first = solve_path(self.kin, p[:1], R[:1], seed, c.ik)
+            if not self._fine(first):
+                continue
+            q0 = unwrap(first.q_rad[0], q_now, self._lo)
+            learned = solve_path(self.kin, p, R, q0, c.ik)
+            up = solve_path(self.kin, p_down[::-1], R_down[::-1], q0, c.ik)
+            if self._fine(learned) and self._fine(up):
+                return learned, up
+            err = max(learned.position_error_m.max(), up.position_error_m.max() if len(p_down) else 0.0)
+            if err < best_err:
+                best, best_err = (learned, up), err
+        if best is None:  # not even the first pose: report it through the residual check
+            best = (solve_path(self.kin, p, R, q_now, c.ik), solve_path(self.kin, p_down[::-1], R_down[::-1],
+                                                                      q_now, c.ik))
+        return best
+
+    def _fine(self, r: IKResult) -> bool:
+        c = self.config
+        return not ((r.position_error_m > c.max_position_error_m) | (r.rotation_error_rad > c.max_rotation_error_rad)).any()
+
+    def _fk_positions(self, q: np.ndarray) -> np.ndarray:
+        return np.array([self.kin.tip_pose(qi).translation for qi in q]).reshape(-1, 3)
+
+    def _fk_rotations(self, q: np.ndarray) -> np.ndarray:
+        return np.array([self.kin.tip_pose(qi).rotation for qi in q]).reshape(-1, 3, 3)
+
     # --- checks ------------------------------------------------------------------------------------
+
+    def _check_clearance(self, p_transfer: np.ndarray, z_start: float) -> None:
+        if not len(p_transfer):
+            return
+        floor = z_start + self.config.clearance_m
+        low = int(np.argmin(p_transfer[:, 2]))
+        if p_transfer[low, 2] < floor and p_transfer[low, 2] < p_transfer[0, 2] - 1e-9:
+            raise PlanError("transfer_too_low", f"waypoint {low} (approach {low + 1}): the transfer from the arm's "
+                                                f"pose would bring the fork tip down to z = {p_transfer[low, 2]:.3f} m, "
+                                                f"below {floor:.3f} m (the start plus the clearance)",
+                            waypoint=low, value=float(p_transfer[low, 2]), limit=floor)
 
     @staticmethod
     def _where(i: int, m: int) -> str:

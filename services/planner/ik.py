@@ -59,6 +59,7 @@ def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_
     for i in range(n):
         p_t, R_t = positions[i], rotations[i]
         it = 0
+        free = np.ones(7)  # joints pinned at a limit while the task pushes them outward drop out (column -> 0)
         while True:
             M, J = kin.tip_jacobian(q)
             e[:3] = p_t - M.translation
@@ -66,15 +67,20 @@ def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_
             ep, er = math.sqrt(e[:3] @ e[:3]), math.sqrt(e[3:] @ e[3:])
             if (ep <= config.stop_position_m and er <= config.stop_rotation_rad) or it >= config.max_iterations:
                 break
-            J_pinv = J.T @ np.linalg.inv(J @ J.T + lam2_I)  # (7, 6) damped pseudo-inverse
+            Jf = J * free
+            J_pinv = Jf.T @ np.linalg.inv(Jf @ Jf.T + lam2_I)  # (7, 6) damped pseudo-inverse
             # the tip task, plus in its null space a pull of limited joints toward mid-range
             # that grows as they near a limit
-            pull = config.centring_gain * np.where(limited, (mid - q) * ((q - mid) ** 2 / span2) * 4, 0.0)
-            dq = J_pinv @ (e - J @ pull) + pull
+            pull = free * config.centring_gain * np.where(limited, (mid - q) * ((q - mid) ** 2 / span2) * 4, 0.0)
+            dq = J_pinv @ (e - Jf @ pull) + pull
             step = np.abs(dq).max()
             if step > config.max_step_rad:
                 dq *= config.max_step_rad / step
-            q = np.clip(q + dq, lo_m, hi_m)
+            q_new = q + dq
+            pinned = (q_new < lo_m) | (q_new > hi_m)
+            if pinned.any():
+                free[pinned] = 0.0
+            q = np.clip(q_new, lo_m, hi_m)
             it += 1
         out.q_rad[i], out.position_error_m[i], out.rotation_error_rad[i], out.iterations[i] = q, ep, er, it
     return out

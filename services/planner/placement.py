@@ -3,10 +3,11 @@
 The model's trajectories live in the demonstrations' frame, aligned so the
 impact point is at X/Y = 0 and the lowest point at Z = 0 (food_dataset.md).
 `place` puts that frame at the food (a position and a heading in the base
-frame). `approach` builds the path from wherever the fork tip is now to the
-trajectory's start: over to a point `height_m` above the start (orientation
-interpolated on the way), then straight down onto it, so the prongs never drag
-across the food.
+frame). The approach to the trajectory's start has two legs: `transfer`, a
+joint-space move from wherever the arm is to its pose `height_m` above the
+start (free space: no Cartesian path is needed, and joint space never meets a
+limit between two feasible poses), then `descent`, straight down onto the
+start, so the prongs never drag across the food.
 
 Pure numpy + Pinocchio's SE3 helpers: no Zenoh, no robot state of its own.
 """
@@ -40,28 +41,35 @@ def place(poses: np.ndarray, food_xyz_m, food_yaw_rad: float) -> tuple[np.ndarra
     return p, R
 
 
-def approach(p_now: np.ndarray, R_now: np.ndarray, p_start: np.ndarray, R_start: np.ndarray, *,
-             height_m: float, step_m: float, step_rad: float) -> tuple[np.ndarray, np.ndarray]:
-    """Waypoints from the current tip pose to the start (excluded), coming down from `height_m` above it.
+def descent(p_start: np.ndarray, R_start: np.ndarray, *, height_m: float, step_m: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Waypoints straight down onto the start from `height_m` above it (start excluded), orientation held.
 
-    Steps are at most `step_m` of travel and `step_rad` of rotation each, so the
-    waypoints are dense enough for the Jacobian conversion to track them.
-    Returns (m, 3) positions and (m, 3, 3) rotations; m = 0 if already at the start.
+    Returns (m, 3) positions and (m, 3, 3) rotations, the first `height_m` above the start.
     """
-    above = p_start + np.array([0.0, 0.0, height_m])
-    legs = []
-    # leg 1: over to the point above the start, turning into the start orientation on the way
-    turn = float(np.linalg.norm(pin.log3(R_start @ R_now.T)))
-    n1 = max(int(math.ceil(max(np.linalg.norm(above - p_now) / step_m, turn / step_rad))), 0)
-    if n1:
-        w = pin.log3(R_start @ R_now.T)  # world-axes rotation vector taking R_now to R_start
-        for k in range(1, n1 + 1):
-            a = k / n1
-            legs.append((p_now + a * (above - p_now), pin.exp3(a * w) @ R_now))
-    # leg 2: straight down onto the start, orientation held
-    n2 = int(math.ceil(height_m / step_m))
-    for k in range(1, n2):
-        legs.append((above + (k / n2) * (p_start - above), R_start))
-    if not legs:
+    n = int(math.ceil(height_m / step_m)) if height_m > 0 else 0
+    if n == 0:
         return np.zeros((0, 3)), np.zeros((0, 3, 3))
-    return np.array([p for p, _ in legs]), np.array([R for _, R in legs])
+    heights = height_m * (1.0 - np.arange(n) / n)  # height_m, ..., > 0
+    p = p_start[None, :] + heights[:, None] * np.array([0.0, 0.0, 1.0])
+    return p, np.repeat(R_start[None], n, axis=0)
+
+
+def transfer(q_from: np.ndarray, q_to: np.ndarray, step_rad: float) -> np.ndarray:
+    """Joint waypoints from q_from to q_to (both excluded from ... q_to included), linear in joint space.
+
+    At most `step_rad` of change per joint per waypoint; (0, 7) when already there.
+    """
+    n = int(math.ceil(np.abs(q_to - q_from).max() / step_rad))
+    if n == 0:
+        return np.zeros((0, len(q_from)))
+    a = (np.arange(1, n + 1) / n)[:, None]
+    return q_from[None, :] + a * (q_to - q_from)[None, :]
+
+
+def unwrap(q: np.ndarray, near: np.ndarray, lo: np.ndarray) -> np.ndarray:
+    """q with each continuous joint (lo = -inf) moved by whole turns to lie within π of `near`."""
+    cont = ~np.isfinite(lo)
+    out = q.copy()
+    out[cont] = near[cont] + (q[cont] - near[cont] + np.pi) % (2 * np.pi) - np.pi
+    return out

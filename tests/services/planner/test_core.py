@@ -15,8 +15,7 @@ from curvvae import artifact
 from curvvae.robot import GEN3_LIMITS, HOME_Q_RAD
 from curvvae.robot.kinematics import Kinematics
 from services.planner.core import PlanError, Planner, PlannerConfig
-from services.planner.ik import solve_path
-from services.planner.placement import approach, place, quat_wxyz_to_matrix
+from services.planner.placement import descent, place, quat_wxyz_to_matrix, transfer, unwrap
 from services.planner.timing import time_path
 
 MODEL = Path(curvvae.__file__).parent / "default_models" / "curvvae"
@@ -70,16 +69,30 @@ def test_the_learned_motion_is_placed_at_the_food_in_the_base_frame(learned):
 
 
 def test_the_approach_comes_down_onto_the_start_from_above(kin, learned):
-    M = kin.tip_pose(HOME)
-    p_start, R_start = np.array([0.45, 0.05, 0.03]), pin.rpy.rpyToMatrix(0.6, 0.2, 0.0) @ M.rotation
-    p, R = approach(M.translation, M.rotation, p_start, R_start, height_m=0.08, step_m=0.01,
-                    step_rad=math.radians(3))
-    steps = np.linalg.norm(np.diff(np.vstack([M.translation, p, p_start]), axis=0), axis=1)
-    assert steps.max() <= 0.01 + 1e-12
-    down = p[-7:]  # the last leg: straight down over the start, orientation already there
-    assert np.allclose(down[:, :2], p_start[:2]) and (np.diff(down[:, 2]) < 0).all()
-    assert np.allclose(R[-7:], R_start)
-    assert p[-8][2] == pytest.approx(p_start[2] + 0.08)
+    plan = Planner(kin).plan(learned[(0.0, -1.2, 0.1)], T64, HOME)
+    n = plan.report.n_approach
+    start = plan.tip_position_m[n]
+    down = plan.tip_position_m[n - 8:n]  # the descent: 8 cm in 1 cm steps, straight down over the start
+    assert np.allclose(down[:, :2], start[:2], atol=1e-3) and (np.diff(down[:, 2]) < 0).all()
+    assert down[0, 2] == pytest.approx(start[2] + 0.08, abs=1e-3)
+    # the transfer before it stays above the start's height plus the clearance
+    assert plan.tip_position_m[:n - 8, 2].min() >= start[2] + 0.04 - 1e-9
+    # and the joint path is continuous from the arm's pose: no step larger than the transfer step
+    steps = np.abs(np.diff(np.vstack([HOME, plan.q_rad[:n]]), axis=0))
+    assert steps.max() <= 0.05 + 1e-9
+
+
+def test_descent_transfer_and_unwrap_building_blocks():
+    R = np.eye(3)
+    p, Rs = descent(np.array([0.5, 0.0, 0.02]), R, height_m=0.08, step_m=0.01)
+    assert p.shape == (8, 3) and p[0, 2] == pytest.approx(0.10) and p[-1, 2] == pytest.approx(0.03)
+    assert descent(np.zeros(3), R, height_m=0.0, step_m=0.01)[0].shape == (0, 3)
+    q = transfer(np.zeros(7), np.full(7, 0.23), 0.05)
+    assert q.shape == (5, 7) and np.allclose(q[-1], 0.23) and np.abs(np.diff(q, axis=0)).max() <= 0.05
+    lo = np.array(GEN3_LIMITS.position_lo_rad)
+    w = unwrap(np.array([6.0, 1.0, -6.0, 0.0, 3.5, 0.0, 0.0]), np.zeros(7), lo)
+    assert np.allclose(w[[0, 2, 4]], [6.0 - 2 * math.pi, -6.0 + 2 * math.pi, 3.5 - 2 * math.pi])
+    assert w[1] == 1.0  # limited joints never move by turns
 
 
 def test_ruckig_never_shortens_the_nominal_spacing_and_stretches_what_is_too_fast(kin, learned):
@@ -134,9 +147,20 @@ def test_malformed_poses_are_refused(kin):
 
 
 def test_ik_warm_start_keeps_consecutive_waypoints_on_one_branch(kin, learned):
-    p, R = place(learned[(0.0, -2.3, -1.5)], (0.5, 0.0, 0.02), 0.0)
-    M = kin.tip_pose(HOME)
-    pa, Ra = approach(M.translation, M.rotation, p[0], R[0], height_m=0.08, step_m=0.01, step_rad=0.05)
-    res = solve_path(kin, np.concatenate([pa, p]), np.concatenate([Ra, R]), HOME)
-    assert np.abs(np.diff(res.q_rad, axis=0)).max() < 0.1  # no branch flips between neighbours
-    assert res.iterations.max() <= 20
+    plan = Planner(kin).plan(learned[(0.0, -2.3, -1.5)], T64, HOME)
+    q = plan.q_rad[plan.report.n_approach:]
+    assert np.abs(np.diff(q, axis=0)).max() < 0.1  # no branch flips between neighbouring learned waypoints
+
+
+def test_plans_are_deterministic(kin, learned):
+    a = Planner(kin).plan(learned[(0.0, -1.2, 0.1)], T64, HOME)
+    b = Planner(kin).plan(learned[(0.0, -1.2, 0.1)], T64, HOME)
+    assert np.array_equal(a.q_rad, b.q_rad) and np.array_equal(a.time_to_goal_s, b.time_to_goal_s)
+
+
+def test_the_shipped_tilt_latents_of_every_default_model_plan(kin):
+    for name in ("curvvae", "betavae", "pca"):
+        m = artifact.load(MODEL.parent / name)
+        for tilt, z in m.meta["tilt_latents"].items():
+            plan = Planner(kin).plan(m.decode(np.array([z]), 64)[0], T64, HOME)
+            assert plan.report.position_error_m.max() <= 1e-3, (name, tilt)
