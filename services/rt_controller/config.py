@@ -85,6 +85,11 @@ class RtControllerSettings(ServiceSettings):
                                                 help="integral clamp per joint (rad/s²)", check=_per_joint)
     velocity_feedforward: float = setting(1.0, help="fraction of the reference's slope fed to the D term "
                                           "(0 = pure damping)", min=0.0, max=1.0)
+    feedforward_filter_s: float = setting(0.02, help="time constant of the low-pass on the fed-forward slope, "
+                                          "which steps at every waypoint (s; 0 = unfiltered)", min=0.0, max=1.0)
+    handover_s: float = setting(0.05, help="when the reference re-bases onto the measured angles, the old P "
+                                "action fades out over this time constant instead of stepping (s; 0 = step)",
+                                min=0.0, max=10.0)
 
     # -- safety
     path_tolerance_rad: float = setting(0.2, help="|reference - measured| beyond this while tracking aborts "

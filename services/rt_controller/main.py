@@ -28,7 +28,7 @@ _HOUSEKEEPING_S = 0.005  # how often the main thread runs intake, events, status
 def controller_config(s: RtControllerSettings) -> ControllerConfig:
     """The state machine's configuration from the service settings."""
     gains = PidGains(s.kp_per_s2, s.ki_per_s3, s.kd_per_s, s.i_limit_rad_s2, GEN3_LIMITS.effort_nm,
-                     s.velocity_feedforward)
+                     s.velocity_feedforward, handover_s=s.handover_s, feedforward_filter_s=s.feedforward_filter_s)
     return ControllerConfig(
         gains=gains, limits=GEN3_LIMITS, period_s=s.period_s,
         stale_timeout_s=s.lockstep_stale_timeout_s if s.clock == "lockstep" else s.stale_timeout_s,

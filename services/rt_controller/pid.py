@@ -3,10 +3,10 @@
 Each joint has its own PID on its own error; its output is a joint
 *acceleration*, which the arm's joint-space inertia M(q) turns into efforts:
 
-    u   = Kp·e + I + Kd·(ff·dq_ref − dq)            (rad/s², one PID per joint)
+    u   = Kp·e + h + I + Kd·(ff·v_ff − dq)          (rad/s², one PID per joint)
     I  += Ki·e·dt                                   (clamped to ±i_limit)
     tau = clip( g(q) + M(q)·u,  ±effort_limit )     (N·m, applied and published)
-    e   = q_ref − q
+    e   = q_ref − q,  v_ff = the reference's slope dq_ref, low-passed;  h = hand-over, fading
 
 Why M(q): the simulated Gen3 (like any rigid-body model without actuator
 inertia) is badly conditioned for independent torque loops. Joints 1, 3 and 5
@@ -22,23 +22,31 @@ per-joint torque PID (identity inertia; gains are then in N·m units).
 
 - Derivative on measurement: the D term acts on the measured joint velocity
   `dq`, never on a differentiated reference, so reference steps (a new segment
-  starting from the measured angles, a new hold pose) never kick. `ff·dq_ref`
-  is a velocity feed-forward of the reference's known slope (`ff` = 1 by
-  default): without it the damping would drag every moving joint behind its
-  reference by Kd·v/Kp.
+  starting from the measured angles, a new hold pose) never kick. `ff·v_ff` is
+  a velocity feed-forward of the reference's known slope (`ff` = 1 by
+  default): without it the damping drags every moving joint behind its
+  reference by Kd·v/Kp. The slope is piecewise constant and steps at every
+  waypoint (and from rest at a start, to rest at the end, at a preemption), so
+  it goes through a first-order filter (`feedforward_filter_s`) before it
+  reaches the effort: Kd·M·Δv would otherwise be a torque step of tens of N·m.
 - Anti-windup by clamping: the integral is bounded by `i_limit`, and where a
   joint's effort is clipped at its limit the integral of that joint is not
   moved further in the direction that pushes into the limit (conditional
   integration).
 - Bumpless re-basing: when the reference jumps by Δ (the paper's re-basing onto
-  the measured angles, a preemption, a new hold pose), `rebase(Δ)` moves −Kp·Δ
-  into the integral so the commanded effort does not step.
+  the measured angles, a preemption, a new hold pose), `rebase(Δ)` puts −Kp·Δ
+  into the hand-over term `h`, which then fades with time constant
+  `handover_s`: the effort does not step, and the P action moves to the new
+  reference smoothly. (Not into the integral: it would stay there, and the
+  integral's clamp would cut it.)
 
 Never allocates in `update` (preallocated buffers, numpy `out=`), never raises
 in the loop, never imports zenoh.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -52,7 +60,8 @@ class PidGains:
     acceleration). Without one (`inertia=None` in `update`), multiply by N·m·s²/rad.
     """
 
-    def __init__(self, kp, ki, kd, i_limit, effort_limit_nm, velocity_feedforward: float = 1.0) -> None:
+    def __init__(self, kp, ki, kd, i_limit, effort_limit_nm, velocity_feedforward: float = 1.0,
+                 handover_s: float = 0.0, feedforward_filter_s: float = 0.0) -> None:
         arrays = {}
         for name, values in (("kp", kp), ("ki", ki), ("kd", kd), ("i_limit", i_limit),
                              ("effort_limit_nm", effort_limit_nm)):
@@ -68,14 +77,19 @@ class PidGains:
             raise ValueError(f"velocity_feedforward must be in [0, 1], got {velocity_feedforward!r}")
         self.kp, self.ki, self.kd = arrays["kp"], arrays["ki"], arrays["kd"]
         self.i_limit, self.effort_limit_nm = arrays["i_limit"], arrays["effort_limit_nm"]
+        for name, value in (("handover_s", handover_s), ("feedforward_filter_s", feedforward_filter_s)):
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
         self.velocity_feedforward = float(velocity_feedforward)
+        self.handover_s = float(handover_s)
+        self.feedforward_filter_s = float(feedforward_filter_s)
         self.n_joints = len(self.kp)
 
     @classmethod
-    def from_bandwidth(cls, bandwidth_rad_s, i_limit, effort_limit_nm, velocity_feedforward: float = 1.0):
+    def from_bandwidth(cls, bandwidth_rad_s, i_limit, effort_limit_nm, **options):
         """Gains that put each joint's three closed-loop poles at −ω: (s + ω)³ = s³ + 3ω s² + 3ω² s + ω³."""
         w = np.asarray(bandwidth_rad_s, dtype=np.float64)
-        return cls(3 * w**2, w**3, 3 * w, i_limit, effort_limit_nm, velocity_feedforward)
+        return cls(3 * w**2, w**3, 3 * w, i_limit, effort_limit_nm, **options)
 
 
 class JointPid:
@@ -85,6 +99,8 @@ class JointPid:
         self.gains = gains
         n = gains.n_joints
         self.integral = np.zeros(n)  # the I term (rad/s² with an inertia)
+        self.handover = np.zeros(n)  # P action carried over a reference jump, fading out (rad/s²)
+        self.dq_ff = np.zeros(n)  # the filtered reference slope fed forward (rad/s)
         self.u = np.zeros(n)  # the PID's output before the inertia
         self.raw_nm = np.zeros(n)  # g + M·u before clipping
         self.saturated = np.zeros(n, dtype=bool)
@@ -93,16 +109,23 @@ class JointPid:
         self._m = [np.zeros(n, dtype=bool) for _ in range(3)]
         self._neg_limit = -gains.effort_limit_nm
 
-    def reset(self) -> None:
-        """Forget the integral (a fault, a fresh start)."""
+    def reset(self, dq_ref_rad_s: np.ndarray | None = None) -> None:
+        """Forget the integral and any hand-over (a fault, a fresh start); the feed-forward restarts at
+        `dq_ref_rad_s` (default 0)."""
         self.integral.fill(0.0)
+        self.handover.fill(0.0)
+        if dq_ref_rad_s is None:
+            self.dq_ff.fill(0.0)
+        else:
+            np.copyto(self.dq_ff, dq_ref_rad_s)
 
     def rebase(self, jump_rad: np.ndarray) -> None:
-        """The reference jumped by `jump_rad`: keep Kp·e + I continuous across the jump."""
-        g = self.gains
-        np.multiply(g.kp, jump_rad, out=self._a)
-        np.subtract(self.integral, self._a, out=self.integral)
-        np.clip(self.integral, -g.i_limit, g.i_limit, out=self.integral)
+        """The reference jumped by `jump_rad`: Kp·e + hand-over stays continuous across the jump
+        (a no-op when `handover_s` is 0: the effort then steps with the reference)."""
+        if self.gains.handover_s == 0.0:
+            return
+        np.multiply(self.gains.kp, jump_rad, out=self._a)
+        np.subtract(self.handover, self._a, out=self.handover)
 
     def update(self, error_rad: np.ndarray, dq_ref_rad_s: np.ndarray, dq_rad_s: np.ndarray,
                gravity_nm: np.ndarray, inertia: np.ndarray | None, dt_s: float,
@@ -112,6 +135,13 @@ class JointPid:
         `inertia` is M(q) (n, n), or None for identity.
         """
         g = self.gains
+        # the feed-forward follows the reference slope through a first-order filter
+        if g.feedforward_filter_s > 0.0:
+            np.subtract(dq_ref_rad_s, self.dq_ff, out=self._a)
+            self._a *= -math.expm1(-dt_s / g.feedforward_filter_s)
+            self.dq_ff += self._a
+        else:
+            np.copyto(self.dq_ff, dq_ref_rad_s)
         np.copyto(self._prev_i, self.integral)
         np.multiply(g.ki, error_rad, out=self._a)  # I += Ki * e * dt, clamped
         self._a *= dt_s
@@ -133,14 +163,17 @@ class JointPid:
             self._output(error_rad, dq_ref_rad_s, dq_rad_s, gravity_nm, inertia)
         np.clip(self.raw_nm, self._neg_limit, g.effort_limit_nm, out=tau_out)
         np.not_equal(tau_out, self.raw_nm, out=self.saturated)
+        if g.handover_s > 0.0:  # fades from the next tick on
+            self.handover *= math.exp(-dt_s / g.handover_s)
         return tau_out
 
     def _output(self, error_rad, dq_ref_rad_s, dq_rad_s, gravity_nm, inertia) -> None:
         g = self.gains
         u, a = self.u, self._a
         np.multiply(g.kp, error_rad, out=u)  # P
+        u += self.handover
         u += self.integral  # I
-        np.multiply(dq_ref_rad_s, g.velocity_feedforward, out=a)  # D on measurement + velocity feed-forward
+        np.multiply(self.dq_ff, g.velocity_feedforward, out=a)  # D on measurement + velocity feed-forward
         np.subtract(a, dq_rad_s, out=a)
         a *= g.kd
         u += a
