@@ -56,9 +56,11 @@ class Served:
     model: LatentModel
     signature: tuple  # (mtime_ns, size) of model.json and the weights: changes when either is replaced
     latent_mean: np.ndarray
-    latent_prec: np.ndarray | None  # inverse covariance of the training latents (None: not invertible)
+    latent_prec: np.ndarray  # (pseudo-)inverse covariance of the training latents, (L, L)
     latent_min: np.ndarray
     latent_max: np.ndarray
+    # the same as plain Python lists: one latent (the common query) is cheaper in floats than in numpy
+    _scalar: tuple = ()
 
     @classmethod
     def load(cls, name: str, path: Path) -> "Served":
@@ -68,13 +70,12 @@ class Served:
         L = model.latent_dim
         mean = np.asarray(stats.get("mean", [0.0] * L), dtype=np.float64)
         cov = np.asarray(stats.get("cov", np.eye(L).tolist()), dtype=np.float64).reshape(L, L)
-        try:
-            prec = np.linalg.inv(cov) if L else None
-        except np.linalg.LinAlgError:
-            prec = None
+        # pinv: a degenerate covariance (e.g. a latent that never varied) still gives finite distances
+        prec = np.linalg.pinv(cov) if L else np.zeros((0, 0))
         lo = np.asarray(stats.get("min", [-np.inf] * L), dtype=np.float64)
         hi = np.asarray(stats.get("max", [np.inf] * L), dtype=np.float64)
-        return cls(name, path, model, signature, mean, prec, lo, hi)
+        scalar = (mean.tolist(), prec.tolist(), lo.tolist(), hi.tolist())
+        return cls(name, path, model, signature, mean, prec, lo, hi, scalar)
 
 
 def _signature(path: Path) -> tuple:
@@ -234,14 +235,22 @@ class ModelService:
 
     @staticmethod
     def _mahalanobis(served: Served, z: np.ndarray) -> np.ndarray:
-        if served.latent_prec is None:
-            return np.full(len(z), np.nan)
+        if len(z) == 1:
+            mean, prec = served._scalar[0], served._scalar[1]
+            d = [a - b for a, b in zip(z[0].tolist(), mean)]
+            q = sum(di * sum(p * dj for p, dj in zip(row, d)) for di, row in zip(d, prec))
+            return np.array([math.sqrt(q) if q > 0.0 else 0.0])
         d = z - served.latent_mean  # (K, L)
         return np.sqrt(np.maximum(((d @ served.latent_prec) * d).sum(axis=1), 0.0))
 
     def _flags(self, served: Served, z: np.ndarray, dist: np.ndarray) -> list[list[str]]:
-        """Per latent: the warnings it earns (most latents earn none, hence the one-test fast path)."""
-        far = dist > self.config.ood_mahalanobis  # NaN (no covariance) compares False
+        """Per latent: the warnings it earns (most latents earn none, hence the one-test fast paths)."""
+        if len(z) == 1:
+            lo, hi = served._scalar[2], served._scalar[3]
+            far = float(dist[0]) > self.config.ood_mahalanobis
+            outside = any(v < a or v > b for v, a, b in zip(z[0].tolist(), lo, hi))
+            return [[f for f, on in ((FLAG_OUTSIDE_DISTRIBUTION, far), (FLAG_OUTSIDE_RANGE, outside)) if on]]
+        far = dist > self.config.ood_mahalanobis
         outside = ((z < served.latent_min) | (z > served.latent_max)).any(axis=1)
         if not (far.any() or outside.any()):
             return [[] for _ in range(len(z))]

@@ -82,3 +82,54 @@ def test_parse_latent_command_of_anything(payload, encoding):
             parse_latent_command(payload, encoding)
         except ProtoError:
             pass
+
+
+# --- TrajectoryRequest's accept-only fast path must never accept what the generic decoder refuses
+
+from curvvae_proto.messages import TrajectoryRequest, _fast_trajectory_request  # noqa: E402
+
+
+def _generic(data: bytes):
+    try:
+        return Message.decode.__func__(TrajectoryRequest, data)
+    except ProtoError:
+        return None
+
+
+def _agrees(data: bytes) -> None:
+    fast = _fast_trajectory_request(data)
+    if fast is not None:
+        assert fast == _generic(data), data
+
+
+request_fields = st.fixed_dictionaries({
+    "schema_version": st.sampled_from([1, 1, 1, 2, True, 1.0]),
+    "latents": st.fixed_dictionaries({
+        "dtype": st.sampled_from(["<f8", "<f8", "<f4"]),
+        "shape": st.lists(st.integers(0, 4), min_size=1, max_size=3),
+        "data": st.binary(max_size=96)}),
+}, optional={
+    "model": st.sampled_from(["", "curvvae", "a/b", "x" * 129]) | st.text(max_size=6),
+    "n_waypoints": st.integers(0, 5000) | st.booleans() | st.floats(),
+    "duration_s": st.floats() | st.integers(-2, 5),
+    "request_id": st.text(max_size=140),
+    "extra": st.integers(-(2**63), 2**63 - 1),
+})
+
+
+@SETTINGS
+@given(request_fields)
+def test_trajectory_request_fast_path_agrees_on_structures(fields):
+    _agrees(msgpack.packb(fields, use_bin_type=True))
+
+
+@SETTINGS
+@given(st.binary(max_size=200))
+def test_trajectory_request_fast_path_agrees_on_bytes(data):
+    _agrees(data)
+
+
+def test_trajectory_request_fast_path_takes_the_common_request():
+    for name in ("trajectory_request", "trajectory_request_defaults"):
+        data = EXAMPLES[name].encode()
+        assert _fast_trajectory_request(data) == EXAMPLES[name] == TrajectoryRequest.decode(data)

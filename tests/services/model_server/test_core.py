@@ -129,3 +129,12 @@ def test_bad_searches_raise_request_errors_naming_the_problem(service, request_f
 
 def test_info_shows_the_stored_tilt_latents(service):
     assert sorted(service.info("curvvae").info["tilt_latents"]) == ["30", "45", "60"]
+
+
+def test_one_latent_takes_the_scalar_path_with_the_same_answer_as_a_batch(service):
+    s = service.store.models["curvvae"]
+    for z in (s.latent_mean + 0.3, s.latent_max + 5.0, s.latent_min - 0.01):
+        one = service.trajectory(TrajectoryRequest(latents=z[None, :]))
+        two = service.trajectory(TrajectoryRequest(latents=np.stack([z, z])))
+        assert one.latent_mahalanobis[0] == pytest.approx(two.latent_mahalanobis[0], rel=1e-12)
+        assert one.flags[0] == two.flags[0] == two.flags[1]
