@@ -1,0 +1,62 @@
+"""The realtime options are optional: each is applied or refused with a warning, never an exception."""
+
+from __future__ import annotations
+
+import gc
+import os
+import sys
+import threading
+
+from services.rt_controller.realtime import GcPause, lock_memory, pin_cpus, sched_fifo, set_switch_interval
+
+
+def _in_a_thread(fn):
+    """Run `fn` in a throw-away thread: the per-thread policy and affinity go with it."""
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("result", fn()))
+    t.start()
+    t.join(5)
+    return out["result"]
+
+
+def test_sched_fifo_is_applied_to_the_calling_thread_or_refused_with_a_warning():
+    def attempt():
+        warning = sched_fifo(10)
+        return warning, os.sched_getscheduler(0)
+    warning, policy = _in_a_thread(attempt)
+    if warning is None:
+        assert policy == os.SCHED_FIFO
+    else:
+        assert "SCHED_FIFO priority 10 refused" in warning and policy != os.SCHED_FIFO
+    assert os.sched_getscheduler(0) != os.SCHED_FIFO  # this thread is untouched
+    assert "refused" in sched_fifo(1000)  # an impossible priority is a warning too
+
+
+def test_cpu_affinity_is_applied_or_refused_with_a_warning():
+    cpu = min(os.sched_getaffinity(0))
+    assert _in_a_thread(lambda: (pin_cpus((cpu,)), os.sched_getaffinity(0)))[1] == {cpu}
+    assert "refused" in _in_a_thread(lambda: pin_cpus((100000,)))
+
+
+def test_mlockall_is_done_or_refused_with_a_warning():
+    warning = _in_a_thread(lock_memory)
+    assert warning is None or "mlockall" in warning
+    if warning is None:  # undo, so the rest of the test run does not keep its memory locked
+        import ctypes
+        ctypes.CDLL(None).munlockall()
+
+
+def test_the_garbage_collector_is_paused_in_the_loop_and_restored_after():
+    assert gc.isenabled()
+    with GcPause():
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+def test_the_gil_switch_interval_is_set_and_can_be_put_back():
+    previous = set_switch_interval(1e-4)
+    try:
+        assert abs(sys.getswitchinterval() - 1e-4) < 1e-9
+    finally:
+        set_switch_interval(previous)
+    assert sys.getswitchinterval() == previous
