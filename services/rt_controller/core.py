@@ -3,7 +3,8 @@
 Modes (`CONTROLLER_MODES`):
 
     IDLE      holding the pose found at start-up (no trajectory run yet)
-    TRACKING  following a trajectory the paper's way (interpolation.py) with PID + gravity (pid.py)
+    TRACKING  following a trajectory the paper's way (interpolation.py) with the effort law of pid.py
+              (per-joint PID scaled by M(q), gravity feed-forward)
     HOLD      holding still: at the end of a trajectory, when told to, after a path-tolerance
               violation, or after a fault cleared
     FAULT     stale robot state (safe hold, below), or an implausible measured state
@@ -254,7 +255,7 @@ class Controller:
         self._set_mode(TRACKING, "tracking", (
             f"tracking {traj.trajectory_id!r}: {traj.n_waypoints} waypoints in {traj.duration_s:.3f} s{what}"),
             INFO, {"trajectory_id": traj.trajectory_id, "waypoints": traj.n_waypoints,
-                   "duration_s": traj.duration_s, "replaced": previous})
+                   "duration_s": traj.duration_s, "replaced": previous, "t0_s": t_s})
 
     def _enter_hold(self, mode: str, code: str, reason: str, where: str, details: dict,
                     reset: bool = False) -> None:
