@@ -5,8 +5,8 @@ joint's PID output is a joint acceleration that the arm's joint-space inertia
 M(q) turns into efforts (pid.py says why). The defaults put every joint's three
 closed-loop poles at −25 rad/s ((s + ω)³: kp = 3ω², kd = 3ω, ki = ω³), tuned
 on the simulated arm: on the 64-waypoint ±0.3 rad test trajectory they track
-to about 1 mrad RMS, and stay within the goal with two ticks of extra delay or
-ten times the sim's joint damping.
+to about 0.5 mrad RMS (goal: 10), and barely change with two ticks of extra
+delay (README.md has the figures).
 
 The realtime options (rt_priority, cpu_affinity, mlockall) are off by default
 and never required: the systemd unit turns them on; a refusal is a warning.

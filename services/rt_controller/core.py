@@ -161,9 +161,8 @@ class Controller:
                 self._pending = None
             return False
         if self.reason_code == "waiting_for_state":  # first state: IDLE holds the pose found
-            self.follower.hold(self.q_rad)
-            np.copyto(self.q_ref_rad, self.q_rad)
-            self._set_mode(IDLE, "holding_start_pose", "holding the pose found at start-up", INFO, {})
+            self._enter_hold(IDLE, "holding_start_pose", "holding the pose found at start-up", _AT_ACTUAL, {},
+                             reset=True)
 
         # 1. stale state: safe hold, nothing else
         if state_age_s >= cfg.stale_timeout_s:
@@ -259,7 +258,7 @@ class Controller:
 
     def _enter_hold(self, mode: str, code: str, reason: str, where: str, details: dict,
                     reset: bool = False) -> None:
-        """The one way into holding (HOLD, FAULT, and IDLE's start pose aside)."""
+        """The one way into holding: IDLE's start pose, HOLD, FAULT (where = end / actual / safe)."""
         if where == _SAFE:
             self.pid.reset()  # the safe hold has no feedback at all
             self.follower.hold(self.q_rad)
@@ -285,7 +284,8 @@ class Controller:
     def _set_mode(self, mode: str, code: str, reason: str, level: str, details: dict) -> None:
         previous = self.mode
         self.mode, self.reason_code, self.reason = mode, code, reason
-        self.events.append((level, code, f"{previous} -> {mode}: {reason}",
+        change = f"{previous} -> {mode}" if previous != mode else mode
+        self.events.append((level, code, f"{change}: {reason}",
                             {"mode": mode, "previous_mode": previous, **details}))
 
     def _refuse(self, traj: PreparedTrajectory, code: str, why: str, details: dict) -> None:

@@ -231,3 +231,13 @@ def test_a_killed_sim_faults_the_controller_and_a_restarted_one_is_held_where_it
         assert np.abs(fresh[-1].q_rad - q_last).max() < 1e-3
     assert ctl.metric("curvvae_rt_controller_watchdog_trips_total") - trips0 == 1
     assert ctl.proc.poll() is None  # the controller rode it out
+
+
+def test_sigterm_stops_the_controller_cleanly_within_two_seconds(stack):
+    """Last in this module: it ends the shared stack's controller."""
+    ctl, sim, session, watch = stack
+    t0 = time.monotonic()
+    ctl.proc.send_signal(signal.SIGTERM)
+    assert ctl.proc.wait(timeout=10) == 0
+    assert time.monotonic() - t0 < 2.0
+    assert "rt_controller stopped" in ctl.proc.stderr.read()
