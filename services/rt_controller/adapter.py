@@ -249,9 +249,9 @@ class RtControllerAdapter:
             if value > prev[name]:
                 counter.inc(value - prev[name])
                 prev[name] = value
-        for j, (d, s) in enumerate(zip(status.saturated_ticks - prev["saturated"], m.effort_saturated_j)):
+        for d, child in zip(status.saturated_ticks - prev["saturated"], m.effort_saturated_j):
             if d > 0:
-                s.inc(int(d))
+                child.inc(int(d))
         prev["saturated"] = status.saturated_ticks
         m.mode.state(status.mode)
         for j in range(7):

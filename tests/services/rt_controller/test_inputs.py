@@ -55,8 +55,8 @@ def test_a_trajectory_beyond_a_limit_is_refused_naming_waypoint_joint_value_and_
     q = np.tile(HOME, (10, 1))
     q[7, 3] = -2.9  # joint_4 lower limit -2.66
     box = Mailbox()
-    out = TrajectoryIntake(GEN3_LIMITS, box).receive(
-        JointTrajectory(trajectory_id="bad", q_rad=q, time_to_goal_s=np.arange(1, 11) * 10.0, stamp_s=0, seq=0).encode())
+    msg = JointTrajectory(trajectory_id="bad", q_rad=q, time_to_goal_s=np.arange(1, 11) * 10.0, stamp_s=0, seq=0)
+    out = TrajectoryIntake(GEN3_LIMITS, box).receive(msg.encode())
     assert isinstance(out, Refusal) and out.code == "refused_position_limit"
     assert out.message == ("trajectory 'bad' refused: waypoint 7 joint_4 position -2.9 rad is below the lower limit "
                            "-2.66 rad; current motion or hold unchanged")

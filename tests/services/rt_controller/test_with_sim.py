@@ -18,7 +18,6 @@ controller/state, the controller's events and robot/state, and:
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import threading
 import time
