@@ -117,18 +117,28 @@ class Planner:
         p_down, R_down = descent(p_traj[0], R_traj[0], height_m=c.approach_height_m, step_m=c.approach_step_m)
         learned, up = self._solve_learned(p_traj, R_traj, p_down, R_down, q_now)
         q_above = up.q_rad[-1] if len(p_down) else learned.q_rad[0]
-        # the transfer from the arm's pose to above the start, in joint space (any path in free space will do)
-        q_transfer = transfer(q_now, q_above, c.transfer_step_rad)
+        # a fork that is low (e.g. where the last motion ended, at the plate) first lifts straight up to the
+        # height of the point above the start, so the transfer never sweeps it across the table
+        M_now = self.kin.tip_pose(q_now)
+        rise = (p_down[0][2] if len(p_down) else p_traj[0][2]) - M_now.translation[2]
+        p_lift, R_lift = descent(M_now.translation, M_now.rotation, height_m=max(rise, 0.0), step_m=c.approach_step_m)
+        lift = solve_path(self.kin, p_lift[::-1], R_lift[::-1], q_now, c.ik)
+        q_from = lift.q_rad[-1] if len(p_lift) else q_now
+        # the transfer to above the start, in joint space (any path in free space will do)
+        q_transfer = transfer(q_from, q_above, c.transfer_step_rad)
         ik_s = time.perf_counter() - t_ik
-        q_all = np.concatenate([q_transfer, up.q_rad[::-1], learned.q_rad])
-        positions = np.concatenate([self._fk_positions(q_transfer), p_down, p_traj])
-        rotations = np.concatenate([self._fk_rotations(q_transfer), R_down, R_traj])
-        ep = np.concatenate([np.zeros(len(q_transfer)), up.position_error_m[::-1], learned.position_error_m])
-        er = np.concatenate([np.zeros(len(q_transfer)), up.rotation_error_rad[::-1], learned.rotation_error_rad])
-        m = len(q_transfer) + len(p_down)
+        k = len(q_transfer)
+        q_all = np.concatenate([lift.q_rad, q_transfer, up.q_rad[::-1], learned.q_rad])
+        positions = np.concatenate([p_lift[::-1], self._fk_positions(q_transfer), p_down, p_traj])
+        rotations = np.concatenate([R_lift[::-1], self._fk_rotations(q_transfer), R_down, R_traj])
+        ep = np.concatenate([lift.position_error_m, np.zeros(k), up.position_error_m[::-1], learned.position_error_m])
+        er = np.concatenate([lift.rotation_error_rad, np.zeros(k), up.rotation_error_rad[::-1],
+                             learned.rotation_error_rad])
+        n_lift = len(p_lift)
+        m = n_lift + k + len(p_down)
         self._check_residuals(ep, er, m)
         margin, margin_joint = self._check_inside(q_all, "waypoint", c.min_limit_margin_rad, m)
-        self._check_clearance(positions[:len(q_transfer)], p_traj[0][2])
+        self._check_clearance(positions[n_lift:n_lift + k], p_traj[0][2], n_lift)
         step_s = c.approach_step_m / c.approach_speed_m_s
         nominal = np.concatenate([np.full(m + 1, step_s), np.diff(np.asarray(t_s, dtype=np.float64))])
         ik = IKResult(q_all, ep, er, np.zeros(len(q_all), dtype=int))
@@ -196,16 +206,17 @@ class Planner:
 
     # --- checks ------------------------------------------------------------------------------------
 
-    def _check_clearance(self, p_transfer: np.ndarray, z_start: float) -> None:
+    def _check_clearance(self, p_transfer: np.ndarray, z_start: float, offset: int) -> None:
         if not len(p_transfer):
             return
         floor = z_start + self.config.clearance_m
         low = int(np.argmin(p_transfer[:, 2]))
         if p_transfer[low, 2] < floor and p_transfer[low, 2] < p_transfer[0, 2] - 1e-9:
-            raise PlanError("transfer_too_low", f"waypoint {low} (approach {low + 1}): the transfer from the arm's "
+            i = offset + low
+            raise PlanError("transfer_too_low", f"waypoint {i} (approach {i + 1}): the transfer from the arm's "
                                                 f"pose would bring the fork tip down to z = {p_transfer[low, 2]:.3f} m, "
                                                 f"below {floor:.3f} m (the start plus the clearance)",
-                            waypoint=low, value=float(p_transfer[low, 2]), limit=floor)
+                            waypoint=i, value=float(p_transfer[low, 2]), limit=floor)
 
     @staticmethod
     def _where(i: int, m: int) -> str:

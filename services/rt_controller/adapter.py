@@ -40,7 +40,7 @@ from .core import FAULT
 from .inputs import Refusal, RejectLimiter, TrajectoryIntake
 from .loop import LOCKSTEP, ControlLoop
 from .metrics import RtControllerMetrics
-from .realtime import GcPause, lock_memory, pin_cpus, sched_fifo
+from services.runtime.realtime import GcPause, lock_memory, pin_cpus, sched_fifo
 from .timing import LoopStats, LoopTimer
 
 log = logging.getLogger(__name__)

@@ -18,7 +18,7 @@ from .inputs import Mailbox, TrajectoryIntake
 from .loop import ControlLoop
 from .metrics import RtControllerMetrics
 from .pid import PidGains
-from .realtime import set_switch_interval
+from services.runtime.realtime import set_switch_interval
 
 log = logging.getLogger("curvvae.rt_controller")
 

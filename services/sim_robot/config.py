@@ -96,6 +96,10 @@ class SimRobotSettings(ServiceSettings):
     republish_s: float = setting(
         0.05, help="lockstep: while no effort comes, re-send the latest state (same seq, same stamp) this often",
         min=0.005, max=10.0)
+    rt_priority: int = setting(0, help="free mode: SCHED_FIFO priority of the physics loop (1..99; 0 = normal "
+                               "scheduling); refused without CAP_SYS_NICE / an rtprio limit, with a warning",
+                               min=0, max=99)
+    cpu_affinity: tuple[int, ...] = setting((), help="CPUs the physics loop may run on (empty = any)")
     spin_us: int = setting(150, help="free mode: busy-wait this long before each step's deadline instead of "
                            "sleeping (sleep wake-up jitter is ~50-100 µs)", min=0, max=5000)
     initial_q_rad: tuple[float, ...] = setting(HOME_Q_RAD, help="joint angles at start (rad, joint_1..joint_7)",

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 
 from services.runtime.config import load_settings
 from services.runtime.lifecycle import Service, run_service
+from services.runtime.realtime import pin_cpus, sched_fifo
 
 from .adapter import SimRobotAdapter
 from .config import SimRobotSettings
@@ -51,6 +52,10 @@ def _run(argv: Sequence[str] | None) -> int:
             svc.ready(f"{settings.mode} at {settings.physics_hz} Hz")
             log.info("%s mode, physics %d Hz, state %d Hz; metrics at %s", settings.mode, settings.physics_hz,
                      settings.state_hz, svc.metrics.url)
+            # on the physics thread only, after the session exists: Zenoh's threads keep normal scheduling
+            for warning in filter(None, (sched_fifo(settings.rt_priority) if settings.rt_priority else None,
+                                         pin_cpus(settings.cpu_affinity) if settings.cpu_affinity else None)):
+                log.warning("%s", warning)
             runner.run(svc.stopping)
         finally:
             adapter.close()

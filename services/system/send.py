@@ -121,8 +121,10 @@ class Execution:
                     self._cv.notify_all()
             elif ev.level != "info":
                 self._finish(False, "planner", f"{ev.code}: {ev.message}")
-        elif ev.service != "planner" and self._trajectory_id and d.get("trajectory_id") == self._trajectory_id \
-                and ev.level != "info":
+        elif ev.service != "planner" and self._trajectory_id and ev.level != "info" and (
+                d.get("trajectory_id") == self._trajectory_id
+                or (ev.service == "rt_controller" and d.get("mode") == "FAULT" and self._started_at is not None)):
+            # a refusal of our trajectory, or a fault while it executes (fault events name no trajectory)
             self._finish(False, ev.service, f"{ev.code}: {ev.message}")
 
     def _on_state(self, sample) -> None:
@@ -141,6 +143,8 @@ class Execution:
             self._finish(False, "controller", f"controller fault: {st.reason}")
         elif st.mode in ("HOLD", "IDLE") and st.progress >= 1.0:
             self._finish(True, "controller", f"trajectory {tid} done: {st.reason}")
+        elif st.mode in ("HOLD", "IDLE") and self._started_at is not None:
+            self._finish(False, "controller", f"trajectory {tid} stopped at {st.progress:.0%}: {st.reason}")
 
     def wait(self, timeout_s: float) -> Outcome:
         with self._cv:

@@ -58,13 +58,35 @@ def _port_free(port: int) -> bool:
             return False
 
 
+def realtime_permitted() -> bool:
+    """Whether this process may give threads SCHED_FIFO (root, or an rtprio limit above 0)."""
+    import resource
+
+    try:
+        return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] > 0
+    except (AttributeError, ValueError, OSError):
+        return False
+
+
+# Where realtime scheduling is permitted, the two 500 Hz processes get it (their loop threads only):
+# on a small machine the other services, the client and Zenoh's threads otherwise preempt them for
+# longer than the controller's 10 ms stale-state limit. The sim, standing in for the arm, comes first.
+# With SCHED_FIFO a wake-up is precise enough for short spin tails, and short tails matter: on two
+# cores, two loops spinning 500 + 150 µs of every period starved Zenoh's own (normal-priority) threads
+# into 10-15 ms delivery gaps, ~20 stale-state faults a minute; with these tails, none in 30 s.
+REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--spin-us", "50"],
+                 "rt_controller": ["--rt-priority", "80", "--spin-tail-us", "100"]}
+
+
 class Stack:
     def __init__(self, *, port_offset: int = 0, metrics_base_port: int = METRICS_BASE_PORT,
                  args: Mapping[str, Sequence[str]] | None = None, log_dir: str | os.PathLike = ".",
-                 log_level: str = "info", keys: Keys = KEYS, env: Mapping[str, str] | None = None):
+                 log_level: str = "info", keys: Keys = KEYS, env: Mapping[str, str] | None = None,
+                 realtime: bool = True):
         self.port_offset, self.keys = port_offset, keys
         self.metrics = metrics_ports(metrics_base_port + port_offset if metrics_base_port else 0)
-        self.args = {name: list((args or {}).get(name, ())) for name in SERVICES}
+        rt = REALTIME_ARGS if realtime and realtime_permitted() else {}
+        self.args = {name: [*rt.get(name, ()), *(args or {}).get(name, ())] for name in SERVICES}
         self.log_dir = Path(log_dir)
         self.log_level = log_level
         self.env = dict(os.environ if env is None else env)

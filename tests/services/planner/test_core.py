@@ -164,3 +164,18 @@ def test_the_shipped_tilt_latents_of_every_default_model_plan(kin):
         for tilt, z in m.meta["tilt_latents"].items():
             plan = Planner(kin).plan(m.decode(np.array([z]), 64)[0], T64, HOME)
             assert plan.report.position_error_m.max() <= 1e-3, (name, tilt)
+
+
+def test_a_plan_from_where_the_last_one_ended_lifts_off_the_plate_first(kin, learned):
+    """After a motion the fork rests low at the plate; the next plan must rise straight up before the transfer."""
+    planner = Planner(kin)
+    first = planner.plan(learned[(0.0, -1.2, 0.1)], T64, HOME)
+    q_end = first.q_rad[-1]
+    z_end = kin.tip_pose(q_end).translation[2]
+    second = planner.plan(learned[(0.0, -3.4, -3.1)], T64, q_end)
+    z = second.tip_position_m[:, 2]
+    xy = second.tip_position_m[:, :2]
+    rising = np.flatnonzero(np.abs(xy - kin.tip_pose(q_end).translation[:2]).max(axis=1) < 1e-6)
+    assert len(rising) >= 3 and (np.diff(z[rising]) > 0).all() and z[rising[0]] > z_end
+    n = second.report.n_approach
+    assert z[:n].min() >= min(z_end, z[n]) - 1e-6  # never below where it started or where it is going

@@ -7,7 +7,7 @@ import os
 import sys
 import threading
 
-from services.rt_controller.realtime import GcPause, lock_memory, pin_cpus, sched_fifo, set_switch_interval
+from services.runtime.realtime import GcPause, lock_memory, pin_cpus, sched_fifo, set_switch_interval
 
 
 def _in_a_thread(fn):

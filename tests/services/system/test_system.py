@@ -1,0 +1,156 @@
+"""The whole system as four processes: latents typed the way z_put sends them, executed or refused.
+
+Scenario: a private stack (`services.system.stack.Stack`: model server, sim
+robot free-running in real time, rt controller, planner; own mesh ports) is
+started once for the module. An independent Zenoh session in this process
+plays the operator: it puts UTF-8 text with encoding zenoh/bytes on
+fork/latent, exactly what `z_put -k fork/latent -p '...'` sends, and watches
+events, controller state and robot state.
+
+Bad latents - NaN, the wrong length, text that is not numbers, a latent far
+outside the training distribution, one whose motion the arm cannot reach -
+must each produce a planner event and leave the arm where it is (joint angles
+unchanged within 1e-4 rad). A good one, sent with `curvvae send --wait`,
+executes. The fork-tip figures of free-running execution are checked by the
+`curvvae demo` test beside this one.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from curvvae_proto.codec import ProtoError
+from curvvae_proto.messages import Event, RobotState
+from services.system.stack import Stack, free_offset
+
+
+
+class Watcher:
+    def __init__(self, session, keys):
+        self.lock = threading.Lock()
+        self.events: list[Event] = []
+        self.q: np.ndarray | None = None
+        self._subs = [session.declare_subscriber(keys.events_all, self._on_event),
+                      session.declare_subscriber(keys.robot_state, self._on_state)]
+
+    def _on_event(self, sample):
+        try:
+            ev = Event.decode(sample.payload.to_bytes())
+        except ProtoError:
+            return
+        with self.lock:
+            self.events.append(ev)
+
+    def _on_state(self, sample):
+        try:
+            self.q = RobotState.decode(sample.payload.to_bytes()).q_rad
+        except ProtoError:
+            pass
+
+    def planner_events_after(self, n: int) -> list[Event]:
+        with self.lock:
+            return [e for e in self.events[n:] if e.service == "planner"]
+
+    def close(self):
+        for s in self._subs:
+            s.undeclare()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    st = Stack(port_offset=free_offset(), metrics_base_port=0, log_dir=tmp_path_factory.mktemp("logs"))
+    st.start()
+    try:
+        with st.session("test_operator") as session:
+            st.wait_ready(session, 90)
+            watcher = Watcher(session, st.keys)
+            deadline = time.monotonic() + 10
+            while watcher.q is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert watcher.q is not None, "no robot state"
+            yield st, session, watcher
+            watcher.close()
+    finally:
+        codes = st.stop()
+        assert all(c == 0 for c in codes.values()), codes
+
+
+def _put_zput(session, text: str) -> None:
+    """What `z_put -k fork/latent -p TEXT` sends: the UTF-8 bytes, encoding zenoh/bytes."""
+    session.put("fork/latent", text.encode("utf-8"), encoding=zenoh.Encoding.ZENOH_BYTES)
+
+
+@pytest.mark.parametrize("text, code, words", [
+    ("[0, nan, 0.1]", "bad_latent", "finite"),
+    ("[0, -1.2]", "model_bad_request", "3 entries"),
+    ("move the fork please", "bad_latent", "number"),
+    ("[40, -40, 40]", "latent_out_of_distribution", "Mahalanobis"),
+    ("UNREACHABLE", "ik_residual", "out of reach"),
+])
+def test_bad_latents_produce_events_and_no_motion(stack, text, code, words):
+    st, session, watcher = stack
+    if text == "UNREACHABLE":
+        text = json.dumps(_unreachable_latent(watcher.q).tolist())
+    q_before = watcher.q.copy()
+    n = len(watcher.events)
+    _put_zput(session, text)
+    deadline = time.monotonic() + 10
+    ev = None
+    while ev is None and time.monotonic() < deadline:
+        ev = next((e for e in watcher.planner_events_after(n) if e.level != "info"), None)
+        time.sleep(0.02)
+    assert ev is not None, f"no planner event for {text!r}"
+    assert ev.code == code and words in ev.message, ev
+    assert not [e for e in watcher.planner_events_after(n) if e.code == "trajectory_sent"]
+    time.sleep(0.5)  # anything that were to move would have started by now
+    assert np.abs(watcher.q - q_before).max() <= 1e-4
+
+
+def _unreachable_latent(q_now: np.ndarray) -> np.ndarray:
+    """An in-distribution latent of the shipped model whose motion the arm cannot follow from q_now.
+
+    Found with the planner's own core and settings, so the test knows it is refused for reach, not
+    for being far from the training data.
+    """
+    from pathlib import Path
+
+    import curvvae
+    from curvvae import artifact
+    from curvvae.robot.kinematics import Kinematics
+    from services.planner.config import PlannerSettings
+    from services.planner.core import PlanError, Planner
+
+    m = artifact.load(Path(curvvae.__file__).parent / "default_models" / "curvvae")
+    stats = m.meta["latent_stats"]
+    prec = np.linalg.pinv(np.asarray(stats["cov"]))
+    planner = Planner(Kinematics(), PlannerSettings().planner_config())
+    rng = np.random.default_rng(5)
+    for z in rng.multivariate_normal(stats["mean"], np.asarray(stats["cov"]), size=200):
+        d = z - np.asarray(stats["mean"])
+        if d @ prec @ d > 2.0 ** 2:
+            continue
+        try:
+            planner.plan(m.decode(z[None], 64)[0], np.linspace(0, 6.4, 64), q_now)
+        except PlanError as e:
+            if e.code == "ik_residual":
+                return z
+    raise AssertionError("every sampled latent is reachable: pick another way to make one that is not")
+
+
+def test_a_good_latent_sent_with_curvvae_send_executes(stack):
+    st, session, watcher = stack
+    q_before = watcher.q.copy()
+    proc = subprocess.run([sys.executable, "-m", "curvvae.cli", "send", "0.315", "-0.013", "-0.442", "--wait",
+                           "--port-offset", str(st.port_offset), "--timeout", "90"],
+                          capture_output=True, text=True, timeout=150)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "done:" in proc.stdout
+    assert np.abs(watcher.q - q_before).max() > 0.05  # the arm really went somewhere
