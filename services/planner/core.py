@@ -46,7 +46,7 @@ class PlannerConfig:
     approach_step_rad: float = math.radians(3.0)  # ... and rotation
     approach_speed_m_s: float = 0.1  # nominal approach speed (sets the approach waypoints' nominal spacing)
     transfer_step_rad: float = 0.05  # joint-space transfer: largest joint change per waypoint
-    clearance_m: float = 0.04  # the transfer keeps the fork tip this far above the learned start
+    clearance_m: float = 0.03  # the transfer keeps the fork tip this far above the learned motion's lowest point
     start_seeds: int = 12  # IK starts tried for the learned trajectory's first pose
     max_position_error_m: float = 1e-3  # IK residual a waypoint may keep
     max_rotation_error_rad: float = math.radians(1.0)
@@ -138,7 +138,7 @@ class Planner:
         m = n_lift + k + len(p_down)
         self._check_residuals(ep, er, m)
         margin, margin_joint = self._check_inside(q_all, "waypoint", c.min_limit_margin_rad, m)
-        self._check_clearance(positions[n_lift:n_lift + k], p_traj[0][2], n_lift)
+        self._check_clearance(positions[n_lift:n_lift + k], float(p_traj[:, 2].min()), n_lift)
         step_s = c.approach_step_m / c.approach_speed_m_s
         nominal = np.concatenate([np.full(m + 1, step_s), np.diff(np.asarray(t_s, dtype=np.float64))])
         ik = IKResult(q_all, ep, er, np.zeros(len(q_all), dtype=int))
@@ -206,16 +206,16 @@ class Planner:
 
     # --- checks ------------------------------------------------------------------------------------
 
-    def _check_clearance(self, p_transfer: np.ndarray, z_start: float, offset: int) -> None:
+    def _check_clearance(self, p_transfer: np.ndarray, z_low: float, offset: int) -> None:
         if not len(p_transfer):
             return
-        floor = z_start + self.config.clearance_m
+        floor = z_low + self.config.clearance_m
         low = int(np.argmin(p_transfer[:, 2]))
         if p_transfer[low, 2] < floor and p_transfer[low, 2] < p_transfer[0, 2] - 1e-9:
             i = offset + low
             raise PlanError("transfer_too_low", f"waypoint {i} (approach {i + 1}): the transfer from the arm's "
                                                 f"pose would bring the fork tip down to z = {p_transfer[low, 2]:.3f} m, "
-                                                f"below {floor:.3f} m (the start plus the clearance)",
+                                                f"below {floor:.3f} m (the motion's lowest point plus the clearance)",
                             waypoint=i, value=float(p_transfer[low, 2]), limit=floor)
 
     @staticmethod

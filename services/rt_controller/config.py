@@ -66,6 +66,10 @@ class RtControllerSettings(ServiceSettings):
                                       min=0.0, max=10000.0)
 
     # -- realtime options (never required)
+    io_rt_priority: int = setting(0, help="SCHED_FIFO priority for Zenoh's threads (they inherit it from the "
+                                  "thread that opens the session; 1..99, below rt_priority; 0 = normal "
+                                  "scheduling): keeps state and efforts flowing when other work loads the CPUs",
+                                  min=0, max=99)
     rt_priority: int = setting(0, help="SCHED_FIFO priority of the loop thread (1..99; 0 = normal scheduling)",
                                min=0, max=99)
     cpu_affinity: tuple[int, ...] = setting((), help="CPUs the loop thread may run on (empty = any)", check=_cpus)

@@ -18,7 +18,7 @@ from .inputs import Mailbox, TrajectoryIntake
 from .loop import ControlLoop
 from .metrics import RtControllerMetrics
 from .pid import PidGains
-from services.runtime.realtime import set_switch_interval
+from services.runtime.realtime import sched_fifo, set_switch_interval
 
 log = logging.getLogger("curvvae.rt_controller")
 
@@ -48,6 +48,10 @@ def _run(argv: Sequence[str] | None) -> int:
     settings = load_settings(RtControllerSettings, argv)
     loop, intake = build_loop(settings)
     adapter: RtControllerAdapter | None = None
+    if settings.io_rt_priority:  # before the session: Zenoh's threads inherit this thread's policy
+        warning = sched_fifo(settings.io_rt_priority)
+        if warning:
+            log.warning("%s", warning)
     with Service(settings, healthy=lambda: adapter is not None and adapter.healthy()) as svc:
         metrics = RtControllerMetrics(svc.metrics.registry)
         adapter = RtControllerAdapter(svc.session, loop, intake, svc.events, metrics, settings, svc.keys)

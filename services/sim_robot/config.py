@@ -96,6 +96,10 @@ class SimRobotSettings(ServiceSettings):
     republish_s: float = setting(
         0.05, help="lockstep: while no effort comes, re-send the latest state (same seq, same stamp) this often",
         min=0.005, max=10.0)
+    io_rt_priority: int = setting(0, help="SCHED_FIFO priority for Zenoh's threads (they inherit it from the "
+                                  "thread that opens the session; 1..99, below rt_priority; 0 = normal "
+                                  "scheduling): keeps state and efforts flowing when other work loads the CPUs",
+                                  min=0, max=99)
     rt_priority: int = setting(0, help="free mode: SCHED_FIFO priority of the physics loop (1..99; 0 = normal "
                                "scheduling); refused without CAP_SYS_NICE / an rtprio limit, with a warning",
                                min=0, max=99)

@@ -190,6 +190,11 @@ class SimArm:
             "plate": self._static_cylinder(s.plate_radius_m, s.plate_height_m, s.plate_xyz_m, _COLOURS["plate"]),
             "banana": self._static_cylinder(s.banana_radius_m, s.banana_height_m, s.banana_xyz_m, _COLOURS["banana"]),
         }
+        # The fork skewers the slice: a rigid static cylinder would instead stop the prongs dead (the
+        # slice's top is above the learned motion's lowest point), so the arm never collides with it.
+        for link in [-1, *self.link_names]:
+            pybullet.setCollisionFilterPair(self.body, self.scene_bodies["banana"], link, -1, 0,
+                                            physicsClientId=self._client)
 
     def _static_box(self, half, centre, rgba) -> int:
         c = self._client

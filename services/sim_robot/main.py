@@ -9,6 +9,7 @@ written, the session is closed, the renderer stops and pybullet is disconnected.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import sys
@@ -27,6 +28,17 @@ from .metrics import SimRobotMetrics
 log = logging.getLogger("curvvae.sim_robot")
 
 
+@contextlib.contextmanager
+def _io_realtime(priority: int):
+    """SCHED_FIFO for this thread before the session opens, so Zenoh's threads inherit it (the renderer
+    process, started before, keeps normal scheduling: a render must never delay physics or messages)."""
+    if priority:
+        warning = sched_fifo(priority)
+        if warning:
+            log.warning("%s", warning)
+    yield
+
+
 def _run(argv: Sequence[str] | None) -> int:
     settings = load_settings(SimRobotSettings, argv)
     stats = LoopStats()
@@ -37,6 +49,7 @@ def _run(argv: Sequence[str] | None) -> int:
                 camera=settings.camera, joint_damping_nm_s_rad=settings.joint_damping_nm_s_rad,
                 brake_torque_scale=settings.brake_torque_scale) as arm, \
             SnapshotRenderer(mount=mount, scene=settings.scene, camera=settings.camera) as renderer, \
+            _io_realtime(settings.io_rt_priority), \
             Service(settings, healthy=lambda: time.monotonic() - stats.heartbeat_s < 1.0) as svc:
         metrics = SimRobotMetrics(svc.metrics.registry, settings.name)
         metrics.watch(stats, arm, inbox)

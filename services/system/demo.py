@@ -92,6 +92,18 @@ class Recorder:
         with self.lock:
             self.trajectories[m.trajectory_id] = (arrived, m)
 
+    def wait_holding(self, timeout_s: float) -> bool:
+        """Until the controller's latest state is IDLE or HOLD (and at least one state came)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                mode = self.controller[-1][1] if self.controller else None
+            if mode in ("IDLE", "HOLD"):
+                time.sleep(0.1)  # the planner's view of the controller catches up too
+                return True
+            time.sleep(0.02)
+        return False
+
     def states_array(self):
         with self.lock:
             rows = list(self.states)
@@ -242,6 +254,7 @@ def run_demo(args) -> int:
                 for tilt in args.tilts:
                     run = Run(float(tilt), table[float(tilt)].tolist())
                     runs.append(run)
+                    rec.wait_holding(30.0)  # one after another: the planner refuses a latent while the arm moves
                     cid = f"demo-tilt{int(round(float(tilt)))}"
                     with Execution(session, cid, stack.keys) as ex:
                         ex.mark_sent()

@@ -74,8 +74,10 @@ def realtime_permitted() -> bool:
 # With SCHED_FIFO a wake-up is precise enough for short spin tails, and short tails matter: on two
 # cores, two loops spinning 500 + 150 µs of every period starved Zenoh's own (normal-priority) threads
 # into 10-15 ms delivery gaps, ~20 stale-state faults a minute; with these tails, none in 30 s.
-REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--spin-us", "50"],
-                 "rt_controller": ["--rt-priority", "80", "--spin-tail-us", "100"]}
+# Zenoh's threads in those two processes get SCHED_FIFO too, below the loops: a burst of other work
+# (a snapshot render, a plan) otherwise delays the 500 Hz messages themselves.
+REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", "--spin-us", "50"],
+                 "rt_controller": ["--rt-priority", "80", "--io-rt-priority", "70", "--spin-tail-us", "100"]}
 
 
 class Stack:
