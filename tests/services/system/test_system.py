@@ -89,7 +89,7 @@ def _put_zput(session, text: str) -> None:
 
 
 @pytest.mark.parametrize("text, code, words", [
-    ("[0, nan, 0.1]", "bad_latent", "finite"),
+    ("[0, nan, 0.1]", "bad_latent", "NaN and inf are not allowed"),
     ("[0, -1.2]", "model_bad_request", "3 entries"),
     ("move the fork please", "bad_latent", "number"),
     ("[40, -40, 40]", "latent_out_of_distribution", "Mahalanobis"),
