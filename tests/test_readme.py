@@ -1,5 +1,6 @@
 """The README's two commands stay true: they name scripts that exist, CI runs the test one verbatim,
-and the main job runs end to end (here on a small budget)."""
+the learning pipeline runs end to end (here on a small budget); the main job itself, `curvvae demo`,
+is run by tests/services/system/test_demo.py."""
 
 import json
 import re
@@ -19,7 +20,7 @@ def _readme_commands() -> list[str]:
 
 def test_readme_has_a_setup_plus_main_job_and_a_setup_plus_tests_command():
     main_job, tests = _readme_commands()
-    assert main_job.startswith("bash scripts/setup.sh && ") and "curvvae pipeline" in main_job
+    assert main_job.startswith("bash scripts/setup.sh && ") and "curvvae demo" in main_job
     assert tests.startswith("bash scripts/setup.sh && ") and "pytest" in tests
     assert (ROOT / "scripts/setup.sh").is_file()
 
@@ -30,7 +31,7 @@ def test_ci_runs_exactly_the_readme_test_command():
     assert tests in ci.splitlines()
 
 
-def test_main_job_runs_end_to_end_on_a_small_budget(tmp_path):
+def test_the_learning_pipeline_runs_end_to_end_on_a_small_budget(tmp_path):
     out = tmp_path / "run"
     script = Path(sys.executable).with_name("curvvae")
     proc = subprocess.run([str(script), "pipeline", "--out", str(out), "--subjects", "3", "--batches", "40",
