@@ -65,6 +65,9 @@ class RtControllerAdapter:
         self._prev: dict[str, Any] = {"overruns": 0, "missed": 0, "states": 0, "resends": 0, "ticks": 0,
                                       "stale": 0, "saturated": np.zeros(7, dtype=np.int64)}
         self._stats_cursor = 0
+        # every tick's timing, kept only when asked for (collected here, outside the tick)
+        self._timing_log: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = (
+            [] if settings.timing_record_path is not None else None)
         self._status_seq = 0
         self._status_period_s = 1.0 / settings.status_rate_hz
         self._next_status_s = 0.0
@@ -95,12 +98,25 @@ class RtControllerAdapter:
 
     def close(self) -> None:
         self.stop()
+        if self._timing_log is not None:
+            self._metrics()  # the last ticks' timing
+            self._write_timing(self.settings.timing_record_path)
         for entity in reversed(self._declared):
             try:
                 entity.undeclare()
             except Exception as e:  # the session may already be closing
                 log.debug("undeclare failed: %s", e)
         self._declared = []
+
+    def _write_timing(self, path) -> None:
+        parts = self._timing_log or [(np.zeros(0), np.zeros(0), np.zeros(0))]
+        arrays = {name: np.concatenate([p[k] for p in parts]) for k, name in
+                  enumerate(("period_us", "latency_us", "compute_us"))}
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, rate_hz=np.float64(self.settings.rate_hz), overruns=np.int64(self.timer.overruns),
+                 missed=np.int64(self.timer.missed), **arrays)
+        tmp.replace(path)
+        log.info("wrote %d ticks' timing to %s", len(arrays["period_us"]), path)
 
     def healthy(self) -> bool:
         """For the systemd watchdog: the loop thread runs and made progress in the last second."""
@@ -235,6 +251,8 @@ class RtControllerAdapter:
     def _metrics(self) -> None:
         m, loop, timer, prev = self.metrics, self.loop, self.timer, self._prev
         self._stats_cursor, periods, latencies, computes = self.stats.since(self._stats_cursor)
+        if self._timing_log is not None:
+            self._timing_log.append((periods, latencies, computes))
         for p in periods[np.isfinite(periods)]:
             m.loop_period.observe(p * 1e-6)
         for x in latencies[np.isfinite(latencies)]:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 from typing import Literal
 
 from curvvae.robot.gen3 import GEN3_LIMITS, N_JOINTS
@@ -104,6 +105,8 @@ class RtControllerSettings(ServiceSettings):
                                                 help="measured joint speed above this -> FAULT", min=0.01, max=100.0)
 
     # -- reporting
+    timing_record_path: Path | None = setting(None, help="write every tick's period, wake latency and compute "
+                                              "time (µs) to this .npz when the controller stops (bench/control_jitter.py)")
     status_rate_hz: float = setting(50.0, help="controller/state publication rate (Hz)", min=0.1, max=500.0)
     reject_event_interval_s: float = setting(1.0, help="at most one reject event per code per this long",
                                              min=0.0, max=3600.0)
