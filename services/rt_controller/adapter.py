@@ -34,13 +34,14 @@ import zenoh
 
 from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.messages import ControllerState
+from services.runtime.events import RejectLimiter
+from services.runtime.realtime import GcPause, lock_memory, pin_cpus, sched_fifo
 
 from .config import RtControllerSettings
 from .core import FAULT
-from .inputs import Refusal, RejectLimiter, TrajectoryIntake
+from .inputs import Refusal, TrajectoryIntake
 from .loop import LOCKSTEP, ControlLoop
 from .metrics import RtControllerMetrics
-from services.runtime.realtime import GcPause, lock_memory, pin_cpus, sched_fifo
 from .timing import LoopStats, LoopTimer
 
 log = logging.getLogger(__name__)

@@ -42,9 +42,10 @@ import numpy as np
 
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import RobotEffort, RobotState
+from services.runtime.events import reject_reason
 
 from .core import FAULT, Controller
-from .inputs import Mailbox, bad_reason
+from .inputs import Mailbox
 
 __all__ = ["ControlLoop", "StatusBoard", "Status"]
 
@@ -157,7 +158,7 @@ class ControlLoop:
         try:
             return RobotState.decode(payload)
         except ProtoError as e:  # garbage changes nothing: counted, reported outside the tick
-            reason = bad_reason(e)
+            reason = reject_reason(e)
             self.bad_states[reason] = self.bad_states.get(reason, 0) + 1
             self.bad_state_errors[reason] = str(e)
             return None

@@ -23,8 +23,9 @@ import zenoh
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.messages import ErrorReply, RobotEffort, RobotState, Snapshot, SnapshotRequest
+from services.runtime.events import RejectLimiter, reject_reason
 
-from .core import EffortInbox, EventThrottle, SnapshotRenderer, reject_reason
+from .core import EffortInbox, SnapshotRenderer
 from .metrics import SimRobotMetrics
 
 log = logging.getLogger(__name__)
@@ -34,7 +35,7 @@ class SimRobotAdapter:
     def __init__(self, session: Any, inbox: EffortInbox, renderer: SnapshotRenderer, events: Any,
                  metrics: SimRobotMetrics, keys: Keys = KEYS) -> None:
         self.inbox, self.renderer, self.events, self.metrics, self.keys = inbox, renderer, events, metrics, keys
-        self._throttle = EventThrottle(1.0)
+        self._limiter = RejectLimiter(1.0)
         self._bad = {}  # (key, reason) -> labelled counter child, looked up once
         self._last_state: RobotState | None = None
         self._declared: list[Any] = []
@@ -85,10 +86,10 @@ class SimRobotAdapter:
         if counter is None:
             counter = self._bad[key, reason] = self.metrics.bad_messages.labels(key, reason)
         counter.inc()
-        n = self._throttle((key, reason))
-        if n is not None:  # at most one event per second per (key, reason), with the count so far
-            self.events.reject("bad_message", f"{what} ({n} so far on {key} for {reason!r}): {error}",
-                               key=key, reason=reason, count=n)
+        n = self._limiter.offer(f"{key} {reason}")
+        if n is not None:  # at most one event per second per (key, reason), with the count it stands for
+            self.events.reject("bad_message", f"{what} ({n} on {key} for {reason!r} since the last report): "
+                               f"{error}", key=key, reason=reason, count=n)
 
     def _on_snapshot(self, query: Any) -> None:
         key = self.keys.robot_snapshot

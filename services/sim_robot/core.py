@@ -52,14 +52,15 @@ import pybullet
 from curvvae.robot.gen3 import BASE_FRAME, GEN3_LIMITS, JOINT_NAMES, N_JOINTS, TIP_FRAME, ForkMount, write_urdf
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import RobotState
+from services.runtime.events import RejectLimiter
 
 from .config import CameraSettings, SceneSettings
 
 log = logging.getLogger("curvvae.sim_robot")
 
 __all__ = [
-    "ArmState", "EffortInbox", "EventThrottle", "FreeRunner", "LockstepRunner", "LoopStats", "Recorder",
-    "STEP_TIME_BUCKETS_S", "SimArm", "SimError", "SnapshotRenderer", "load_recording", "png_bytes", "reject_reason",
+    "ArmState", "EffortInbox", "FreeRunner", "LockstepRunner", "LoopStats", "Recorder",
+    "STEP_TIME_BUCKETS_S", "SimArm", "SimError", "SnapshotRenderer", "load_recording", "png_bytes",
 ]
 
 _COLOURS = {"table": (0.55, 0.4, 0.25, 1.0), "plate": (0.95, 0.95, 0.95, 1.0), "banana": (0.98, 0.9, 0.55, 1.0)}
@@ -547,43 +548,6 @@ class EffortInbox:
             return self._queue.popleft()
 
 
-def reject_reason(error: ProtoError) -> str:
-    """A short, bounded label for a refused message: the field named by the codec's error, or the kind of damage.
-
-    Follows the contract's error rule ("Message.field: problem"), e.g. 'tau_nm', 'seq', 'schema_version',
-    'fields' (unknown or missing ones), 'malformed' (not a msgpack map at all).
-    """
-    text = str(error)
-    head, _, problem = text.partition(": ")
-    _, dot, field = head.partition(".")
-    if dot and field.isidentifier():
-        return field
-    if "unknown field" in problem or "missing field" in problem:
-        return "fields"
-    return "malformed"
-
-
-class EventThrottle:
-    """Rate limit for events: at most one per `interval_s` per key, carrying the count so far."""
-
-    def __init__(self, interval_s: float = 1.0, clock: Callable[[], float] = time.monotonic) -> None:
-        self.interval_s, self._clock = interval_s, clock
-        self._counts: dict[Any, int] = {}
-        self._last: dict[Any, float] = {}
-        self._lock = threading.Lock()
-
-    def __call__(self, key: Any) -> int | None:
-        """Count one occurrence of `key`; return the count so far if an event is due now, else None."""
-        now = self._clock()
-        with self._lock:
-            n = self._counts[key] = self._counts.get(key, 0) + 1
-            last = self._last.get(key)
-            if last is not None and now - last < self.interval_s:
-                return None
-            self._last[key] = now
-            return n
-
-
 # ---------------------------------------------------------------------------------------------- loops
 
 
@@ -640,7 +604,7 @@ class _Runner:
         self.events = events
         self.seq = 0  # of the next new state
         self._rtf = _RealTimeFactor(self.stats)  # restarted when a loop starts
-        self._throttle = EventThrottle()
+        self._limiter = RejectLimiter(1.0)
 
     def _timed_step(self, tau: np.ndarray | None) -> bool:
         """One physics step (brake held when `tau` is None). True if the brake engaged on this step."""
@@ -747,9 +711,10 @@ class FreeRunner(_Runner):
 
     def _event(self, level: str, code: str, message: str, **details: Any) -> None:
         # a flapping controller must not flood the event stream: at most one per code per second
-        n = self._throttle(code)
+        n = self._limiter.offer(code)
         if n is not None and self.events is not None:
-            getattr(self.events, level)(code, f"{message} ({n} so far)", count=n, **details)
+            getattr(self.events, level)(code, message if n == 1 else f"{message} ({n} since the last report)",
+                                        count=n, **details)
 
 
 def _sleep_until(deadline: float, spin_s: float) -> float:

@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 
 from curvvae.robot.gen3 import GEN3_LIMITS
-from curvvae_proto.codec import ProtoError
-from curvvae_proto.messages import JointTrajectory, RobotState
-from services.rt_controller.inputs import Mailbox, Refusal, RejectLimiter, TrajectoryIntake, bad_reason
+from curvvae_proto.messages import JointTrajectory
+from services.rt_controller.inputs import Mailbox, Refusal, TrajectoryIntake
 from services.rt_controller.interpolation import PreparedTrajectory
 
 from .rig import HOME, sine_trajectory
@@ -64,30 +63,3 @@ def test_a_trajectory_beyond_a_limit_is_refused_naming_waypoint_joint_value_and_
                            "quantity": "position", "value": -2.9, "limit": -2.66, "unit": "rad", "waypoint": 7,
                            "bound": "lower"}
     assert box.take() is None
-
-
-def test_reject_events_are_at_most_one_per_interval_per_code_and_carry_the_count():
-    now = [0.0]
-    limiter = RejectLimiter(1.0, clock=lambda: now[0])
-    assert limiter.offer("bad_robot_state") == 1  # the first is reported at once
-    for _ in range(499):
-        now[0] += 0.001
-        assert limiter.offer("bad_robot_state") is None
-    assert limiter.offer("bad_trajectory") == 1  # another code has its own budget
-    assert limiter.due() == {}
-    now[0] = 1.2
-    assert limiter.due() == {"bad_robot_state": 499}  # the rest, summarised once the interval is over
-    assert limiter.due() == {}
-    now[0] = 2.5
-    assert limiter.offer("bad_robot_state", 3) == 3
-
-
-def test_reject_reasons_are_short_labels_from_the_codecs_message():
-    def reason(payload):
-        with pytest.raises(ProtoError) as e:
-            RobotState.decode(payload)
-        return bad_reason(e.value)
-    assert reason(b"\xc1") == "not_msgpack"
-    assert reason(msgpack.packb([1, 2])) == "not_msgpack"
-    assert reason(msgpack.packb({"schema_version": 2})) == "schema_version"
-    assert reason(msgpack.packb({"schema_version": 1, "nonsense": 1})) == "fields"

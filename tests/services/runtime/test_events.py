@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import logging
 
-from curvvae_proto.keys import KEYS
-from curvvae_proto.messages import Event
+import msgpack
+import pytest
 
-from services.runtime.events import EventLog
+from curvvae_proto.keys import KEYS
+from curvvae_proto.codec import ProtoError
+from curvvae_proto.messages import Event, RobotState
+
+from services.runtime.events import EventLog, RejectLimiter, reject_reason
 from services.runtime.session import open_session
 
 from .helpers import free_port, isolated_zenoh, wait_until
@@ -64,3 +68,30 @@ def test_events_reach_a_subscriber_on_another_session():
         assert (e.service, e.code, e.level) == ("planner", "plan_sent", "info")
         events.close()
         sub.undeclare()
+
+
+def test_reject_events_are_at_most_one_per_interval_per_code_and_carry_the_count():
+    now = [0.0]
+    limiter = RejectLimiter(1.0, clock=lambda: now[0])
+    assert limiter.offer("bad_robot_state") == 1  # the first is reported at once
+    for _ in range(499):
+        now[0] += 0.001
+        assert limiter.offer("bad_robot_state") is None
+    assert limiter.offer("bad_trajectory") == 1  # another code has its own budget
+    assert limiter.due() == {}
+    now[0] = 1.2
+    assert limiter.due() == {"bad_robot_state": 499}  # the rest, summarised once the interval is over
+    assert limiter.due() == {}
+    now[0] = 2.5
+    assert limiter.offer("bad_robot_state", 3) == 3
+
+
+def test_reject_reasons_are_short_labels_from_the_codecs_message():
+    def reason(payload):
+        with pytest.raises(ProtoError) as e:
+            RobotState.decode(payload)
+        return reject_reason(e.value)
+    assert reason(b"\xc1") == "not_msgpack"
+    assert reason(msgpack.packb([1, 2])) == "not_msgpack"
+    assert reason(msgpack.packb({"schema_version": 2})) == "schema_version"
+    assert reason(msgpack.packb({"schema_version": 1, "nonsense": 1})) == "fields"

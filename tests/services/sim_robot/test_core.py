@@ -17,9 +17,9 @@ from curvvae_proto.messages import RobotEffort, Snapshot
 from curvvae.robot.gen3 import ForkMount
 from services.sim_robot.config import CameraSettings, SceneSettings
 from services.sim_robot.core import (
-    EffortInbox, EventThrottle, FreeRunner, LockstepRunner, Recorder, SimArm, SimError, SnapshotRenderer,
-    load_recording, png_bytes, reject_reason,
+    EffortInbox, FreeRunner, LockstepRunner, Recorder, SimArm, SimError, SnapshotRenderer, load_recording, png_bytes,
 )
+from services.runtime.events import reject_reason
 from tests.services.runtime.helpers import wait_until
 
 HOME = np.array(HOME_Q_RAD)
@@ -241,10 +241,10 @@ def test_inbox_keeps_the_latest_in_free_mode_and_every_effort_in_order_in_lockst
 
 
 @pytest.mark.parametrize("payload,reason", [
-    (b"\x93garbage", "malformed"),
-    (b"", "malformed"),
-    (b"\xa5hello", "malformed"),  # a msgpack string, not a map
-    (RobotEffort(tau_nm=[0.0] * 7, stamp_s=0.0, seq=0).encode()[:-2], "malformed"),
+    (b"\x93garbage", "not_msgpack"),
+    (b"", "not_msgpack"),
+    (b"\xa5hello", "not_msgpack"),  # a msgpack string, not a map
+    (RobotEffort(tau_nm=[0.0] * 7, stamp_s=0.0, seq=0).encode()[:-2], "not_msgpack"),
     (RobotEffort(tau_nm=[0.0] * 7, stamp_s=0.0, seq=0).encode().replace(b"\xa3seq", b"\xa3sex"), "fields"),
     (RobotEffort(tau_nm=[0.0] * 7, stamp_s=0.0, seq=0).encode().replace(b"\xaeschema_version\x01",
                                                                          b"\xaeschema_version\x07"), "schema_version"),
@@ -255,22 +255,12 @@ def test_refused_messages_get_a_bounded_reason(payload, reason):
     assert reject_reason(e.value) == reason
 
 
-def test_refused_nan_effort_is_blamed_on_its_field():
+def test_refused_nan_effort_is_labelled_non_finite():
     import msgpack
     payload = msgpack.packb({"schema_version": 1, "tau_nm": [float("nan")] * 7, "stamp_s": 0.0, "seq": 0})
     with pytest.raises(ProtoError) as e:
         RobotEffort.decode(payload)
-    assert reject_reason(e.value) == "tau_nm"
-
-
-def test_event_throttle_lets_one_event_per_interval_and_key_through_with_the_count():
-    now = [0.0]
-    throttle = EventThrottle(1.0, clock=lambda: now[0])
-    got = [throttle("garbage") for _ in range(500)]
-    assert got[0] == 1 and got[1:] == [None] * 499
-    assert throttle("nan") == 1  # another key is not held back
-    now[0] = 1.0
-    assert throttle("garbage") == 501
+    assert reject_reason(e.value) == "non_finite"
 
 
 # --------------------------------------------------------------------------------------------- loops
