@@ -85,6 +85,19 @@ class TrajectoryReply(Message):
     latent_mahalanobis: np.ndarray = wire(Floats(("K",), wire="bin", lo=0.0))  # (K,), distance to training data
     request_id: str = wire(ID, "")
 
+    def encode(self) -> bytes:
+        # The model server's hot path: the same map Message.encode builds, written out (golden-vector
+        # tests hold the two to identical bytes).
+        return msgpack.packb({
+            "schema_version": self.SCHEMA_VERSION, "model": self.model, "t_s": _bin(self.t_s),
+            "poses": _bin(self.poses), "pose_names": list(self.pose_names), "flags": self.flags,
+            "latent_mahalanobis": _bin(self.latent_mahalanobis), "request_id": self.request_id,
+        }, use_bin_type=True)
+
+
+def _bin(a: np.ndarray) -> dict:
+    return {"dtype": "<f8", "shape": list(a.shape), "data": a.astype("<f8", copy=False).tobytes()}
+
 
 @message
 class ModelInfo(Message):

@@ -34,6 +34,7 @@ class ModelServerAdapter:
         # labelled children looked up once: `labels()` takes a lock and a dict lookup per call
         endpoints = ("trajectory", "latent_search", "info", "list")
         self._ok = {e: metrics.requests.labels(e, "ok") for e in endpoints}
+        self._names: dict[str, str] = {}
         self._latency = {e: metrics.latency.labels(e) for e in endpoints}
         self._queryables = [
             session.declare_queryable(keys.model_trajectory_all, self._on_trajectory),
@@ -53,12 +54,13 @@ class ModelServerAdapter:
     def _answer(self, query, endpoint: str, handle) -> None:
         """Run `handle(key, payload) -> message`, reply, and account for the outcome."""
         t0 = time.perf_counter()
-        key = str(query.key_expr)
+        key_expr = query.key_expr
+        key = str(key_expr)
         outcome = "ok"
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             reply = handle(key, payload)
-            query.reply(query.key_expr, reply.encode())
+            query.reply(key_expr, reply.encode())
         except (ProtoError, RequestError) as e:
             code = e.code if isinstance(e, RequestError) else "bad_request"
             outcome = code
@@ -74,6 +76,15 @@ class ModelServerAdapter:
             (self._ok[endpoint] if outcome == "ok" else self.metrics.requests.labels(endpoint, outcome)).inc()
             self._latency[endpoint].observe(time.perf_counter() - t0)
 
+    def _model_name(self, key: str) -> str:
+        """The model a concrete key names (parsed once per key: a handful of keys carry all the traffic)."""
+        name = self._names.get(key)
+        if name is None:
+            name = self.keys.model_name(key)  # ProtoError for a key that names no model
+            if len(self._names) < 1024:
+                self._names[key] = name
+        return name
+
     @staticmethod
     def _reply_err(query, code: str, message: str) -> None:
         try:
@@ -86,7 +97,7 @@ class ModelServerAdapter:
 
     def _trajectory(self, key: str, payload: bytes):
         request = TrajectoryRequest.decode(payload)
-        reply = self.service.trajectory(request, self.keys.model_name(key))
+        reply = self.service.trajectory(request, self._model_name(key))
         self.metrics.trajectories.inc(len(reply.flags))
         flagged = [f for fl in reply.flags for f in fl]
         if flagged:

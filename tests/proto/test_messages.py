@@ -389,3 +389,9 @@ def test_what_trusted_sends_is_still_checked_by_the_receiver():
     bad = ErrorReply.trusted(code="not a code!", message="m")  # the producer broke its promise
     with pytest.raises(ProtoError, match="ErrorReply.code"):
         ErrorReply.decode(bad.encode())
+
+
+def test_trajectory_reply_fast_encode_writes_the_generic_bytes():
+    from curvvae_proto.codec import Message
+    msg = EXAMPLES["trajectory_reply"]
+    assert msg.encode() == Message.encode(msg)
