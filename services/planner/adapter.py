@@ -141,6 +141,12 @@ class PlannerAdapter:
             except Exception as e:  # a bug must not stop the planner: report it and keep going
                 log.exception("planner job failed")
                 self.events.fault("internal_error", f"{kind} failed: {type(e).__name__}: {e}")
+                if kind == "dry_run":
+                    _reply_err(extra, "internal", f"internal error: {type(e).__name__}: {e}")
+            finally:
+                if kind == "dry_run":
+                    extra.drop()  # the query ends here: without this the client waits for its timeout
+                del extra
 
     def _execute(self, payload: bytes, encoding: str | None, t_arrival: float) -> None:
         command = None

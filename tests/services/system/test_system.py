@@ -154,3 +154,22 @@ def test_a_good_latent_sent_with_curvvae_send_executes(stack):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "done:" in proc.stdout
     assert np.abs(watcher.q - q_before).max() > 0.05  # the arm really went somewhere
+
+
+def test_the_dry_run_returns_a_checked_plan_and_moves_nothing(stack):
+    from curvvae_proto.messages import ErrorReply, PlanReply
+
+    st, session, watcher = stack
+    q_before = watcher.q.copy()
+    replies = list(session.get(st.keys.planner_plan, payload=b"[0.315,-0.013,-0.442]",
+                               encoding=zenoh.Encoding.ZENOH_BYTES, timeout=10))
+    assert len(replies) == 1 and replies[0].ok is not None
+    plan = PlanReply.decode(replies[0].ok.payload.to_bytes())
+    assert plan.model == "curvvae" and len(plan.q_rad) == plan.n_approach + 64
+    assert plan.position_error_m.max() <= 1e-3 and plan.duration_s > 6.4
+    bad = list(session.get(st.keys.planner_plan, payload=b"0,-1.2", encoding=zenoh.Encoding.ZENOH_BYTES,
+                           timeout=10))
+    err = ErrorReply.decode(bad[0].err.payload.to_bytes())
+    assert err.code == "model_bad_request" and "3 entries" in err.message
+    time.sleep(0.3)
+    assert np.abs(watcher.q - q_before).max() <= 1e-4
