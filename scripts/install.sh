@@ -1,0 +1,208 @@
+#!/usr/bin/env bash
+# Install the CurvVAE services for systemd: a virtual environment, the units, the config.
+#
+#   sudo scripts/install.sh                      # /opt/curvvae, /etc/curvvae, /etc/systemd/system
+#   sudo systemctl enable --now curvvae.target   # then: systemctl status 'curvvae-*'
+#
+# Options (docs/deployment.md has the whole story):
+#   --prefix DIR        the virtual environment (DIR/bin/curvvae-*)         [/opt/curvvae]
+#   --sysconfdir DIR    TOML settings, env files, Zenoh ACL and credentials [/etc/curvvae]
+#   --unitdir DIR       systemd units and their drop-ins                    [/etc/systemd/system]
+#   --sysusersdir DIR   the sysusers.d entry of the 'curvvae' user          [/etc/sysusers.d]
+#   --root DIR          stage everything under DIR (packaging, DESTDIR); the paths written into
+#                       the files stay the runtime ones (--prefix etc., without DIR); implies
+#                       --no-user --no-systemctl
+#   --zenoh-auth MODE   how services prove who they are to the router: usrpwd (generated
+#                       passwords) or mtls (your CA's certificates in SYSCONFDIR/zenoh/tls) [usrpwd]
+#   --venv-from DIR     use an existing virtual environment (e.g. a checkout's .venv) instead of
+#                       building one: PREFIX/bin gets small exec shims into DIR/bin
+#   --python PYTHON     interpreter for the new environment                  [python3]
+#   --no-credentials    do not generate passwords (packagers: run
+#                       PREFIX/share/curvvae/make-credentials.sh on the target instead)
+#   --no-user           do not create the 'curvvae' system user
+#   --no-systemctl      do not run 'systemctl daemon-reload'
+#
+# Idempotent: units, drop-ins and the environment are replaced; settings and the router's
+# ACL that exist are kept (a changed shipped version is written next to them as *.new);
+# passwords that exist are kept.
+set -euo pipefail
+REPO=$(cd "$(dirname "$0")/.." && pwd)
+
+PREFIX=/opt/curvvae
+SYSCONFDIR=/etc/curvvae
+UNITDIR=/etc/systemd/system
+SYSUSERSDIR=/etc/sysusers.d
+ROOT=
+AUTH=usrpwd
+VENV_FROM=
+PYTHON=${PYTHON:-python3}
+CREDENTIALS=1
+MAKE_USER=1
+SYSTEMCTL=1
+
+usage() { sed -n '2,/^set -euo/p' "$0" | sed '$d; s/^# \{0,1\}//'; }
+die() { echo "install.sh: $*" >&2; exit 2; }
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --prefix) PREFIX=${2:?}; shift ;;
+        --sysconfdir) SYSCONFDIR=${2:?}; shift ;;
+        --unitdir) UNITDIR=${2:?}; shift ;;
+        --sysusersdir) SYSUSERSDIR=${2:?}; shift ;;
+        --root) ROOT=${2:?}; shift ;;
+        --zenoh-auth) AUTH=${2:?}; shift ;;
+        --venv-from) VENV_FROM=${2:?}; shift ;;
+        --python) PYTHON=${2:?}; shift ;;
+        --no-credentials) CREDENTIALS=0 ;;
+        --no-user) MAKE_USER=0 ;;
+        --no-systemctl) SYSTEMCTL=0 ;;
+        -h|--help) usage; exit 0 ;;
+        *) die "unknown option '$1' (see --help)" ;;
+    esac
+    shift
+done
+case "$AUTH" in usrpwd|mtls) ;; *) die "--zenoh-auth must be usrpwd or mtls, not '$AUTH'" ;; esac
+for d in "$PREFIX" "$SYSCONFDIR" "$UNITDIR" "$SYSUSERSDIR"; do
+    case "$d" in /*) ;; *) die "paths must be absolute: '$d'" ;; esac
+done
+if [ -n "$ROOT" ]; then
+    ROOT=$(mkdir -p "$ROOT" && cd "$ROOT" && pwd)
+    MAKE_USER=0
+    SYSTEMCTL=0
+fi
+D_PREFIX=$ROOT$PREFIX D_SYSCONF=$ROOT$SYSCONFDIR D_UNITDIR=$ROOT$UNITDIR
+SERVICES=(router model_server sim_robot rt_controller planner)   # settings sections / roles
+unit_of() { echo "curvvae-${1//_/-}"; }                           # model_server -> curvvae-model-server
+note() { echo "install.sh: $*"; }
+
+# Paths inside shipped files are the defaults; write the chosen ones.
+render() {  # render SRC DEST
+    sed -e "s|/opt/curvvae|$PREFIX|g" -e "s|/etc/curvvae|$SYSCONFDIR|g" "$1" > "$2"
+}
+# Settings belong to the site: never overwrite a file that exists and differs.
+keep_or_new() {  # keep_or_new SRC DEST [MODE]
+    local tmp
+    tmp=$(mktemp)
+    render "$1" "$tmp"
+    chmod "${3:-0644}" "$tmp"
+    if [ ! -e "$2" ]; then
+        mv "$tmp" "$2"
+    elif cmp -s "$tmp" "$2"; then
+        rm -f "$tmp"
+    else
+        mv "$tmp" "$2.new"
+        note "kept $2 (yours); the shipped version is $2.new"
+    fi
+}
+
+# --- 1. the environment -------------------------------------------------------------------
+SCRIPTS=(curvvae curvvae-router curvvae-model-server curvvae-sim-robot curvvae-rt-controller curvvae-planner)
+mkdir -p "$D_PREFIX/bin"
+if [ -n "$VENV_FROM" ]; then
+    VENV_FROM=$(cd "$VENV_FROM" && pwd)
+    for s in "${SCRIPTS[@]}"; do
+        [ -x "$VENV_FROM/bin/$s" ] || die "$VENV_FROM/bin/$s not found: is it this project's environment?"
+        printf '#!/bin/sh\n# scripts/install.sh --venv-from: run the console script of that environment\nexec %q "$@"\n' \
+            "$VENV_FROM/bin/$s" > "$D_PREFIX/bin/$s"
+        chmod 0755 "$D_PREFIX/bin/$s"
+    done
+    note "environment: shims in $D_PREFIX/bin -> $VENV_FROM"
+else
+    [ -x "$D_PREFIX/bin/python" ] || "$PYTHON" -m venv "$D_PREFIX"
+    # compiled below, once, with the runtime paths (pip would compile with the staging ones)
+    pip_args=(--disable-pip-version-check -q --no-compile -c "$REPO/constraints.txt")
+    if [ -d /opt/wheels ]; then pip_args+=(--find-links /opt/wheels); fi
+    "$D_PREFIX/bin/python" -m pip install "${pip_args[@]}" "$REPO"
+    # the same version number must still mean this checkout's code
+    "$D_PREFIX/bin/python" -m pip install "${pip_args[@]}" --no-deps --force-reinstall "$REPO"
+    # the units make PREFIX read-only (ProtectSystem=strict): compile now, not at every start
+    strip=(); if [ -n "$ROOT" ]; then strip=(-s "$ROOT" -p /); fi   # tracebacks name the runtime paths
+    "$D_PREFIX/bin/python" -m compileall -q -j 0 "${strip[@]}" "$D_PREFIX/lib" > /dev/null || true
+    if [ -n "$ROOT" ]; then  # staged: the scripts must name the interpreter where it will run
+        grep -lI "^#!$D_PREFIX/bin/" "$D_PREFIX"/bin/* 2>/dev/null | while read -r f; do
+            sed -i "1s|^#!$D_PREFIX/bin/|#!$PREFIX/bin/|" "$f"
+        done
+        sed -i "s|$D_PREFIX|$PREFIX|g" "$D_PREFIX"/bin/activate* 2>/dev/null || true
+    fi
+    note "environment: $D_PREFIX ($("$D_PREFIX/bin/python" -c 'import curvvae; print("curvvae", curvvae.__version__)'))"
+fi
+mkdir -p "$D_PREFIX/share/curvvae/zenoh" "$D_PREFIX/share/doc/curvvae"
+install -m 0644 "$REPO"/deploy/zenoh/*.json5 "$D_PREFIX/share/curvvae/zenoh/"
+install -m 0755 "$REPO/deploy/zenoh/make-credentials.sh" "$D_PREFIX/share/curvvae/make-credentials.sh"
+install -m 0644 "$REPO/docs/deployment.md" "$D_PREFIX/share/doc/curvvae/deployment.md"
+
+# --- 2. units -------------------------------------------------------------------------------
+mkdir -p "$D_UNITDIR/curvvae-.service.d"
+for f in "$REPO"/deploy/systemd/*.service "$REPO"/deploy/systemd/*.target; do
+    render "$f" "$D_UNITDIR/$(basename "$f")"
+    chmod 0644 "$D_UNITDIR/$(basename "$f")"
+done
+for f in "$REPO"/deploy/systemd/curvvae-.service.d/*.conf; do
+    render "$f" "$D_UNITDIR/curvvae-.service.d/$(basename "$f")"
+    chmod 0644 "$D_UNITDIR/curvvae-.service.d/$(basename "$f")"
+done
+for svc in "${SERVICES[@]}"; do  # the mutual TLS drop-ins, or none
+    dropin="$D_UNITDIR/$(unit_of "$svc").service.d/50-zenoh-mtls.conf"
+    if [ "$AUTH" = mtls ]; then
+        mkdir -p "$(dirname "$dropin")"
+        tls="$SYSCONFDIR/zenoh/tls"
+        if [ "$svc" = router ]; then
+            secret="CURVVAE_ZENOH_AUTH_DICTIONARY_FILE=" endpoint="CURVVAE_ZENOH_LISTEN=tls/localhost:7447"
+        else
+            secret="CURVVAE_ZENOH_CREDENTIALS_FILE=" endpoint="CURVVAE_ZENOH_CONNECT=tls/localhost:7447"
+        fi
+        cat > "$dropin" <<EOF
+# Written by scripts/install.sh --zenoh-auth mtls: this unit proves who it is with its
+# certificate (CN=$svc, signed by the site's CA) instead of a password. The private key
+# reaches it as a credential; /etc/curvvae/curvvae.env may still name another endpoint.
+[Service]
+LoadCredential=
+LoadCredential=zenoh-tls-key:$tls/$svc.key
+Environment=$secret
+Environment=CURVVAE_ZENOH_TLS_ROOT_CA=$tls/ca.pem CURVVAE_ZENOH_TLS_CERT=$tls/$svc.pem
+Environment=CURVVAE_ZENOH_TLS_KEY=%d/zenoh-tls-key CURVVAE_ZENOH_TLS_MTLS=true
+Environment=$endpoint
+EOF
+        chmod 0644 "$dropin"
+    elif [ -e "$dropin" ]; then
+        rm -f "$dropin"
+        rmdir "$(dirname "$dropin")" 2>/dev/null || true
+    fi
+done
+mkdir -p "$ROOT$SYSUSERSDIR"
+install -m 0644 "$REPO/deploy/systemd/curvvae.sysusers" "$ROOT$SYSUSERSDIR/curvvae.conf"
+note "units: $D_UNITDIR (curvvae.target, ${#SERVICES[@]} services, zenoh auth $AUTH)"
+
+# --- 3. settings, access control, credentials -------------------------------------------------
+mkdir -p "$D_SYSCONF/zenoh"
+for svc in "${SERVICES[@]}"; do keep_or_new "$REPO/deploy/config/$svc.toml" "$D_SYSCONF/$svc.toml"; done
+keep_or_new "$REPO/deploy/config/curvvae.env" "$D_SYSCONF/curvvae.env"
+keep_or_new "$REPO/deploy/zenoh/router-$AUTH.json5" "$D_SYSCONF/zenoh/router.json5"
+if [ "$AUTH" = usrpwd ]; then
+    if [ "$CREDENTIALS" = 1 ]; then
+        bash "$REPO/deploy/zenoh/make-credentials.sh" "$D_SYSCONF"
+    else
+        note "no passwords generated: run $PREFIX/share/curvvae/make-credentials.sh $SYSCONFDIR on the target"
+    fi
+else
+    missing=()
+    for f in ca.pem $(for s in "${SERVICES[@]}"; do echo "$s.pem $s.key"; done); do
+        [ -e "$D_SYSCONF/zenoh/tls/$f" ] || missing+=("$f")
+    done
+    if [ ${#missing[@]} -gt 0 ]; then
+        note "mutual TLS: put your CA's files in $SYSCONFDIR/zenoh/tls/ before starting: ${missing[*]}"
+    fi
+fi
+
+# --- 4. the user, systemd ---------------------------------------------------------------------
+if [ "$MAKE_USER" = 1 ] && ! getent passwd curvvae > /dev/null; then
+    if command -v systemd-sysusers > /dev/null; then
+        systemd-sysusers "$SYSUSERSDIR/curvvae.conf"
+    else
+        useradd --system --home-dir /var/lib/curvvae --no-create-home --shell /usr/sbin/nologin curvvae
+    fi
+    note "created the system user curvvae"
+fi
+if [ "$SYSTEMCTL" = 1 ] && [ -d /run/systemd/system ]; then
+    systemctl daemon-reload
+fi
+note "done. Start with: systemctl enable --now curvvae.target"
