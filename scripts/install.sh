@@ -111,9 +111,14 @@ else
     # compiled below, once, with the runtime paths (pip would compile with the staging ones)
     pip_args=(--disable-pip-version-check -q --no-compile -c "$REPO/constraints.txt")
     if [ -d /opt/wheels ]; then pip_args+=(--find-links /opt/wheels); fi
-    "$D_PREFIX/bin/python" -m pip install "${pip_args[@]}" "$REPO"
+    # build from a copy: setuptools writes build/ and *.egg-info next to the sources it builds
+    src=$(mktemp -d)
+    trap 'rm -rf "$src"' EXIT
+    tar -C "$REPO" --exclude=./.git --exclude=./.venv --exclude=./runs --exclude=./build --exclude='*.egg-info' \
+        -cf - . | tar -C "$src" -xf -
+    "$D_PREFIX/bin/python" -m pip install "${pip_args[@]}" "$src"
     # the same version number must still mean this checkout's code
-    "$D_PREFIX/bin/python" -m pip install "${pip_args[@]}" --no-deps --force-reinstall "$REPO"
+    "$D_PREFIX/bin/python" -m pip install "${pip_args[@]}" --no-deps --force-reinstall "$src"
     # the units make PREFIX read-only (ProtectSystem=strict): compile now, not at every start
     strip=(); if [ -n "$ROOT" ]; then strip=(-s "$ROOT" -p /); fi   # tracebacks name the runtime paths
     "$D_PREFIX/bin/python" -m compileall -q -j 0 "${strip[@]}" "$D_PREFIX/lib" > /dev/null || true
