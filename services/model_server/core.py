@@ -75,6 +75,10 @@ class Served:
         lo = np.asarray(stats.get("min", [-np.inf] * L), dtype=np.float64)
         hi = np.asarray(stats.get("max", [np.inf] * L), dtype=np.float64)
         scalar = (mean.tolist(), prec.tolist(), lo.tolist(), hi.tolist())
+        if model.is_trajectory_model and L:
+            # decode once now: builds (and, first time on a machine, compiles) the fused decoder, so the
+            # first real query is as fast as the rest instead of paying seconds for it
+            model.decode(mean[None, :], 2)
         return cls(name, path, model, signature, mean, prec, lo, hi, scalar)
 
 

@@ -251,12 +251,15 @@ class PlannerAdapter:
                 except ProtoError as e:
                     raise Refused("model_server_error", f"latent refused: the model server's reply is invalid: "
                                                         f"{e}") from None
+            raw = r.err.payload.to_bytes()
             try:
-                err = ErrorReply.decode(r.err.payload.to_bytes())
-                raise Refused(f"model_{err.code}", f"latent {command.latent.tolist()} refused by the model "
-                                                   f"server: {err.message}")
-            except ProtoError as e:
-                raise Refused("model_server_error", f"latent refused: unreadable model server error: {e}") from None
+                err = ErrorReply.decode(raw)
+            except ProtoError:
+                # not the model server's ErrorReply: Zenoh's own error, e.g. b"Timeout" when it does not answer
+                raise Refused("model_server_unavailable", f"latent refused: the model server did not answer on "
+                                                          f"{key}: {raw[:200].decode('utf-8', 'replace')}") from None
+            raise Refused(f"model_{err.code}", f"latent {command.latent.tolist()} refused by the model "
+                                               f"server: {err.message}")
         raise Refused("model_server_unavailable", f"latent refused: no model server answered on {key} within "
                                                   f"{self.settings.model_timeout_s:g} s")
 
