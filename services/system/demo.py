@@ -204,6 +204,44 @@ def _snapshot_at(session, keys, path: Path, when_s: float, taken: list) -> threa
     return th
 
 
+def _execute(session, keys, rec: Recorder, kin, out: Path, run: Run, timeout_s: float) -> list[Path]:
+    """Put one latent as z_put would, follow it, snapshot its lowest point, measure and plot it."""
+    from .send import Execution, latent_text, put_latent
+
+    rec.wait_holding(30.0)  # one after another: the planner refuses a latent while the arm moves
+    cid = f"demo-tilt{int(round(run.tilt_deg))}"
+    shots: list = []
+    waiter = None
+    with Execution(session, cid, keys) as ex:
+        ex.mark_sent()
+        put_latent(session, latent_text(run.latent, command_id=cid), keys)
+        # a snapshot at the learned motion's lowest point, once the trajectory is known
+        tid = ex.wait_for_trajectory(10.0)
+        deadline = time.monotonic() + 5.0
+        while tid and tid not in rec.trajectories and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if tid in rec.trajectories:
+            t0, traj = rec.trajectories[tid]
+            n_app = int(ex.plan.get("n_approach", 0))
+            z = np.array([kin.tip_pose(q).translation[2] for q in traj.q_rad[n_app:]])
+            low = n_app + int(np.argmin(z))
+            waiter = _snapshot_at(session, keys, out / f"snapshot_tilt{int(round(run.tilt_deg))}.png",
+                                  t0 + float(traj.time_to_goal_s[low]), shots)
+        result = ex.wait(timeout_s)
+    run.ok, run.message, run.trajectory_id = result.ok, result.message, result.trajectory_id
+    if waiter is not None:
+        waiter.join(timeout=15.0)
+    images = [s for s in shots if s]
+    if not run.ok:
+        print(f"      {run.tilt_deg:>4g}°: FAILED: {run.message}", flush=True)
+        return images
+    time.sleep(SETTLE_S + 0.1)
+    m = measure(run, rec, kin, int(result.plan.get("n_approach", 0)))
+    print(f"      {run.tilt_deg:>4g}°: done in {run.planned_s:.2f} s, tip RMS {run.rms_mm:.2f} mm, "
+          f"max {run.max_mm:.2f} mm, {run.rms_deg:.2f}° RMS", flush=True)
+    return images + _plots(out, run, m, rec)
+
+
 def run_demo(args) -> int:
     import sys
 
@@ -213,7 +251,6 @@ def run_demo(args) -> int:
     from services.model_server.config import DEFAULT_MODELS_DIR
     from services.runtime.session import StartupError
 
-    from .send import Execution, latent_text, put_latent
     from .stack import Stack, StackError, free_offset
 
     out: Path = args.out
@@ -254,38 +291,7 @@ def run_demo(args) -> int:
                 for tilt in args.tilts:
                     run = Run(float(tilt), table[float(tilt)].tolist())
                     runs.append(run)
-                    rec.wait_holding(30.0)  # one after another: the planner refuses a latent while the arm moves
-                    cid = f"demo-tilt{int(round(float(tilt)))}"
-                    with Execution(session, cid, stack.keys) as ex:
-                        ex.mark_sent()
-                        put_latent(session, latent_text(run.latent, command_id=cid), stack.keys)
-                        shots: list = []
-                        waiter = None
-                        # a snapshot at the learned motion's lowest point, once the trajectory is known
-                        tid = ex.wait_for_trajectory(10.0)
-                        wait_t = time.monotonic() + 5.0
-                        while tid and tid not in rec.trajectories and time.monotonic() < wait_t:
-                            time.sleep(0.01)
-                        if tid in rec.trajectories:
-                            t0, traj = rec.trajectories[tid]
-                            n_app = int(ex.plan.get("n_approach", 0))
-                            z = np.array([kin.tip_pose(q).translation[2] for q in traj.q_rad[n_app:]])
-                            low = n_app + int(np.argmin(z))
-                            waiter = _snapshot_at(session, stack.keys, out / f"snapshot_tilt{int(round(tilt))}.png",
-                                                  t0 + float(traj.time_to_goal_s[low]), shots)
-                        result = ex.wait(args.timeout)
-                    run.ok, run.message, run.trajectory_id = result.ok, result.message, result.trajectory_id
-                    if waiter is not None:
-                        waiter.join(timeout=15.0)
-                    images += [s for s in shots if s]
-                    if run.ok:
-                        time.sleep(SETTLE_S + 0.1)
-                        m = measure(run, rec, kin, int(result.plan.get("n_approach", 0)))
-                        images += _plots(out, run, m, rec)
-                        print(f"      {tilt:>4g}°: done in {run.planned_s:.2f} s, tip RMS {run.rms_mm:.2f} mm, "
-                              f"max {run.max_mm:.2f} mm, {run.rms_deg:.2f}° RMS", flush=True)
-                    else:
-                        print(f"      {tilt:>4g}°: FAILED: {run.message}", flush=True)
+                    images += _execute(session, stack.keys, rec, kin, out, run, args.timeout)
             finally:
                 rec.close()
     except (StackError, StartupError) as e:
