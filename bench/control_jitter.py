@@ -111,6 +111,8 @@ def main() -> int:
             for p in (ctl, sim):
                 p.wait(timeout=20)
         data = np.load(record)
+        if os.environ.get("JITTER_KEEP"):
+            shutil.copy(record, os.environ["JITTER_KEEP"])
         period, compute = data["period_us"], data["compute_us"]
         overruns, missed = int(data["overruns"]), int(data["missed"])
     period = period[np.isfinite(period)]

@@ -56,6 +56,11 @@ class RtControllerAdapter:
         self.stats = LoopStats()
         self.timer = LoopTimer(settings.period_s, settings.spin_tail_us * 1e-6)
         self.crashed: BaseException | None = None
+        # housekeeping runs right after a tick, in the loop's idle time: a Python thread that wakes at
+        # an arbitrary moment takes the GIL from a tick every switch interval (tick compute p50 rose
+        # from ~130 to ~400 µs that way)
+        self._idle = threading.Event()
+        self._idle_every = max(1, int(round(0.005 * settings.rate_hz)))
         self.heartbeat_s = time.monotonic()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -151,6 +156,7 @@ class RtControllerAdapter:
         sub, pub, step = self._state_sub, self._effort_pub, self.loop.step
         clock = time.monotonic_ns
         nan = math.nan
+        idle, every, ticks = self._idle, self._idle_every, 0
         timer.start()
         while not stop.is_set():
             wake = timer.wait()
@@ -162,6 +168,9 @@ class RtControllerAdapter:
             period = timer.period_ns_last
             stats.record(period * 1e-3 if period else nan, timer.latency_ns * 1e-3, (done - wake) * 1e-3)
             self.heartbeat_s = done * 1e-9
+            ticks += 1
+            if ticks % every == 0:
+                idle.set()
 
     def _run_lockstep(self) -> None:
         stats, stop, loop = self.stats, self._stop, self.loop
@@ -181,11 +190,17 @@ class RtControllerAdapter:
                 done = clock()
                 stats.record((now - last_tick) * 1e-3 if last_tick else nan, nan, (done - now) * 1e-3)
                 last_tick = now
+                self._idle.set()
             if sample is None:
                 time.sleep(poll_s)
             self.heartbeat_s = now * 1e-9
 
     # -- housekeeping (main thread) --------------------------------------------------------
+
+    def wait_idle(self, timeout_s: float) -> None:
+        """Block until the loop has just finished a tick (or `timeout_s`), the moment to do housekeeping."""
+        self._idle.wait(timeout_s)
+        self._idle.clear()
 
     def service(self) -> None:
         """Everything that must stay out of the tick; call every few milliseconds."""

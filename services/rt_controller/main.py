@@ -60,7 +60,8 @@ def _run(argv: Sequence[str] | None) -> int:
             adapter.start()
             log.info("%s loop at %.0f Hz (%s clock); metrics at %s", settings.name, settings.rate_hz,
                      settings.clock, svc.metrics.url)
-            while not svc.wait(_HOUSEKEEPING_S):
+            while svc.should_run():
+                adapter.wait_idle(_HOUSEKEEPING_S)  # right after a tick: out of the next one's way
                 adapter.service()
                 if adapter.crashed is not None:
                     svc.events.fault("loop_crashed", f"the control loop stopped: {adapter.crashed!r}; "

@@ -76,8 +76,13 @@ def realtime_permitted() -> bool:
 # into 10-15 ms delivery gaps, ~20 stale-state faults a minute; with these tails, none in 30 s.
 # Zenoh's threads in those two processes get SCHED_FIFO too, below the loops: a burst of other work
 # (a snapshot render, a plan) otherwise delays the 500 Hz messages themselves.
-REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", "--spin-us", "50"],
-                 "rt_controller": ["--rt-priority", "80", "--io-rt-priority", "70", "--spin-tail-us", "100"]}
+# On two or more CPUs the two loops are pinned apart (the sim, at the higher priority, would otherwise
+# preempt a controller tick on the same CPU: on the real system it is another computer).
+_TWO_CPUS = (os.cpu_count() or 1) >= 2
+REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", "--spin-us", "50",
+                               *(["--cpu-affinity", "0"] if _TWO_CPUS else [])],
+                 "rt_controller": ["--rt-priority", "80", "--io-rt-priority", "70", "--spin-tail-us", "100",
+                                   *(["--cpu-affinity", "1"] if _TWO_CPUS else [])]}
 
 
 class Stack:
