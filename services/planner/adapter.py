@@ -23,7 +23,6 @@ import threading
 import time
 from typing import Any
 
-import numpy as np
 
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import KEYS, Keys

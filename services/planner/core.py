@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from curvvae.robot.gen3 import GEN3_LIMITS, JOINT_NAMES, JointLimits
+from curvvae.robot.gen3 import JOINT_NAMES, JointLimits
 from curvvae.robot.kinematics import Kinematics
 
 from .ik import IKConfig, IKResult, solve_path

@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pinocchio as pin
 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
