@@ -9,7 +9,7 @@ start (free space: no Cartesian path is needed, and joint space never meets a
 limit between two feasible poses), then `descent`, straight down onto the
 start, so the prongs never drag across the food.
 
-Pure numpy + Pinocchio's SE3 helpers: no Zenoh, no robot state of its own.
+Pure numpy: no Zenoh, no robot state of its own (the planner passes the arm's pose in).
 """
 
 from __future__ import annotations
