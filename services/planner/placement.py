@@ -3,7 +3,8 @@
 The model's trajectories live in the demonstrations' frame, aligned so the
 impact point is at X/Y = 0 and the lowest point at Z = 0 (food_dataset.md).
 `place` puts that frame at the food (a position and a heading in the base
-frame). The approach to the trajectory's start has two legs: `transfer`, a
+frame). The approach to the trajectory's start: a straight lift when the fork
+is low (`descent` run upward), `transfer`, a
 joint-space move from wherever the arm is to its pose `height_m` above the
 start (free space: no Cartesian path is needed, and joint space never meets a
 limit between two feasible poses), then `descent`, straight down onto the
