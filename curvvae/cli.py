@@ -10,6 +10,7 @@
                                                  rotation axis/angle per latent; latent/style correlations
   curvvae latent-search ARTIFACT --tilt 30 45 60 [--store]
                                                  latents whose start pose tilts the prongs that far
+  curvvae sweep --data clean.npz [--paper]       Fig. 4: beta-VAE vs CurvVAE vs PCA on the pose data
 
 Every command accepts --json and then prints a one-line JSON summary last.
 Bad input exits 2 with `error: <what was wrong>` on stderr and no traceback;
@@ -31,6 +32,7 @@ from curvvae.data.cli import add_data_commands
 from curvvae.data.demos import DataError, DemoSet
 from curvvae.evaluate import Split, evaluate
 from curvvae.fit import fit, save_fit
+from curvvae.sweep_cli import add_sweep_command
 from curvvae.train import TrainConfig
 
 EXIT_USAGE = 2
@@ -114,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=run_pipeline)
     _add_latent_commands(sub)
+    add_sweep_command(sub)
 
     from services.system.cli import add_system_commands  # up, send, demo: the robot system
 

@@ -52,8 +52,17 @@ class Normaliser:
     quat_ratio: float = 0.16
 
     @classmethod
-    def fit(cls, poses: np.ndarray, kinds: tuple[str, ...], quat_ratio: float = 0.16) -> "Normaliser":
-        """Fit on every pose of every demonstration: poses has shape (..., D)."""
+    def fit(cls, poses: np.ndarray, kinds: tuple[str, ...], quat_ratio: float = 0.16,
+            reference: str = "position") -> "Normaliser":
+        """Fit on every pose of every demonstration: poses has shape (..., D).
+
+        reference: which variances set s. "position" (the default): the position dimensions,
+        the paper's text ("largest variance in X, Y or Z"); "all": every dimension, raw
+        quaternion components included, which is what the authors' code computes (their
+        s = 5.6 on the real data comes from a quaternion component; see docs/reproduction.md).
+        """
+        if reference not in ("position", "all"):
+            raise ValueError(f"reference must be 'position' or 'all', got {reference!r}")
         flat = np.asarray(poses, dtype=np.float64).reshape(-1, len(kinds))
         if flat.shape[0] < 2:
             raise DataError(f"need at least 2 poses to fit a normaliser, got {flat.shape[0]}")
@@ -63,7 +72,7 @@ class Normaliser:
         pos = kinds_arr == "position"
         # s comes from the position dimensions (the paper's "largest variance in X, Y or Z");
         # a set with no positions uses all of its dimensions.
-        ref = var[pos] if pos.any() else var
+        ref = var[pos] if pos.any() and reference == "position" else var
         top = float(ref.max())
         if not np.isfinite(top) or top <= 0.0:
             raise DataError("cannot normalise: the reference dimensions have zero variance")

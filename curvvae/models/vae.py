@@ -137,9 +137,13 @@ class VAE(nn.Module):
 # --- losses -----------------------------------------------------------------------------------
 
 
+# Each loss reduces over its last axes only, so a leading model axis (K, ...) gives one value per
+# model: the vectorised ensemble (curvvae.models.ensemble) trains with these same functions.
+
+
 def reconstruction_loss(x_hat: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """Mean over points of the squared error ||x - x_hat||^2 (summed over pose dimensions)."""
-    return (x_hat - x).square().sum(dim=1).mean()
+    return (x_hat - x).square().sum(dim=-1).mean(dim=-1)
 
 
 def kl_term(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
@@ -149,7 +153,7 @@ def kl_term(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     with the constant that makes it zero at the prior (the constant changes no
     gradient).
     """
-    return 0.5 * (mu.square() + logvar.exp() - logvar - 1.0).sum(dim=1).mean()
+    return 0.5 * (mu.square() + logvar.exp() - logvar - 1.0).sum(dim=-1).mean(dim=-1)
 
 
 def curvature_penalty(decode, z: torch.Tensor, h: torch.Tensor, t: torch.Tensor | None = None,
@@ -166,7 +170,7 @@ def curvature_penalty(decode, z: torch.Tensor, h: torch.Tensor, t: torch.Tensor 
     t = None if t is None else t.detach()
     g0, gp, gm = decode(z, t), decode(z + h, t), decode(z - h, t)
     d_plus, d_minus = gp - g0, g0 - gm
-    n_plus = d_plus.norm(dim=1, keepdim=True).detach() + div_eps
-    n_minus = d_minus.norm(dim=1, keepdim=True).detach() + div_eps
+    n_plus = d_plus.norm(dim=-1, keepdim=True).detach() + div_eps
+    n_minus = d_minus.norm(dim=-1, keepdim=True).detach() + div_eps
     c = (d_plus / n_plus - d_minus / n_minus) / n_plus
-    return c.square().sum(dim=1).mean()
+    return c.square().sum(dim=-1).mean(dim=-1)
