@@ -85,6 +85,15 @@ REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", 
                                    *(["--cpu-affinity", "1"] if _TWO_CPUS else [])]}
 
 
+# The controller's stale-state limit on one machine. Its default, 10 ms, is the real robot's (a Gen3
+# that stops sending state is faulted within a tick of that). Here the "robot" is a process sharing two
+# CPUs with everything else, and on this project's virtual machines cyclictest alone sees ~20 ms stalls
+# a minute (docs/benchmarks.md, controller timing): at 10 ms the demo faulted about one execution in
+# three on an idle machine. 50 ms still faults within 25 ticks when the sim dies, equal to the sim's own
+# brake timeout; the deployment units keep the 10 ms default.
+ONE_MACHINE_ARGS = {"rt_controller": ["--stale-timeout-s", "0.05"]}
+
+
 class Stack:
     def __init__(self, *, port_offset: int = 0, metrics_base_port: int = METRICS_BASE_PORT,
                  args: Mapping[str, Sequence[str]] | None = None, log_dir: str | os.PathLike = ".",
@@ -93,7 +102,8 @@ class Stack:
         self.port_offset, self.keys = port_offset, keys
         self.metrics = metrics_ports(metrics_base_port + port_offset if metrics_base_port else 0)
         rt = REALTIME_ARGS if realtime and realtime_permitted() else {}
-        self.args = {name: [*rt.get(name, ()), *(args or {}).get(name, ())] for name in SERVICES}
+        self.args = {name: [*rt.get(name, ()), *ONE_MACHINE_ARGS.get(name, ()), *(args or {}).get(name, ())]
+                     for name in SERVICES}
         self.log_dir = Path(log_dir)
         self.log_level = log_level
         self.env = dict(os.environ if env is None else env)
