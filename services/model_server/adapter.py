@@ -20,7 +20,8 @@ import time
 
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import KEYS, Keys
-from curvvae_proto.messages import ErrorReply, LatentSearchRequest, TrajectoryRequest
+from curvvae_proto.messages import LatentSearchRequest, TrajectoryRequest
+from services.runtime.session import reply_error, undeclare_all
 
 from .core import ModelService, RequestError
 from .metrics import ModelServerMetrics
@@ -44,11 +45,7 @@ class ModelServerAdapter:
         ]
 
     def close(self) -> None:
-        for q in self._queryables:
-            try:
-                q.undeclare()
-            except Exception as e:  # the session may already be closing
-                log.debug("undeclare failed: %s", e)
+        undeclare_all(self._queryables)
         self._queryables = []
 
     def _answer(self, query, endpoint: str, handle) -> None:
@@ -64,11 +61,11 @@ class ModelServerAdapter:
         except (ProtoError, RequestError) as e:
             code = e.code if isinstance(e, RequestError) else "bad_request"
             outcome = code
-            self._reply_err(query, code, str(e))
+            reply_error(query, code, str(e))
             self.events.reject(code, f"{endpoint} query on {key} refused: {e}", key=key)
         except Exception as e:  # a bug must not take the server down: answer, report, keep serving
             outcome = "internal"
-            self._reply_err(query, "internal", f"internal error: {type(e).__name__}: {e}")
+            reply_error(query, "internal", f"internal error: {type(e).__name__}: {e}")
             self.events.fault("internal_error", f"{endpoint} query on {key} failed: {type(e).__name__}: {e}",
                               key=key)
             log.exception("%s query failed", endpoint)
@@ -84,13 +81,6 @@ class ModelServerAdapter:
             if len(self._names) < 1024:
                 self._names[key] = name
         return name
-
-    @staticmethod
-    def _reply_err(query, code: str, message: str) -> None:
-        try:
-            query.reply_err(ErrorReply(code=code, message=message[:4000]).encode())
-        except Exception as e:
-            log.warning("could not send the error reply: %s", e)
 
     def _on_trajectory(self, query) -> None:
         self._answer(query, "trajectory", self._trajectory)

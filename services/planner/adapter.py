@@ -23,13 +23,13 @@ import threading
 import time
 from typing import Any
 
-
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.latent import parse_latent_command
 from curvvae_proto.messages import (ControllerState, ErrorReply, JointTrajectory, LatentCommand, PlanReply,
                                     RobotState, TrajectoryReply, TrajectoryRequest)
 from services.model_server.core import FLAG_OUTSIDE_DISTRIBUTION
+from services.runtime.session import reply_error, undeclare_all
 
 from .config import PlannerSettings
 from .core import Plan, PlanError, Planner
@@ -81,11 +81,7 @@ class PlannerAdapter:
     def close(self) -> None:
         self._stop.set()
         self._worker.join(timeout=5.0)
-        for e in self._entities:
-            try:
-                e.undeclare()
-            except Exception as exc:  # the session may already be closing
-                log.debug("undeclare failed: %s", exc)
+        undeclare_all(self._entities)
         self._entities = []
 
     # --- Zenoh callbacks: decode, hand over, never block ---------------------------------------------
@@ -122,7 +118,7 @@ class PlannerAdapter:
             self.metrics.plans.labels(source, "busy").inc()
             self.events.reject("planner_busy", message)
             if query is not None:
-                _reply_err(query, "busy", message)
+                reply_error(query, "busy", message)
 
     # --- the worker -----------------------------------------------------------------------------------
 
@@ -141,7 +137,7 @@ class PlannerAdapter:
                 log.exception("planner job failed")
                 self.events.fault("internal_error", f"{kind} failed: {type(e).__name__}: {e}")
                 if kind == "dry_run":
-                    _reply_err(extra, "internal", f"internal error: {type(e).__name__}: {e}")
+                    reply_error(extra, "internal", f"internal error: {type(e).__name__}: {e}")
             finally:
                 if kind == "dry_run":
                     extra.drop()  # the query ends here: without this the client waits for its timeout
@@ -178,7 +174,7 @@ class PlannerAdapter:
             model, plan, flags = self._plan(command)
         except Refused as r:
             self.metrics.plans.labels("dry_run", r.code).inc()
-            _reply_err(query, r.code, r.message)
+            reply_error(query, r.code, r.message)
             return
         r = plan.report
         extra = {k: v for k, v in r.summary().items() if isinstance(v, (int, float, str))}
@@ -265,10 +261,3 @@ class PlannerAdapter:
 
 def _encoding(encoding) -> str | None:
     return None if encoding is None else str(encoding)
-
-
-def _reply_err(query, code: str, message: str) -> None:
-    try:
-        query.reply_err(ErrorReply(code=code, message=message[:4000]).encode())
-    except Exception as e:
-        log.warning("could not send the error reply: %s", e)

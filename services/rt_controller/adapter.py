@@ -36,6 +36,7 @@ from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.messages import ControllerState
 from services.runtime.events import RejectLimiter
 from services.runtime.realtime import GcPause, lock_memory, pin_cpus, sched_fifo
+from services.runtime.session import undeclare_all
 
 from .config import RtControllerSettings
 from .core import FAULT
@@ -107,11 +108,7 @@ class RtControllerAdapter:
         if self._timing_log is not None:
             self._metrics()  # the last ticks' timing
             self._write_timing(self.settings.timing_record_path)
-        for entity in reversed(self._declared):
-            try:
-                entity.undeclare()
-            except Exception as e:  # the session may already be closing
-                log.debug("undeclare failed: %s", e)
+        undeclare_all(self._declared)
         self._declared = []
 
     def _write_timing(self, path) -> None:

@@ -14,14 +14,14 @@ import contextlib
 import ipaddress
 import json
 import logging
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import zenoh
 
 from .config import ConfigError, ServiceSettings, ZenohSettings
 
-__all__ = ["StartupError", "open_session", "zenoh_config"]
+__all__ = ["StartupError", "open_session", "reply_error", "undeclare_all", "zenoh_config"]
 
 log = logging.getLogger(__name__)
 
@@ -135,3 +135,22 @@ def open_session(
         yield session
     finally:
         session.close()
+
+
+def undeclare_all(entities: Iterable) -> None:
+    """Undeclare publishers, subscribers and queryables, newest first; one that fails does not stop the rest."""
+    for entity in reversed(list(entities)):
+        try:
+            entity.undeclare()
+        except Exception as e:  # the session may already be closing
+            log.debug("undeclare failed: %s", e)
+
+
+def reply_error(query, code: str, message: str) -> None:
+    """Answer a query with an ErrorReply; a query that can no longer be answered is only logged."""
+    from curvvae_proto.messages import ErrorReply
+
+    try:
+        query.reply_err(ErrorReply(code=code, message=message[:4000]).encode())
+    except Exception as e:
+        log.warning("could not send the error reply: %s", e)

@@ -22,8 +22,9 @@ import zenoh
 
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import KEYS, Keys
-from curvvae_proto.messages import ErrorReply, RobotEffort, RobotState, Snapshot, SnapshotRequest
+from curvvae_proto.messages import RobotEffort, RobotState, Snapshot, SnapshotRequest
 from services.runtime.events import RejectLimiter, reject_reason
+from services.runtime.session import reply_error, undeclare_all
 
 from .core import EffortInbox, SnapshotRenderer
 from .metrics import SimRobotMetrics
@@ -50,11 +51,7 @@ class SimRobotAdapter:
         return entity
 
     def close(self) -> None:
-        for entity in reversed(self._declared):
-            try:
-                entity.undeclare()
-            except Exception as e:  # the session may already be closing
-                log.debug("undeclare failed: %s", e)
+        undeclare_all(self._declared)
         self._declared = []
 
     # -- out
@@ -110,21 +107,15 @@ class SimRobotAdapter:
             query.reply(key, reply.encode())
         except ProtoError as e:
             outcome = "bad_request"
-            self._reply_err(query, "bad_request", f"snapshot query refused: {e}")
+            reply_error(query, "bad_request", f"snapshot query refused: {e}")
             self._refused(key, e, "SnapshotRequest refused")
         except Exception as e:  # answer, report, keep serving
             outcome = "internal"
             log.exception("snapshot failed")
-            self._reply_err(query, "internal", f"snapshot failed: {type(e).__name__}: {e}")
+            reply_error(query, "internal", f"snapshot failed: {type(e).__name__}: {e}")
             self.events.fault("internal_error", f"snapshot on {key} failed: {type(e).__name__}: {e}")
         finally:
             self.metrics.snapshots.labels(outcome).inc()
             if outcome == "ok":
                 self.metrics.snapshot_time.observe(time.perf_counter() - t0)
 
-    @staticmethod
-    def _reply_err(query: Any, code: str, message: str) -> None:
-        try:
-            query.reply_err(ErrorReply(code=code, message=message[:4000]).encode())
-        except Exception as e:
-            log.warning("could not send the error reply: %s", e)
