@@ -665,11 +665,16 @@ class Message:
             problem = "missing" if version is None else f"unsupported version {_got(version)}"
             raise ProtoError(f"{name}.schema_version: {problem} (this decoder reads {known})")
         cls._check_keys(obj)
+        return cls._from_fields(obj, "from_wire")
+
+    @classmethod
+    def _from_fields(cls, obj: Mapping, convert: str) -> Self:
+        """Build from a checked field map, each value through its kind's `convert` (from_wire/from_meaning)."""
         values = {}
         for field, kind in cls._FIELDS:
             if field in obj:
                 try:
-                    values[field] = kind.from_wire(obj[field])
+                    values[field] = getattr(kind, convert)(obj[field])
                 except _Invalid as e:
                     raise cls._error(field, e) from None
         return cls(**values)
@@ -693,14 +698,7 @@ class Message:
         if not isinstance(d, Mapping):
             raise ProtoError(f"{cls.__name__}: expected a dict, got {_got(d)}")
         cls._check_keys(d)
-        values = {}
-        for field, kind in cls._FIELDS:
-            if field in d:
-                try:
-                    values[field] = kind.from_meaning(d[field])
-                except _Invalid as e:
-                    raise cls._error(field, e) from None
-        return cls(**values)
+        return cls._from_fields(d, "from_meaning")
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
