@@ -58,10 +58,6 @@ class Kinematics:
         pin.framesForwardKinematics(self.model, self.data, self.configuration(q_rad))
         return self.data.oMf[self.tip_id].copy()
 
-    def frame_pose(self, q_rad: np.ndarray, frame: str) -> pin.SE3:
-        pin.framesForwardKinematics(self.model, self.data, self.configuration(q_rad))
-        return self.data.oMf[self.model.getFrameId(frame)].copy()
-
     def tip_jacobian(self, q_rad: np.ndarray) -> tuple[pin.SE3, np.ndarray]:
         """(oMtip, J) with J of shape (6, 7): [v; ω] of the tip in base axes (LOCAL_WORLD_ALIGNED)."""
         qp = self.configuration(q_rad)

@@ -129,8 +129,9 @@ class Planner:
         ik_s = time.perf_counter() - t_ik
         k = len(q_transfer)
         q_all = np.concatenate([lift.q_rad, q_transfer, up.q_rad[::-1], learned.q_rad])
-        positions = np.concatenate([p_lift[::-1], self._fk_positions(q_transfer), p_down, p_traj])
-        rotations = np.concatenate([R_lift[::-1], self._fk_rotations(q_transfer), R_down, R_traj])
+        p_transfer, R_transfer = self._tip_poses(q_transfer)
+        positions = np.concatenate([p_lift[::-1], p_transfer, p_down, p_traj])
+        rotations = np.concatenate([R_lift[::-1], R_transfer, R_down, R_traj])
         ep = np.concatenate([lift.position_error_m, np.zeros(k), up.position_error_m[::-1], learned.position_error_m])
         er = np.concatenate([lift.rotation_error_rad, np.zeros(k), up.rotation_error_rad[::-1],
                              learned.rotation_error_rad])
@@ -198,11 +199,11 @@ class Planner:
         c = self.config
         return not ((r.position_error_m > c.max_position_error_m) | (r.rotation_error_rad > c.max_rotation_error_rad)).any()
 
-    def _fk_positions(self, q: np.ndarray) -> np.ndarray:
-        return np.array([self.kin.tip_pose(qi).translation for qi in q]).reshape(-1, 3)
-
-    def _fk_rotations(self, q: np.ndarray) -> np.ndarray:
-        return np.array([self.kin.tip_pose(qi).rotation for qi in q]).reshape(-1, 3, 3)
+    def _tip_poses(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fork-tip positions (n, 3) and rotations (n, 3, 3) of joint waypoints (one FK each)."""
+        poses = [self.kin.tip_pose(qi) for qi in q]
+        return (np.array([M.translation for M in poses]).reshape(-1, 3),
+                np.array([M.rotation for M in poses]).reshape(-1, 3, 3))
 
     # --- checks ------------------------------------------------------------------------------------
 
