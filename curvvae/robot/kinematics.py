@@ -44,6 +44,13 @@ class Kinematics:
         self._cont_j, self._cos_k = np.flatnonzero(cont), idx[cont]
         self._sin_k = self._cos_k + 1
 
+    def configuration_layout(self) -> dict[str, np.ndarray]:
+        """Where `configuration` puts the angles, for code that writes its buffer itself (the controller's
+        C tick): revolute angles `rev_j` at entries `rev_k`; continuous angles `cont_j` as cos at `cos_k`
+        and sin at `sin_k`."""
+        return {"rev_j": self._rev_j, "rev_k": self._rev_k, "cont_j": self._cont_j, "cos_k": self._cos_k,
+                "sin_k": self._sin_k}
+
     def configuration(self, q_rad: np.ndarray) -> np.ndarray:
         """Pinocchio's configuration vector for seven joint angles (a reused buffer: copy to keep it)."""
         qp = self._q_pin

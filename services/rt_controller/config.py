@@ -75,6 +75,9 @@ class RtControllerSettings(ServiceSettings):
                                min=0, max=99)
     cpu_affinity: tuple[int, ...] = setting((), help="CPUs the loop thread may run on (empty = any)", check=_cpus)
     mlockall: bool = setting(False, help="lock the process's memory (mlockall) so the loop never page-faults")
+    native_tick: bool = setting(True, help="run the steady tick, the RobotState decode and the RobotEffort "
+                                "encode in C (_tick.c, compiled once per machine; falls back to numpy without a C "
+                                "compiler); false = numpy only")
     gil_switch_interval_us: float = setting(100.0, help="CPython GIL switch interval while the loop runs (µs; "
                                             "CPython's default is 5000)", min=10.0, max=100000.0)
 

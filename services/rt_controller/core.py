@@ -45,7 +45,10 @@ import numpy as np
 from curvvae.robot.gen3 import GEN3_LIMITS, JointLimits
 from curvvae_proto.messages import CONTROLLER_MODES
 
+from curvvae.native import NativeUnavailable
+
 from .dynamics import ArmDynamics
+from .fasttick import OK as KERNEL_OK, TickKernel
 from .interpolation import PreparedTrajectory, WaypointFollower
 from .pid import JointPid, PidGains
 from .safety import StateCheck, Violation, check_start
@@ -88,7 +91,7 @@ class Controller:
     """One instance per loop. Call `observe` on each new state, `offer`/`request_hold` as
     commands arrive, then `tick` once per period; publish `tau_nm` when it returns True."""
 
-    def __init__(self, config: ControllerConfig, dynamics: ArmDynamics) -> None:
+    def __init__(self, config: ControllerConfig, dynamics: ArmDynamics, native: bool = True) -> None:
         self.config = config
         self.limits = config.limits
         self.dynamics = dynamics  # g(q) and M(q) from Pinocchio, for this thread only
@@ -125,6 +128,16 @@ class Controller:
         self.ticks = 0
         self.stale_faults = 0  # watchdog trips
         self.saturated_ticks = np.zeros(n, dtype=np.int64)  # ticks in which each joint's effort was clipped
+        # the steady tick in C (fasttick.py), sharing every array above; None: numpy only
+        self.kernel: TickKernel | None = None
+        self.kernel_unavailable: str | None = "not asked for (native=False)"
+        if native:
+            try:
+                self.kernel = TickKernel(self)
+                self.kernel_unavailable = None
+            except NativeUnavailable as e:
+                self.kernel_unavailable = str(e)
+        self.native_ticks = 0  # ticks the kernel ran
 
     # -- inputs ------------------------------------------------------------------------------
 
@@ -155,6 +168,21 @@ class Controller:
         self._t_prev = t_s
         self.t_s = t_s
         self.ticks += 1
+        kernel = self.kernel
+        if (kernel is not None and self.mode != FAULT and self._pending is None and self._hold_request is None
+                and state_age_s < cfg.stale_timeout_s and self.have_state and self.reason_code != "waiting_for_state"):
+            # nothing but time moved on: steps 2-4 below in C, unless it finds a transition (it then
+            # changes nothing, and the general tick runs)
+            tracking = self.mode == TRACKING
+            if kernel.reference(t_s, tracking) == KERNEL_OK:
+                if tracking:
+                    self.progress = kernel.progress
+                kernel.dynamics()
+                self.native_ticks += 1
+                if kernel.effort(dt):
+                    self._non_finite = False
+                    return True
+                return self._checked_output()
         if not self.have_state:
             if self._pending is not None:
                 self._refuse(self._pending, "refused_no_state", "no robot state received yet", {})

@@ -1,9 +1,11 @@
 """The arm's model terms the effort law needs, from Pinocchio: gravity g(q) and joint-space inertia M(q).
 
 One `ArmDynamics` per loop thread (Pinocchio's data workspace is reused, so it
-must not be shared). `update(q)` fills the preallocated `gravity_nm` (7,) and
-`inertia` (7, 7) in about 10 µs; nothing else is computed (no Coriolis: at the
-arm's speeds it is below the PID's reach).
+must not be shared). `update(q)` computes g(q) and M(q) into Pinocchio's data
+in about 10 µs; `gravity_nm` (7,) and `inertia` (7, 7) are views of them, so
+the C tick (fasttick.py), which calls Pinocchio itself, updates the same
+arrays. Nothing else is computed (no Coriolis: at the arm's speeds it is below
+the PID's reach).
 
 Never imports zenoh.
 """
@@ -21,13 +23,18 @@ __all__ = ["ArmDynamics"]
 
 class ArmDynamics:
     def __init__(self, mount: ForkMount = ForkMount()) -> None:
-        self.kinematics = Kinematics(mount)
-        n = self.kinematics.model.nv
-        self.gravity_nm = np.zeros(n)
-        self.inertia = np.zeros((n, n))
+        self.kinematics = kin = Kinematics(mount)
+        n = kin.model.nv
+        # views into Pinocchio's data: fixed addresses, filled by each computeGeneralizedGravity / crba
+        self.gravity_nm = kin.data.g
+        self.inertia = kin.data.M
+        if self.gravity_nm.shape != (n,) or self.inertia.shape != (n, n):
+            raise RuntimeError(f"unexpected Pinocchio data: g {self.gravity_nm.shape}, M {self.inertia.shape}")
+        self.gravity_nm.fill(0.0)
+        self.inertia.fill(0.0)
 
     def update(self, q_rad: np.ndarray) -> None:
         kin = self.kinematics
         qp = kin.configuration(q_rad)
-        np.copyto(self.gravity_nm, pin.computeGeneralizedGravity(kin.model, kin.data, qp))
-        np.copyto(self.inertia, pin.crba(kin.model, kin.data, qp))  # Pinocchio >= 3 fills both triangles
+        pin.computeGeneralizedGravity(kin.model, kin.data, qp)
+        pin.crba(kin.model, kin.data, qp)  # Pinocchio >= 3's binding fills both triangles (tested)

@@ -73,19 +73,38 @@ class PreparedTrajectory:
         return float(self.time_to_goal_s[-1])
 
 
+# WaypointFollower's scalars live in one float64 array so the C tick (_tick.c) reads and advances
+# the same state: (control time the trajectory started, segment start time, segment goal time,
+# waypoint index headed for, arrived, rebased)
+_T0, _T_START, _T_GOAL, _INDEX, _ARRIVED, _REBASED = range(6)
+
+
+def _scalar(slot: int, kind: type = float, doc: str = "") -> property:
+    def get(self):
+        return kind(self._s[slot])
+
+    def set(self, value) -> None:
+        self._s[slot] = value
+
+    return property(get, set, doc=doc)
+
+
 class WaypointFollower:
     """Samples the reference of one trajectory, or of a fixed hold pose, tick by tick."""
 
+    t0_s = _scalar(_T0, doc="control time at which the trajectory started")
+    index = _scalar(_INDEX, int, "the waypoint being headed for")
+    arrived = _scalar(_ARRIVED, bool, "past the last waypoint's time (or holding)")
+    rebased = _scalar(_REBASED, bool, "the last sample() started a new segment from the measured angles")
+    _t_start = _scalar(_T_START)
+    _t_goal = _scalar(_T_GOAL)
+
     def __init__(self, n_joints: int = N_JOINTS) -> None:
+        self._s = np.zeros(6)
         self.trajectory: PreparedTrajectory | None = None
-        self.t0_s = 0.0  # control time at which the trajectory started
-        self.index = 0  # the waypoint being headed for
-        self.arrived = True  # past the last waypoint's time (or holding)
-        self.rebased = False  # the last sample() started a new segment from the measured angles
+        self.arrived = True
         self.jump = np.zeros(n_joints)  # how far the reference jumped at that re-basing (rad)
         self._q_start = np.zeros(n_joints)  # segment start: measured angles
-        self._t_start = 0.0
-        self._t_goal = 0.0
         self._q_goal = np.zeros(n_joints)  # copy of the waypoint headed for (or the hold pose)
         self._slope = np.zeros(n_joints)  # rad/s along the segment
         self._tmp = np.zeros(n_joints)

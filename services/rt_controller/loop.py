@@ -45,6 +45,7 @@ from curvvae_proto.messages import RobotEffort, RobotState
 from services.runtime.events import reject_reason
 
 from .core import FAULT, Controller
+from .fasttick import EffortEncoder, StateDecoder
 from .inputs import Mailbox
 
 __all__ = ["ControlLoop", "StatusBoard", "Status"]
@@ -128,6 +129,9 @@ class ControlLoop:
         self._t_s = 0.0  # lockstep control time
         self._last_effort: bytes | None = None
         self._effort_wall_s = -math.inf
+        # the wire's C fast paths, with the controller's kernel (canonical bytes; the codec does the rest)
+        self._state_decoder = StateDecoder() if core.kernel is not None else None
+        self._effort_encoder = EffortEncoder(core.tau_nm) if core.kernel is not None else None
 
     # -- the tick ----------------------------------------------------------------------------
 
@@ -154,7 +158,10 @@ class ControlLoop:
             return self._tick(self._t_s, age, wall_s)  # the fault tick: one safe-hold effort
         return None
 
-    def _decode(self, payload: bytes) -> RobotState | None:
+    def _decode(self, payload: bytes) -> RobotState | StateDecoder | None:
+        fast = self._state_decoder
+        if fast is not None and fast.decode(payload) is not None:
+            return fast
         try:
             return RobotState.decode(payload)
         except ProtoError as e:  # garbage changes nothing: counted, reported outside the tick
@@ -189,8 +196,11 @@ class ControlLoop:
         if not publish:
             return None
         # valid by construction: clipped to the limits, finite (core checked), stamp >= 0
-        effort = RobotEffort.trusted(tau_nm=core.tau_nm.copy(), stamp_s=max(t_s, 0.0), seq=self.efforts)
+        if self._effort_encoder is not None:
+            self._last_effort = self._effort_encoder.encode(max(t_s, 0.0), self.efforts)
+        else:
+            self._last_effort = RobotEffort.trusted(tau_nm=core.tau_nm.copy(), stamp_s=max(t_s, 0.0),
+                                                    seq=self.efforts).encode()
         self.efforts += 1
-        self._last_effort = effort.encode()
         self._effort_wall_s = wall_s
         return self._last_effort

@@ -39,7 +39,9 @@ def controller_config(s: RtControllerSettings) -> ControllerConfig:
 def build_loop(s: RtControllerSettings) -> tuple[ControlLoop, TrajectoryIntake]:
     """The controller without its network: the loop (state machine inside) and the trajectory intake."""
     mailbox = Mailbox()
-    core = Controller(controller_config(s), ArmDynamics(s.robot.mount()))
+    core = Controller(controller_config(s), ArmDynamics(s.robot.mount()), native=s.native_tick)
+    if s.native_tick and core.kernel is None:
+        log.warning("the C tick is unavailable (%s): running the numpy tick", core.kernel_unavailable)
     loop = ControlLoop(core, mailbox, clock=s.clock, resend_after_s=s.lockstep_resend_s)
     return loop, TrajectoryIntake(GEN3_LIMITS, mailbox)
 
