@@ -92,13 +92,9 @@ def test_the_fast_decoder_accepts_nothing_the_codec_refuses(state, data):
 def test_the_fast_decoder_declines_foreign_encodings_of_valid_states():
     state = _state(HOME, np.zeros(7), np.zeros(7), np.zeros(3), [1, 0, 0, 0], ["fork"], 1.5, 300)
     fields = msgpack.unpackb(state.encode())
-    variants = {
-        "keys in another order": dict(reversed(list(fields.items()))),
-        "seq in 8 bytes": None,
-        "float32 angles": None,
-    }
     assert _agrees(state.encode())
-    assert not _agrees(msgpack.packb(variants["keys in another order"]))
+    reordered = msgpack.packb(dict(reversed(list(fields.items()))))
+    assert RobotState.decode(reordered) == state and not _agrees(reordered)
     long_seq = state.encode()[:-3] + b"\xcf" + (300).to_bytes(8, "big")
     assert RobotState.decode(long_seq).seq == 300 and not _agrees(long_seq)
     f32 = msgpack.packb(fields, use_single_float=True)
