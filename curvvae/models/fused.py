@@ -89,33 +89,44 @@ def _declare(lib) -> None:
         fn.restype, fn.argtypes = res, args
 
 
-def _load():
-    """Compile (once, cached) and load the library; None, with _lib_error set, when impossible."""
-    global _lib, _lib_error
-    if _lib is not None or _lib_error is not None:
-        return _lib
+def build_library(source: Path, flags: list[str], stem: str) -> ctypes.CDLL:
+    """Compile `source` with `flags` (once per source, flags, compiler and CPU; cached) and load it.
+
+    Raises RuntimeError saying why when there is no compiler or the compile fails. Shared with other
+    C kernels of the project (the model server's fast path), so each is built and cached the same way.
+    """
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if cc is None:
-        _lib_error = "no C compiler (cc/gcc) found"
-        return None
-    src = _SOURCE.read_bytes()
-    key = hashlib.sha256(src + " ".join(_FLAGS).encode() + cc.encode() + _cpu_signature().encode()).hexdigest()[:16]
-    out = _cache_dir() / f"fused_vae-{key}.so"
+        raise RuntimeError("no C compiler (cc/gcc) found")
+    src = source.read_bytes()
+    key = hashlib.sha256(src + " ".join(flags).encode() + cc.encode() + _cpu_signature().encode()).hexdigest()[:16]
+    out = _cache_dir() / f"{stem}-{key}.so"
     if not out.exists():
         tmp = None
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
             os.close(fd)
-            subprocess.run([cc, *_FLAGS, "-o", tmp, str(_SOURCE), "-lm"], check=True, capture_output=True, text=True)
+            subprocess.run([cc, *flags, "-o", tmp, str(source), "-lm"], check=True, capture_output=True, text=True)
             os.replace(tmp, out)  # atomic: a concurrent build never exposes a half-written library
         except (OSError, subprocess.CalledProcessError) as e:
             if tmp and os.path.exists(tmp):
                 os.unlink(tmp)
             detail = getattr(e, "stderr", "") or str(e)
-            _lib_error = f"compiling {_SOURCE.name} failed: {detail.strip()[:500]}"
-            return None
-    lib = ctypes.CDLL(str(out))
+            raise RuntimeError(f"compiling {source.name} failed: {detail.strip()[:500]}") from None
+    return ctypes.CDLL(str(out))
+
+
+def _load():
+    """Compile (once, cached) and load the library; None, with _lib_error set, when impossible."""
+    global _lib, _lib_error
+    if _lib is not None or _lib_error is not None:
+        return _lib
+    try:
+        lib = build_library(_SOURCE, _FLAGS, "fused_vae")
+    except RuntimeError as e:
+        _lib_error = str(e)
+        return None
     _declare(lib)
     if lib.fused_vector_width() != VECTOR_WIDTH:
         _lib_error = f"kernel vector width {lib.fused_vector_width()} != {VECTOR_WIDTH}"
@@ -212,12 +223,18 @@ class GridDecoder:
         self._b1 = np.ascontiguousarray(first.bias.detach().numpy(), dtype=np.float32)
         self._w2 = np.ascontiguousarray(last.weight.detach().numpy(), dtype=np.float32)
         self._b2 = np.ascontiguousarray(last.bias.detach().numpy(), dtype=np.float32)
-        self._scratch = np.zeros(c.hidden[0], np.float32)
         self._dims = (L, c.hidden[0], c.data_dim)
         self._fn = lib.decode_grid
         # Fixed addresses, looked up once: ndarray.ctypes costs microseconds per call on the hot path.
         self._weights = [_ptr(a) for a in (self._wz_t, self._wt, self._b1, self._w2, self._b2)]
-        self._scratch_ptr = _ptr(self._scratch)
+
+    def kernel(self) -> tuple[int, tuple[int, int, int], list[int]]:
+        """(address of the C `decode_grid`, (L, H, D), addresses of its five weight arrays).
+
+        For C code that runs the same kernel without a trip through Python (the model server's
+        fast path). The addresses stay valid while this decoder is alive.
+        """
+        return ctypes.cast(self._fn, ctypes.c_void_p).value, self._dims, list(self._weights)
 
     def __call__(self, z: np.ndarray, t: np.ndarray, metric: np.ndarray | None = None) -> np.ndarray:
         """Normalised outputs; with `metric` (see `metric_params`) metric poses, as LatentModel.to_metric."""
@@ -225,8 +242,10 @@ class GridDecoder:
         z32 = np.ascontiguousarray(z, dtype=np.float32)
         t32 = np.ascontiguousarray(t, dtype=np.float32)
         out = np.empty((z32.shape[0], t32.shape[0], D), np.float64)  # the de-normalisation runs in double
+        # scratch per call: ctypes releases the GIL, so two callback threads may be in here at once
+        scratch = np.empty(H, np.float32)
         self._fn(z32.shape[0], t32.shape[0], L, H, D, *self._weights, z32.ctypes.data, t32.ctypes.data,
-                 out.ctypes.data, self._scratch_ptr, None if metric is None else metric.ctypes.data)
+                 out.ctypes.data, scratch.ctypes.data, None if metric is None else metric.ctypes.data)
         return out
 
     @staticmethod
