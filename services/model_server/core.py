@@ -32,6 +32,8 @@ from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import (LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, TrajectoryReply,
                                     TrajectoryRequest)
 
+from .fast_path import FastTrajectory
+
 log = logging.getLogger(__name__)
 
 FLAG_OUTSIDE_DISTRIBUTION = "latent_outside_training_distribution"
@@ -61,6 +63,7 @@ class Served:
     latent_max: np.ndarray
     # the same as plain Python lists: one latent (the common query) is cheaper in floats than in numpy
     _scalar: tuple = ()
+    fast: FastTrajectory | None = None  # one latent -> reply bytes in one C call; None: Python path only
 
     @classmethod
     def load(cls, name: str, path: Path) -> "Served":
@@ -79,7 +82,8 @@ class Served:
             # decode once now: builds (and, first time on a machine, compiles) the fused decoder, so the
             # first real query is as fast as the rest instead of paying seconds for it
             model.decode(mean[None, :], 2)
-        return cls(name, path, model, signature, mean, prec, lo, hi, scalar)
+        fast = FastTrajectory.build(name, model, mean, prec, lo, hi) if model.is_trajectory_model and L else None
+        return cls(name, path, model, signature, mean, prec, lo, hi, scalar, fast)
 
 
 def _signature(path: Path) -> tuple:
@@ -192,6 +196,19 @@ class ModelService:
                                        pose_names=m.names, flags=self._flags(served, z, dist),
                                        latent_mahalanobis=dist, request_id=request.request_id)
 
+    def trajectory_bytes(self, payload: bytes, model_name: str) -> tuple[bytearray, tuple[str, ...]] | None:
+        """`trajectory` for a one-latent request, from its bytes to the reply's, in one C call.
+
+        (reply bytes, the latent's flags), or None where the fast path does not answer: then
+        `TrajectoryRequest.decode` + `trajectory` give the answer or the error, as for any request.
+        Only for a model the key names (a request's own `model` field is then ignored, as there).
+        """
+        served = self.store.models.get(model_name) if model_name else None
+        if served is None or served.fast is None or self.config.max_latents < 1:
+            return None
+        out = served.fast(payload, self.config.ood_mahalanobis)
+        return None if out is None else (out[0], FastTrajectory.flag_names(out[1]))
+
     def latent_search(self, request: LatentSearchRequest, model_name: str = "") -> LatentSearchReply:
         """Latents for target start tilts (curvvae.latent_search), one answer per target, misses included."""
         served = self._served(model_name or request.model)
@@ -240,9 +257,15 @@ class ModelService:
     @staticmethod
     def _mahalanobis(served: Served, z: np.ndarray) -> np.ndarray:
         if len(z) == 1:
+            # plain loops, left to right: the order the C fast path repeats bit for bit
             mean, prec = served._scalar[0], served._scalar[1]
             d = [a - b for a, b in zip(z[0].tolist(), mean)]
-            q = sum(di * sum(p * dj for p, dj in zip(row, d)) for di, row in zip(d, prec))
+            q = 0.0
+            for di, row in zip(d, prec):
+                s = 0.0
+                for p, dj in zip(row, d):
+                    s += p * dj
+                q += di * s
             return np.array([math.sqrt(q) if q > 0.0 else 0.0])
         d = z - served.latent_mean  # (K, L)
         return np.sqrt(np.maximum(((d @ served.latent_prec) * d).sum(axis=1), 0.0))

@@ -2,7 +2,9 @@
 
 Scenario: the adapter declares its queryables on a recording session; latent-search queries (good, with an
 unreachable target, undecodable, for an unknown model) are answered with a reply or a reply_err, counted
-by endpoint and outcome, and unreachable targets are counted and reported as an event.
+by endpoint and outcome, and unreachable targets are counted and reported as an event. One-latent
+trajectory queries are answered by the C fast path once their key is known, with the Python path's bytes,
+metrics and flag events; bad ones still get the Python path's errors.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from prometheus_client import CollectorRegistry
 
 import curvvae
 from curvvae_proto.keys import Keys
-from curvvae_proto.messages import ErrorReply, LatentSearchReply, LatentSearchRequest
+from curvvae_proto.messages import ErrorReply, LatentSearchReply, LatentSearchRequest, TrajectoryReply, TrajectoryRequest
 from services.model_server.adapter import ModelServerAdapter
 from services.model_server.core import ModelService, ModelStore, ServiceConfig
 from services.model_server.metrics import ModelServerMetrics
@@ -50,9 +52,11 @@ class FakeSession:
 class Events:
     def __init__(self):
         self.seen: list[tuple[str, str, str]] = []
+        self.details: list[dict] = []
 
     def accept(self, code, message, **details):
         self.seen.append(("accept", code, message))
+        self.details.append(details)
 
     def reject(self, code, message, **details):
         self.seen.append(("reject", code, message))
@@ -128,3 +132,59 @@ def test_bad_searches_get_reply_err_with_a_clear_message_and_are_counted(wired, 
     assert q.ok is None and err.code == code and words in err.message
     assert _count(metrics, "curvvae_model_server_requests_total", endpoint="latent_search", outcome=code) == 1
     assert events.seen[-1][:2] == ("reject", code)
+
+
+# --- trajectories
+
+
+def _traj(session, model: str, payload: bytes | None) -> FakeQuery:
+    query = FakeQuery(KEYS.model_trajectory(model), payload)
+    session.queryables[KEYS.model_trajectory_all](query)
+    return query
+
+
+def test_one_latent_is_answered_by_the_fast_path_with_the_python_bytes(wired, served, monkeypatch):
+    session, events, metrics = wired
+    request = TrajectoryRequest(latents=[[0.0, -1.2, 0.1]], request_id="t1").encode()
+    first = _traj(session, "curvvae", request)  # a key not seen yet: the Python path, which parses it
+    calls = []
+    fast = served.trajectory_bytes
+    monkeypatch.setattr(served, "trajectory_bytes", lambda *a: calls.append(a) or fast(*a))
+    second = _traj(session, "curvvae", request)
+    assert calls and served.store.models["curvvae"].fast is not None
+    assert bytes(second.ok) == first.ok and TrajectoryReply.decode(first.ok).request_id == "t1"
+    assert _count(metrics, "curvvae_model_server_requests_total", endpoint="trajectory", outcome="ok") == 2
+    assert _count(metrics, "curvvae_model_server_trajectories_total") == 2
+    assert _count(metrics, "curvvae_model_server_request_seconds_count", endpoint="trajectory") == 2
+    assert events.seen == []
+
+
+def test_a_flagged_latent_is_counted_and_reported_on_both_paths(wired, served):
+    session, events, metrics = wired
+    far = served.store.models["curvvae"].latent_max + 10.0
+    for i in range(2):  # the first through the Python path, the second through the fast path
+        q = _traj(session, "curvvae", TrajectoryRequest(latents=far[None], request_id=f"far{i}").encode())
+        assert TrajectoryReply.decode(q.ok).flags == [["latent_outside_training_distribution",
+                                                       "latent_outside_training_range"]]
+    assert [d["request_id"] for d in events.details] == ["far0", "far1"]
+    assert events.seen[0][2] == events.seen[1][2] and "served 1 trajectories from curvvae" in events.seen[0][2]
+    assert _count(metrics, "curvvae_model_server_flagged_latents_total",
+                  flag="latent_outside_training_range") == 2
+
+
+@pytest.mark.parametrize("payload, code, words", [
+    (b"\x93garbage", "bad_request", "TrajectoryRequest"),
+    (None, "bad_request", "TrajectoryRequest"),
+    (TrajectoryRequest(latents=[[0.0, 1.0]]).encode(), "bad_request", "3 entries each"),
+    (TrajectoryRequest(latents=[[0.0, 1.0, 2.0]], request_id="é").encode(), None, None),  # declined, answered
+])
+def test_requests_the_fast_path_declines_get_the_python_answer_or_error(wired, payload, code, words):
+    session, events, metrics = wired
+    _traj(session, "curvvae", TrajectoryRequest(latents=[[0.0, 0.0, 0.0]]).encode())  # the key is known now
+    q = _traj(session, "curvvae", payload)
+    if code is None:
+        assert q.err is None and TrajectoryReply.decode(q.ok).request_id == "é"
+        return
+    err = ErrorReply.decode(q.err)
+    assert q.ok is None and err.code == code and words in err.message
+    assert _count(metrics, "curvvae_model_server_requests_total", endpoint="trajectory", outcome=code) == 1
