@@ -87,6 +87,7 @@ def test_parse_latent_command_of_anything(payload, encoding):
 # --- TrajectoryRequest's accept-only fast path must never accept what the generic decoder refuses
 
 from curvvae_proto.messages import TrajectoryRequest, _fast_trajectory_request  # noqa: E402
+from tests.proto.msgpack_forms import pack_any  # noqa: E402
 
 
 def _generic(data: bytes):
@@ -127,6 +128,21 @@ def test_trajectory_request_fast_path_agrees_on_structures(fields):
 @given(st.binary(max_size=200))
 def test_trajectory_request_fast_path_agrees_on_bytes(data):
     _agrees(data)
+
+
+@SETTINGS
+@given(st.lists(st.floats(-1e300, 1e300), min_size=2, max_size=6),  # a sum that overflows is declined too
+       st.randoms(use_true_random=False), st.sampled_from([1.0, 0.9, 0.5]))
+def test_trajectory_request_fast_path_takes_only_the_shortest_encoding(z, rnd, p_shortest):
+    # the same values in other header forms: the generic decoder reads them all alike, the fast path
+    # only msgpack-python's own (shortest) bytes
+    fields = {"schema_version": 1, "latents": {"dtype": "<f8", "shape": [1, len(z)], "data": np.array(z).tobytes()},
+              "model": "curvvae", "n_waypoints": 300, "duration_s": 2.5, "request_id": "r" * 40}
+    data, shortest = pack_any(fields, rnd, p_shortest)
+    fast, generic = _fast_trajectory_request(data), _generic(data)
+    assert generic is not None and (fast is not None) == shortest
+    if fast is not None:
+        assert fast == generic
 
 
 def test_trajectory_request_fast_path_takes_the_common_request():

@@ -24,6 +24,7 @@ from curvvae_proto.messages import TrajectoryRequest, _fast_trajectory_request
 from services.model_server.core import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_RANGE, ModelService, ModelStore,
                                         ServiceConfig)
 from services.model_server.fast_path import FastTrajectory
+from tests.proto.msgpack_forms import pack_any
 
 DEFAULTS = Path(curvvae.__file__).parent / "default_models"
 SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -133,44 +134,10 @@ def _valid(draw_z) -> dict:
             "model": "curvvae", "n_waypoints": 300, "duration_s": 2.5, "request_id": "q" * 40}
 
 
-def _pack_any(obj, rnd, p_shortest: float) -> tuple[bytes, bool]:
-    """msgpack of obj, each header the shortest with probability p_shortest, else another valid form;
-    True where every header is the shortest (the canonical bytes)."""
-    def head(n: int, forms: list[tuple[int, int, int]]) -> tuple[bytes, bool]:
-        ok = [(i, f) for i, f in enumerate(forms) if n <= f[2]]
-        i, (code, size, _) = ok[0] if rnd.random() < p_shortest else rnd.choice(ok)
-        raw = bytes([code | n]) if size == 0 else bytes([code]) + n.to_bytes(size, "big")
-        return raw, i == ok[0][0]
-
-    if isinstance(obj, bool) or obj is None:
-        return msgpack.packb(obj), True
-    if isinstance(obj, int):
-        forms = [(0x00, 0, 0x7f), (0xcc, 1, 0xff), (0xcd, 2, 0xffff), (0xce, 4, 2**32 - 1), (0xcf, 8, 2**64 - 1)]
-        return head(obj, forms)
-    if isinstance(obj, float):
-        if rnd.random() > p_shortest and struct.unpack(">f", struct.pack(">f", obj))[0] == obj:
-            return b"\xca" + struct.pack(">f", obj), False
-        return b"\xcb" + struct.pack(">d", obj), True
-    if isinstance(obj, str):
-        b = obj.encode()
-        raw, shortest = head(len(b), [(0xa0, 0, 31), (0xd9, 1, 0xff), (0xda, 2, 0xffff), (0xdb, 4, 2**32 - 1)])
-        return raw + b, shortest
-    if isinstance(obj, bytes):
-        raw, shortest = head(len(obj), [(0xc4, 1, 0xff), (0xc5, 2, 0xffff), (0xc6, 4, 2**32 - 1)])
-        return raw + obj, shortest
-    if isinstance(obj, list):
-        raw, shortest = head(len(obj), [(0x90, 0, 15), (0xdc, 2, 0xffff), (0xdd, 4, 2**32 - 1)])
-        parts = [_pack_any(v, rnd, p_shortest) for v in obj]
-    else:
-        raw, shortest = head(len(obj), [(0x80, 0, 15), (0xde, 2, 0xffff), (0xdf, 4, 2**32 - 1)])
-        parts = [_pack_any(x, rnd, p_shortest) for kv in obj.items() for x in kv]
-    return raw + b"".join(p for p, _ in parts), shortest and all(s for _, s in parts)
-
-
 @SETTINGS
 @given(st.lists(finite, min_size=3, max_size=3), st.randoms(use_true_random=False), st.sampled_from([1.0, 0.9, 0.5]))
 def test_only_the_shortest_encoding_is_answered(service, z, rnd, p_shortest):
-    data, shortest = _pack_any(_valid(z), rnd, p_shortest)
+    data, shortest = pack_any(_valid(z), rnd, p_shortest)
     assert check_agrees(service, data) == shortest
 
 
