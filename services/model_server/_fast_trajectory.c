@@ -20,7 +20,7 @@
  * that Python packs once per model (`Pieces`); this file writes only the variable parts.
  *
  * Never calls back into Python, never keeps state between calls (safe on any number of threads);
- * allocates two small buffers per call.
+ * allocates its working buffers (times, poses, the hidden layer) per call.
  */
 #include <math.h>
 #include <stdint.h>

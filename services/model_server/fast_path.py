@@ -102,9 +102,9 @@ def _pack(*values) -> bytes:
 
 
 class FastTrajectory:
-    """The C fast path for one served model: `fast(payload, ood) -> (reply bytes, flags) | None`.
+    """The C fast path for one served model: `fast(payload, ood) -> (reply bytes, flag bits) | None`.
 
-    flags is a list of the flag names the reply carries (for the caller's metrics and events).
+    The flag bits say which flags the reply carries (`flag_names`), for the caller's metrics and events.
     """
 
     def __init__(self, name: str, model: LatentModel, mean: np.ndarray, prec: np.ndarray, lo: np.ndarray,
