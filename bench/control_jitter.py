@@ -80,9 +80,12 @@ def _cyclictest(seconds: float) -> dict | None:
         print(f"cyclictest gave no histogram: {proc.stderr.strip()[:200]}")
         return None
     cdf = np.cumsum(counts) / counts.sum()
+    overflows = int(overflow.group(1)) if overflow else 0
     return {"p50_us": float(np.searchsorted(cdf, 0.5)), "p99_us": float(np.searchsorted(cdf, 0.99)),
             "p999_us": float(np.searchsorted(cdf, 0.999)), "max_us": float(mx.group(1)) if mx else float("nan"),
-            "overflows": int(overflow.group(1)) if overflow else 0, "samples": int(counts.sum())}
+            # a wake-up more than one period late: for a loop, a period over 2 periods (4 ms)
+            "late_over_period": int(counts[int(PERIOD_US) + 1:].sum()) + overflows,
+            "overflows": overflows, "samples": int(counts.sum())}
 
 
 def main() -> int:
@@ -113,26 +116,34 @@ def main() -> int:
         data = np.load(record)
         if os.environ.get("JITTER_KEEP"):
             shutil.copy(record, os.environ["JITTER_KEEP"])
-        period, compute = data["period_us"], data["compute_us"]
+        period, latency, compute = data["period_us"], data["latency_us"], data["compute_us"]
         overruns, missed = int(data["overruns"]), int(data["missed"])
-    period = period[np.isfinite(period)]
     skip = int(3.0 * 500)  # the holding start-up, before the trajectory
-    period, compute = period[skip:], compute[skip:][np.isfinite(compute[skip:])]
+    keep = np.isfinite(period)
+    keep[:skip] = False
+    period, latency, compute = period[keep], latency[keep], compute[skip:][np.isfinite(compute[skip:])]
     dev = np.abs(period - PERIOD_US)
+    long = period > 2 * PERIOD_US
     ours = {"p50_us": float(np.percentile(dev, 50)), "p99_us": float(np.percentile(dev, 99)),
             "p999_us": float(np.percentile(dev, 99.9)), "max_us": float(dev.max()),
-            "over_4ms": int((period > 4000).sum()), "overruns": overruns, "missed": missed,
+            "over_4ms": int(long.sum()),
+            # of those, the ones whose wake-up alone came more than a period late: the thread was not
+            # run (what cyclictest's late_over_period counts), not a tick that took too long
+            "over_4ms_late_wakeup": int((long & (latency > PERIOD_US)).sum()),
+            "overruns": overruns, "missed": missed,
             "compute_p99_us": float(np.percentile(compute, 99)), "ticks": int(len(period))}
     floor = _cyclictest(args.seconds)
     print(f"controller, {ours['ticks']} ticks over {args.seconds:g} s with a trajectory executing "
           f"(realtime scheduling {'on' if rt else 'NOT permitted: normal scheduling'})")
     print(f"  period deviation p50 {ours['p50_us']:.1f} us, p99 {ours['p99_us']:.1f} us, p99.9 {ours['p999_us']:.1f} us, "
-          f"max {ours['max_us']:.1f} us; periods over 4 ms: {ours['over_4ms']}; overruns {overruns}")
+          f"max {ours['max_us']:.1f} us; periods over 4 ms: {ours['over_4ms']} ({ours['over_4ms_late_wakeup']} of "
+          f"them woken > 2 ms late); overruns {overruns}")
     print(f"  tick compute p99 {ours['compute_p99_us']:.1f} us (goal <= 300)")
     met = ours["over_4ms"] == 0 and ours["compute_p99_us"] <= 300
     if floor:
         print(f"cyclictest -p{PRIORITY} -i{int(PERIOD_US)}: latency p50 {floor['p50_us']:.0f} us, p99 "
-              f"{floor['p99_us']:.0f} us, p99.9 {floor['p999_us']:.0f} us, max {floor['max_us']:.0f} us")
+              f"{floor['p99_us']:.0f} us, p99.9 {floor['p999_us']:.0f} us, max {floor['max_us']:.0f} us; "
+              f"woken > 2 ms late: {floor['late_over_period']} times")
         met = met and ours["p99_us"] <= 2 * floor["p99_us"]
         print(f"  p99 deviation {ours['p99_us']:.1f} us vs 2 x cyclictest p99 = {2 * floor['p99_us']:.0f} us")
     else:

@@ -9,9 +9,10 @@
  * every transition (a new trajectory, arrival, a fault, a hold request, the
  * first state) runs there, and the tests hold this file to the same numbers.
  *
- *   ctl_decode_state   RobotState bytes -> q, dq, stamp, seq; only the canonical encoding that
- *                      curvvae_proto writes, every field checked as its decoder checks it;
- *                      anything else returns -1 and the generic decoder decides (and words the error)
+ *   ctl_decode_state   RobotState bytes -> the controller's q and dq (when its seq is new), stamp, seq;
+ *                      only the canonical encoding that curvvae_proto writes, every field checked as
+ *                      its decoder checks it; anything else returns -1 and the generic decoder
+ *                      decides (and words the error)
  *   ctl_reference      the reference at t (the paper's segment from the measured angles, re-basing
  *                      the PID's hand-over), the state check, the path tolerance, e = q_ref - q and
  *                      Pinocchio's configuration vector; returns non-zero *before changing anything*
@@ -326,10 +327,22 @@ static int uint_canonical(rd_t *r, uint64_t *out)
     return 1;
 }
 
-/* RobotState (curvvae_proto.messages): q, dq and (stamp_s, seq) out; 0 = decoded, -1 = ask the generic decoder.
+/* Where ctl_decode_state puts a state (field order must match fasttick._Rd). */
+typedef struct {
+    double *q, *dq;     /* the controller's measured state, written only for a new seq */
+    double stamp_s;
+    uint64_t seq, last_seq;
+    int64_t have_last;  /* last_seq is valid */
+} rd_t_out;
+
+int ctl_rd_abi(void) { return (int)sizeof(rd_t_out); }
+
+/* RobotState (curvvae_proto.messages): 0 = a new state (seq differs from last_seq: q and dq written,
+ * last_seq = seq), 1 = the state already taken (same seq: nothing written), -1 = not decoded here, ask
+ * the generic decoder (nothing written). stamp_s and seq are set for 0 and 1.
  * Accepted: exactly the bytes RobotState.encode writes (keys in order, float64 arrays, finite values,
  * stamp >= 0, a unit quaternion with margin, at most 15 printable-ASCII contact names of 1..31 bytes). */
-int ctl_decode_state(const uint8_t *buf, int64_t len, double *q, double *dq, double *stamp_s, uint64_t *seq)
+int ctl_decode_state(const uint8_t *buf, int64_t len, rd_t_out *out)
 {
     static const uint8_t head[] = {0x89};
     rd_t r = {buf, buf + len};
@@ -358,9 +371,12 @@ int ctl_decode_state(const uint8_t *buf, int64_t len, double *q, double *dq, dou
     if (!isfinite(stamp) || !(stamp >= 0.0)) return -1;
     r.p += 9;
     if (!key(&r, "seq") || !uint_canonical(&r, &s) || r.p != r.end) return -1;
-    memcpy(q, tmp_q, sizeof tmp_q);
-    memcpy(dq, tmp_dq, sizeof tmp_dq);
-    *stamp_s = stamp;
-    *seq = s;
+    out->stamp_s = stamp;
+    out->seq = s;
+    if (out->have_last && s == out->last_seq) return 1;
+    memcpy(out->q, tmp_q, sizeof tmp_q);
+    memcpy(out->dq, tmp_dq, sizeof tmp_dq);
+    out->last_seq = s;
+    out->have_last = 1;
     return 0;
 }

@@ -58,6 +58,9 @@ __all__ = ["ControllerConfig", "Controller", "IDLE", "TRACKING", "HOLD", "FAULT"
 IDLE, TRACKING, HOLD, FAULT = CONTROLLER_MODES
 MODES = CONTROLLER_MODES
 
+# Controller.reported's rows, in order
+REPORTED = ("error_rad", "q_ref_rad", "tau_nm", "q_rad")
+
 # where _enter_hold puts the reference
 _AT_END, _AT_ACTUAL, _SAFE = "end", "actual", "safe"
 
@@ -100,13 +103,12 @@ class Controller:
         self.state_check = StateCheck(config.limits, config.state_position_tolerance_rad,
                                       config.state_velocity_fault_rad_s)
         n = len(config.limits.names)
-        # measured, reference, error and command: preallocated, read by the loop after each tick
-        self.q_rad = np.zeros(n)
+        # measured, reference, error and command: preallocated, read by the loop after each tick. The
+        # four the status reports are rows of one block (`reported`), copied in one go (loop.StatusBoard).
+        self.reported = np.zeros((len(REPORTED), n))
+        self.error_rad, self.q_ref_rad, self.tau_nm, self.q_rad = self.reported  # e = q_ref - q; tau: applied
         self.dq_rad_s = np.zeros(n)
-        self.q_ref_rad = np.zeros(n)
         self.dq_ref_rad_s = np.zeros(n)
-        self.error_rad = np.zeros(n)  # q_ref - q
-        self.tau_nm = np.zeros(n)  # the applied (clipped) command
         self.tau_ff_nm = np.zeros(n)
         self._jump = np.zeros(n)
         self._absbuf = np.zeros(n)

@@ -5,7 +5,7 @@ the PID's preallocated numpy arrays, and at Pinocchio's `data.g` / `data.M`;
 both the Python code and the C code then read and write the same memory, so a
 tick may take either path and the next one carries on. `Controller.tick`
 calls `reference` → `dynamics` → `effort` when nothing but time moved on (see
-there); everything else stays in Python. `StateDecoder` and `EffortEncoder`
+there); everything else stays in Python. `StateReader` and `EffortEncoder`
 are the wire's fast paths (canonical bytes only; the generic codec decides,
 and words the errors, for anything else).
 
@@ -27,7 +27,7 @@ import pinocchio as pin
 
 from curvvae.native import NativeUnavailable, load as load_native
 
-__all__ = ["load", "kernel_unavailable", "TickKernel", "StateDecoder", "EffortEncoder", "OK", "BAIL"]
+__all__ = ["load", "kernel_unavailable", "TickKernel", "StateReader", "EffortEncoder", "NEW", "SEEN", "DECLINED", "OK", "BAIL"]
 
 _SOURCE = Path(__file__).with_name("_tick.c")
 _FLAGS = ["-O2", "-ffp-contract=off", "-fno-math-errno"]
@@ -68,7 +68,8 @@ def load():
                                 ("ctl_reference", ctypes.c_int, [_P, _D, ctypes.c_int, _P]),
                                 ("ctl_effort", ctypes.c_int, [_P, _D]),
                                 ("ctl_encode_effort", ctypes.c_int, [_P, _D, ctypes.c_uint64, _P]),
-                                ("ctl_decode_state", ctypes.c_int, [ctypes.c_char_p, _I64, _P, _P, _P, _P])):
+                                ("ctl_rd_abi", ctypes.c_int, []),
+                                ("ctl_decode_state", ctypes.c_int, [ctypes.c_char_p, _I64, _P])):
             fn = getattr(lib, name)
             fn.restype, fn.argtypes = res, args
         if lib.ctl_abi() != ctypes.sizeof(_Ctl):
@@ -162,31 +163,50 @@ class TickKernel:
         self._bound = traj
 
 
-class StateDecoder:
-    """RobotState's canonical bytes into preallocated arrays; duck-types the fields the loop reads."""
+class _Rd(ctypes.Structure):
+    """rd_t_out in _tick.c, field for field."""
 
-    def __init__(self) -> None:
+    _fields_ = [("q", _P), ("dq", _P), ("stamp_s", _D), ("seq", ctypes.c_uint64), ("last_seq", ctypes.c_uint64),
+                ("have_last", _I64)]
+
+
+NEW, SEEN, DECLINED = 0, 1, -1  # StateReader.read
+
+
+class StateReader:
+    """RobotState's canonical bytes straight into the controller's measured-state arrays.
+
+    `read(payload)`: NEW (a seq not seen last: `q_rad` and `dq_rad_s` written), SEEN (the seq last
+    taken: nothing written) or DECLINED (not the canonical encoding: nothing written, ask
+    RobotState.decode). `stamp_s` and `seq` describe the payload after NEW and SEEN. A state taken
+    another way must be reported with `taken(seq)`, so the next comparison is against it.
+    """
+
+    def __init__(self, q_rad: np.ndarray, dq_rad_s: np.ndarray) -> None:
         lib = load()
         if lib is None:
             raise NativeUnavailable(_error or "unavailable")
+        if lib.ctl_rd_abi() != ctypes.sizeof(_Rd):
+            raise NativeUnavailable(f"_tick.c's rd_t_out is {lib.ctl_rd_abi()} bytes, fasttick._Rd "
+                                    f"{ctypes.sizeof(_Rd)}")
         self._decode = lib.ctl_decode_state
-        self.q_rad, self.dq_rad_s = np.zeros(NJ), np.zeros(NJ)
-        self._stamp, self._seq = ctypes.c_double(), ctypes.c_uint64()
-        self._ptrs = (self.q_rad.ctypes.data, self.dq_rad_s.ctypes.data, ctypes.addressof(self._stamp),
-                      ctypes.addressof(self._seq))
+        self.q_rad, self.dq_rad_s = q_rad, dq_rad_s  # kept alive: written by address
+        self._rd = _Rd(q=_addr(q_rad), dq=_addr(dq_rad_s))
+        self._ptr = ctypes.addressof(self._rd)
 
-    def decode(self, payload: bytes) -> StateDecoder | None:
-        """Itself (valid until the next call), or None: not the canonical encoding, ask RobotState.decode."""
-        q, dq, stamp, seq = self._ptrs
-        return self if self._decode(payload, len(payload), q, dq, stamp, seq) == 0 else None
+    def read(self, payload: bytes) -> int:
+        return self._decode(payload, len(payload), self._ptr)
+
+    def taken(self, seq: int) -> None:
+        self._rd.last_seq, self._rd.have_last = seq, 1
 
     @property
     def stamp_s(self) -> float:
-        return self._stamp.value
+        return self._rd.stamp_s
 
     @property
     def seq(self) -> int:
-        return self._seq.value
+        return self._rd.seq
 
 
 class EffortEncoder:

@@ -40,8 +40,11 @@ class Mailbox:
 
     def take(self) -> Any:
         """The newest item, or None; never blocks."""
+        slot = self._slot
+        if not slot:  # the usual case, without raising and catching (a few µs on every tick)
+            return None
         try:
-            return self._slot.popleft()
+            return slot.popleft()
         except IndexError:
             return None
 

@@ -44,13 +44,14 @@ from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import RobotEffort, RobotState
 from services.runtime.events import reject_reason
 
-from .core import FAULT, Controller
-from .fasttick import EffortEncoder, StateDecoder
+from .core import FAULT, REPORTED, Controller
+from .fasttick import NEW, SEEN, EffortEncoder, StateReader
 from .inputs import Mailbox
 
 __all__ = ["ControlLoop", "StatusBoard", "Status"]
 
 REALTIME, LOCKSTEP = "realtime", "lockstep"
+_NEW, _SEEN, _NONE = "new", "seen", "none"  # what a payload was (ControlLoop._receive)
 
 
 @dataclasses.dataclass
@@ -62,15 +63,18 @@ class Status:
     reason_code: str = ""
     trajectory_id: str = ""
     progress: float = 0.0
-    error_rad: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(7))
-    q_cmd_rad: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(7))
-    tau_cmd_nm: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(7))
-    q_rad: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(7))
+    reported: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((len(REPORTED), 7)))  # core's rows
     t_s: float = 0.0
     ticks: int = 0
     stale_faults: int = 0
     have_state: bool = False
     saturated_ticks: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(7, dtype=np.int64))
+
+    # the rows of `reported` (Controller.reported: error, reference, applied effort, measured angles)
+    error_rad = property(lambda self: self.reported[0])
+    q_cmd_rad = property(lambda self: self.reported[1])
+    tau_cmd_nm = property(lambda self: self.reported[2])
+    q_rad = property(lambda self: self.reported[3])
 
 
 class StatusBoard:
@@ -88,10 +92,7 @@ class StatusBoard:
             s = self._status
             s.mode, s.reason, s.reason_code = core.mode, core.reason, core.reason_code
             s.trajectory_id, s.progress = core.trajectory_id, core.progress
-            np.copyto(s.error_rad, core.error_rad)
-            np.copyto(s.q_cmd_rad, core.q_ref_rad)
-            np.copyto(s.tau_cmd_nm, core.tau_nm)
-            np.copyto(s.q_rad, core.q_rad)
+            np.copyto(s.reported, core.reported)
             np.copyto(s.saturated_ticks, core.saturated_ticks)
             s.t_s, s.ticks, s.stale_faults, s.have_state = core.t_s, core.ticks, core.stale_faults, core.have_state
         finally:
@@ -100,9 +101,7 @@ class StatusBoard:
     def read(self) -> Status:
         with self._lock:
             s = self._status
-            return dataclasses.replace(
-                s, error_rad=s.error_rad.copy(), q_cmd_rad=s.q_cmd_rad.copy(), tau_cmd_nm=s.tau_cmd_nm.copy(),
-                q_rad=s.q_rad.copy(), saturated_ticks=s.saturated_ticks.copy())
+            return dataclasses.replace(s, reported=s.reported.copy(), saturated_ticks=s.saturated_ticks.copy())
 
 
 class ControlLoop:
@@ -129,24 +128,22 @@ class ControlLoop:
         self._t_s = 0.0  # lockstep control time
         self._last_effort: bytes | None = None
         self._effort_wall_s = -math.inf
+        self._stamp_s = 0.0  # of the newest state
         # the wire's C fast paths, with the controller's kernel (canonical bytes; the codec does the rest)
-        self._state_decoder = StateDecoder() if core.kernel is not None else None
+        self._reader = StateReader(core.q_rad, core.dq_rad_s) if core.kernel is not None else None
         self._effort_encoder = EffortEncoder(core.tau_nm) if core.kernel is not None else None
 
     # -- the tick ----------------------------------------------------------------------------
 
     def step(self, wall_s: float, payload: bytes | None) -> bytes | None:
         """Take the latest state payload (or None) at wall time `wall_s`; return effort bytes to publish."""
-        state = self._decode(payload) if payload is not None else None
+        received = self._receive(payload, wall_s) if payload is not None else _NONE
         if self.clock == REALTIME:
-            if state is not None and state.seq != self._last_seq:
-                self._take(state, wall_s)
             return self._tick(wall_s, wall_s - self._state_wall_s, wall_s)
         # lockstep
-        if state is not None:
-            if state.seq != self._last_seq:
-                self._take(state, wall_s)
-                return self._tick(self._lockstep_time(state.stamp_s), 0.0, wall_s)
+        if received is _NEW:
+            return self._tick(self._lockstep_time(self._stamp_s), 0.0, wall_s)
+        if received is _SEEN:
             if self._last_effort is not None and wall_s - self._effort_wall_s >= self.resend_after_s:
                 self.resends += 1  # the sim re-published the state we answered: our effort was lost
                 self._effort_wall_s = wall_s
@@ -158,23 +155,38 @@ class ControlLoop:
             return self._tick(self._t_s, age, wall_s)  # the fault tick: one safe-hold effort
         return None
 
-    def _decode(self, payload: bytes) -> RobotState | StateDecoder | None:
-        fast = self._state_decoder
-        if fast is not None and fast.decode(payload) is not None:
-            return fast
+    def _receive(self, payload: bytes, wall_s: float) -> str:
+        """Decode `payload`; a state with a new seq goes to the core. _NEW, _SEEN (the seq last taken) or
+        _NONE (undecodable: counted)."""
+        reader = self._reader
+        if reader is not None:
+            r = reader.read(payload)  # canonical bytes: straight into the core's arrays
+            if r == NEW:
+                self._took(reader.seq, reader.stamp_s, wall_s)
+                return _NEW
+            if r == SEEN:
+                return _SEEN
         try:
-            return RobotState.decode(payload)
+            state = RobotState.decode(payload)
         except ProtoError as e:  # garbage changes nothing: counted, reported outside the tick
             reason = reject_reason(e)
             self.bad_states[reason] = self.bad_states.get(reason, 0) + 1
             self.bad_state_errors[reason] = str(e)
-            return None
+            return _NONE
+        if state.seq == self._last_seq:
+            return _SEEN
+        self.core.observe(state.q_rad, state.dq_rad_s)
+        if reader is not None:
+            reader.taken(state.seq)
+        self._took(state.seq, state.stamp_s, wall_s)
+        return _NEW
 
-    def _take(self, state: RobotState, wall_s: float) -> None:
-        self._last_seq = state.seq
+    def _took(self, seq: int, stamp_s: float, wall_s: float) -> None:
+        self._last_seq = seq
+        self._stamp_s = stamp_s
         self._state_wall_s = wall_s
         self.states += 1
-        self.core.observe(state.q_rad, state.dq_rad_s)
+        self.core.have_state = True
 
     def _lockstep_time(self, stamp_s: float) -> float:
         last = self._last_stamp_s

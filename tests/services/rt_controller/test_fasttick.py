@@ -49,14 +49,23 @@ states = st.builds(
 
 
 def _agrees(data: bytes) -> bool:
-    """The fast decoder either declines or gives what the codec gives; True when it accepted."""
-    fast = fasttick.StateDecoder().decode(data)
-    if fast is None:
+    """The fast decoder either declines (writing nothing) or gives what the codec gives; True when it accepted."""
+    q, dq = np.full(7, -7.0), np.full(7, -7.0)
+    reader = fasttick.StateReader(q, dq)
+    r = reader.read(data)
+    if r == fasttick.DECLINED:
+        assert (q == -7.0).all() and (dq == -7.0).all()
         return False
+    assert r == fasttick.NEW
     ref = RobotState.decode(data)  # must not raise: the fast path accepted it
-    np.testing.assert_array_equal(fast.q_rad, ref.q_rad)
-    np.testing.assert_array_equal(fast.dq_rad_s, ref.dq_rad_s)
-    assert (fast.stamp_s, fast.seq) == (ref.stamp_s, ref.seq)
+    np.testing.assert_array_equal(q, ref.q_rad)
+    np.testing.assert_array_equal(dq, ref.dq_rad_s)
+    assert (reader.stamp_s, reader.seq) == (ref.stamp_s, ref.seq)
+    # the same seq again is seen, not taken; another seq is new
+    q.fill(-7.0)
+    assert reader.read(data) == fasttick.SEEN and (q == -7.0).all()
+    reader.taken(ref.seq + 1 if ref.seq < 2**64 - 1 else 0)
+    assert reader.read(data) == fasttick.NEW
     return True
 
 
@@ -106,7 +115,7 @@ def test_the_fast_decoder_declines_foreign_encodings_of_valid_states():
     for name, value in (("q_rad", [float("nan")] * 7), ("tip_quat_wxyz", [1.0, 0.1, 0.0, 0.0]),
                         ("stamp_s", -1.0)):
         bad = msgpack.packb({**fields, name: value})
-        assert fasttick.StateDecoder().decode(bad) is None
+        assert fasttick.StateReader(np.zeros(7), np.zeros(7)).read(bad) == fasttick.DECLINED
         with pytest.raises(ProtoError):
             RobotState.decode(bad)
 
