@@ -20,7 +20,7 @@ split across persistent worker threads. Python makes one call per batch.
                 weights back into the torch model
 
 The C file is compiled once per machine with the system C compiler and cached
-(CURVVAE_CACHE_DIR, default ~/.cache/curvvae). Where that is impossible
+(curvvae.native: CURVVAE_CACHE_DIR, default ~/.cache/curvvae). Where that is impossible
 `available()` is False and training uses autograd and the numpy sampler.
 Each thread owns its accumulators, summed in a fixed order, so a seed
 repeats exactly on the same machine and thread count.
@@ -29,43 +29,25 @@ repeats exactly on the same machine and thread count.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import platform
-import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from curvvae import native
 from curvvae.sampling import SampleBuffers
 
 _SOURCE = Path(__file__).with_name("_fused_vae.c")
 _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fassociative-math", "-fno-signed-zeros",
-          "-fno-trapping-math", "-shared", "-fPIC", "-pthread"]
+          "-fno-trapping-math", "-pthread"]
 MAX_DIM = 64  # the kernels keep per-row vectors on the stack
 VECTOR_WIDTH = 8  # VW in the C file: the hidden width must be a multiple of it
 MAX_THREADS = 64
 _lib = None
 _lib_error: str | None = None
 _I, _P, _D = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
-
-
-def _cache_dir() -> Path:
-    return Path(os.environ.get("CURVVAE_CACHE_DIR", Path.home() / ".cache" / "curvvae"))
-
-
-def _cpu_signature() -> str:
-    # -march=native: a library built for one CPU must not be reused on another.
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-        flags = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
-    except OSError:
-        flags = ""
-    return platform.machine() + flags
 
 
 def _declare(lib) -> None:
@@ -89,42 +71,14 @@ def _declare(lib) -> None:
         fn.restype, fn.argtypes = res, args
 
 
-def build_library(source: Path, flags: list[str], stem: str) -> ctypes.CDLL:
-    """Compile `source` with `flags` (once per source, flags, compiler and CPU; cached) and load it.
-
-    Raises RuntimeError saying why when there is no compiler or the compile fails. Shared with other
-    C kernels of the project (the model server's fast path), so each is built and cached the same way.
-    """
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        raise RuntimeError("no C compiler (cc/gcc) found")
-    src = source.read_bytes()
-    key = hashlib.sha256(src + " ".join(flags).encode() + cc.encode() + _cpu_signature().encode()).hexdigest()[:16]
-    out = _cache_dir() / f"{stem}-{key}.so"
-    if not out.exists():
-        tmp = None
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-            os.close(fd)
-            subprocess.run([cc, *flags, "-o", tmp, str(source), "-lm"], check=True, capture_output=True, text=True)
-            os.replace(tmp, out)  # atomic: a concurrent build never exposes a half-written library
-        except (OSError, subprocess.CalledProcessError) as e:
-            if tmp and os.path.exists(tmp):
-                os.unlink(tmp)
-            detail = getattr(e, "stderr", "") or str(e)
-            raise RuntimeError(f"compiling {source.name} failed: {detail.strip()[:500]}") from None
-    return ctypes.CDLL(str(out))
-
-
 def _load():
     """Compile (once, cached) and load the library; None, with _lib_error set, when impossible."""
     global _lib, _lib_error
     if _lib is not None or _lib_error is not None:
         return _lib
     try:
-        lib = build_library(_SOURCE, _FLAGS, "fused_vae")
-    except RuntimeError as e:
+        lib = native.load(_SOURCE, _FLAGS)
+    except native.NativeUnavailable as e:
         _lib_error = str(e)
         return None
     _declare(lib)

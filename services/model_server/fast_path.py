@@ -28,6 +28,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from curvvae import native
 from curvvae.model import LatentModel
 from curvvae.models import fused
 from curvvae_proto.keys import NAME_PATTERN
@@ -38,7 +39,7 @@ log = logging.getLogger(__name__)
 _SOURCE = Path(__file__).with_name("_fast_trajectory.c")
 # Plain IEEE arithmetic (no -ffast-math, no fused multiply-add) so the distance, the times and the
 # flags come out bit for bit as in Python; the heavy part is the fused kernel, built with its own flags.
-_FLAGS = ["-O2", "-std=c11", "-ffp-contract=off", "-shared", "-fPIC"]
+_FLAGS = ["-O2", "-std=c11", "-ffp-contract=off"]
 _lib = None
 _lib_error: str | None = None
 
@@ -72,7 +73,7 @@ def _load():
     if _lib is not None or _lib_error is not None:
         return _lib
     try:
-        lib = fused.build_library(_SOURCE, _FLAGS, "fast_trajectory")
+        lib = native.load(_SOURCE, _FLAGS)
     except (RuntimeError, OSError) as e:
         _lib_error = str(e)
         return None
