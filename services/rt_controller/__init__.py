@@ -9,9 +9,9 @@ One file per concern; only `adapter` and `main` import zenoh:
 - `safety`        trajectory and measured-state limit checks, errors naming waypoint/joint/value/limit
 - `core`          the state machine (IDLE, TRACKING, HOLD, FAULT; one way into holding; safe hold)
 - `inputs`        trajectory intake, the single-slot mailbox, reject labels and rate limiting
+- `fasttick`      the steady tick, the RobotState decode and the RobotEffort encode in C (`_tick.c`)
 - `loop`          one tick from payload bytes to effort bytes, realtime or lockstep clock
 - `timing`        absolute-deadline timer (sleep then spin, overruns) and tick statistics
-- `realtime`      SCHED_FIFO, affinity, mlockall, gc pause, GIL switch interval (all optional)
 - `metrics`       Prometheus metrics
 - `adapter`       Zenoh subscribers/publishers, the loop thread, housekeeping
 - `main`          curvvae-rt-controller
