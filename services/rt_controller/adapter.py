@@ -35,7 +35,8 @@ import zenoh
 from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.messages import ControllerState
 from services.runtime.events import RejectLimiter
-from services.runtime.realtime import GcPause, lock_memory, pin_cpus, sched_fifo
+from services.runtime import realtime
+from services.runtime.realtime import GcPause
 from services.runtime.session import undeclare_all
 
 from .config import RtControllerSettings
@@ -130,14 +131,9 @@ class RtControllerAdapter:
 
     def _run(self) -> None:
         s = self.settings
-        for option, apply in ((s.rt_priority, lambda: sched_fifo(s.rt_priority)),
-                              (s.cpu_affinity, lambda: pin_cpus(s.cpu_affinity)),
-                              (s.mlockall, lock_memory)):
-            if option:
-                warning = apply()
-                if warning:
-                    log.warning("%s", warning)
-                    self._notes.append(("warning", "realtime_option_refused", warning))
+        for warning in realtime.apply(s.rt_priority, s.cpu_affinity, s.mlockall):
+            log.warning("%s", warning)
+            self._notes.append(("warning", "realtime_option_refused", warning))
         try:
             with GcPause():
                 if self.loop.clock == LOCKSTEP:

@@ -18,7 +18,7 @@ from .inputs import Mailbox, TrajectoryIntake
 from .loop import ControlLoop
 from .metrics import RtControllerMetrics
 from .pid import PidGains
-from services.runtime.realtime import sched_fifo, set_switch_interval
+from services.runtime import realtime
 
 log = logging.getLogger("curvvae.rt_controller")
 
@@ -50,14 +50,12 @@ def _run(argv: Sequence[str] | None) -> int:
     settings = load_settings(RtControllerSettings, argv)
     loop, intake = build_loop(settings)
     adapter: RtControllerAdapter | None = None
-    if settings.io_rt_priority:  # before the session: Zenoh's threads inherit this thread's policy
-        warning = sched_fifo(settings.io_rt_priority)
-        if warning:
-            log.warning("%s", warning)
+    for warning in realtime.apply(settings.io_rt_priority):  # before the session: Zenoh's threads inherit it
+        log.warning("%s", warning)
     with Service(settings, healthy=lambda: adapter is not None and adapter.healthy()) as svc:
         metrics = RtControllerMetrics(svc.metrics.registry)
         adapter = RtControllerAdapter(svc.session, loop, intake, svc.events, metrics, settings, svc.keys)
-        previous = set_switch_interval(settings.gil_switch_interval_us * 1e-6)
+        previous = realtime.set_switch_interval(settings.gil_switch_interval_us * 1e-6)
         try:
             adapter.start()
             log.info("%s loop at %.0f Hz (%s clock); metrics at %s", settings.name, settings.rate_hz,
@@ -71,7 +69,7 @@ def _run(argv: Sequence[str] | None) -> int:
                     return 1
         finally:
             adapter.close()  # stops the loop (no more efforts: the robot's own watchdog brakes) and undeclares
-            set_switch_interval(previous)
+            realtime.set_switch_interval(previous)
     return 0
 
 

@@ -5,9 +5,13 @@ CAP_SYS_NICE / rtprio limit, a CPU that does not exist, RLIMIT_MEMLOCK) is
 returned as a warning line and the loop runs without it.
 
 - `sched_fifo(priority)` and `pin_cpus(cpus)` act on the *calling thread*
-  (Linux: pid 0 = this thread), so call them from the loop thread, after the
-  Zenoh session (and its threads) exist: Zenoh's own threads must not inherit
-  the realtime policy and starve everything else.
+  (Linux: pid 0 = this thread), and threads started later inherit them: call
+  them from the loop thread after the Zenoh session (and its threads) exist, so
+  a spinning loop's policy never reaches Zenoh's threads. (The services' own
+  `io_rt_priority` is the deliberate opposite: a lower FIFO priority set on the
+  main thread *before* the session, which Zenoh's threads then inherit.)
+- `apply(priority, cpus, mlock)`: the options asked for, in one call, with the
+  warnings of those refused.
 - `lock_memory()` is process-wide (mlockall(MCL_CURRENT | MCL_FUTURE)): no page
   fault in the loop.
 - `GcPause`: gc.freeze() what exists (it is never collected again, so a
@@ -29,7 +33,7 @@ import gc
 import os
 import sys
 
-__all__ = ["sched_fifo", "pin_cpus", "lock_memory", "set_switch_interval", "GcPause"]
+__all__ = ["apply", "sched_fifo", "pin_cpus", "lock_memory", "set_switch_interval", "GcPause"]
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
@@ -64,6 +68,19 @@ def lock_memory() -> str | None:
     except (OSError, AttributeError) as e:
         return f"mlockall unavailable ({e}): memory may page"
     return None
+
+
+def apply(priority: int = 0, cpus: tuple[int, ...] = (), mlock: bool = False) -> list[str]:
+    """The realtime options asked for (0 / () / False: not asked), for the calling thread; the warnings
+    of those refused (none are errors: the service runs without them)."""
+    results = []
+    if priority:
+        results.append(sched_fifo(priority))
+    if cpus:
+        results.append(pin_cpus(cpus))
+    if mlock:
+        results.append(lock_memory())
+    return [w for w in results if w]
 
 
 def set_switch_interval(seconds: float) -> float:

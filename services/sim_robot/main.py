@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 from services.runtime.config import load_settings
 from services.runtime.lifecycle import Service, run_service
-from services.runtime.realtime import pin_cpus, sched_fifo
+from services.runtime import realtime
 
 from .adapter import SimRobotAdapter
 from .config import SimRobotSettings
@@ -32,10 +32,8 @@ log = logging.getLogger("curvvae.sim_robot")
 def _io_realtime(priority: int):
     """SCHED_FIFO for this thread before the session opens, so Zenoh's threads inherit it (the renderer
     process, started before, keeps normal scheduling: a render must never delay physics or messages)."""
-    if priority:
-        warning = sched_fifo(priority)
-        if warning:
-            log.warning("%s", warning)
+    for warning in realtime.apply(priority):
+        log.warning("%s", warning)
     yield
 
 
@@ -66,8 +64,7 @@ def _run(argv: Sequence[str] | None) -> int:
             log.info("%s mode, physics %d Hz, state %d Hz; metrics at %s", settings.mode, settings.physics_hz,
                      settings.state_hz, svc.metrics.url)
             # on the physics thread only, after the session exists: Zenoh's threads keep normal scheduling
-            for warning in filter(None, (sched_fifo(settings.rt_priority) if settings.rt_priority else None,
-                                         pin_cpus(settings.cpu_affinity) if settings.cpu_affinity else None)):
+            for warning in realtime.apply(settings.rt_priority, settings.cpu_affinity):
                 log.warning("%s", warning)
             runner.run(svc.stopping)
         finally:

@@ -7,7 +7,7 @@ import os
 import sys
 import threading
 
-from services.runtime.realtime import GcPause, lock_memory, pin_cpus, sched_fifo, set_switch_interval
+from services.runtime.realtime import GcPause, apply, lock_memory, pin_cpus, sched_fifo, set_switch_interval
 
 
 def _in_a_thread(fn):
@@ -36,6 +36,15 @@ def test_cpu_affinity_is_applied_or_refused_with_a_warning():
     cpu = min(os.sched_getaffinity(0))
     assert _in_a_thread(lambda: (pin_cpus((cpu,)), os.sched_getaffinity(0)))[1] == {cpu}
     assert "refused" in _in_a_thread(lambda: pin_cpus((100000,)))
+
+
+def test_apply_does_only_what_is_asked_and_returns_the_refusals():
+    cpu = min(os.sched_getaffinity(0))
+    assert _in_a_thread(lambda: (apply(), os.sched_getscheduler(0)))[1] != os.SCHED_FIFO  # nothing asked
+    warnings, affinity = _in_a_thread(lambda: (apply(0, (cpu,)), os.sched_getaffinity(0)))
+    assert warnings == [] and affinity == {cpu}
+    warnings = _in_a_thread(lambda: apply(1000, (100000,)))
+    assert len(warnings) == 2 and "SCHED_FIFO priority 1000 refused" in warnings[0] and "refused" in warnings[1]
 
 
 def test_mlockall_is_done_or_refused_with_a_warning():
