@@ -52,7 +52,10 @@ def _run(argv: Sequence[str] | None) -> int:
     adapter: RtControllerAdapter | None = None
     for warning in realtime.apply(settings.io_rt_priority):  # before the session: Zenoh's threads inherit it
         log.warning("%s", warning)
-    with Service(settings, healthy=lambda: adapter is not None and adapter.healthy()) as svc:
+    with realtime.keep_awake(settings.keep_cpu_awake, settings.cpu_affinity) as awake, \
+            Service(settings, healthy=lambda: adapter is not None and adapter.healthy()) as svc:
+        for warning in awake.warnings:
+            log.warning("%s", warning)
         metrics = RtControllerMetrics(svc.metrics.registry)
         adapter = RtControllerAdapter(svc.session, loop, intake, svc.events, metrics, settings, svc.keys)
         previous = realtime.set_switch_interval(settings.gil_switch_interval_us * 1e-6)

@@ -12,6 +12,10 @@ returned as a warning line and the loop runs without it.
   main thread *before* the session, which Zenoh's threads then inherit.)
 - `apply(priority, cpus, mlock)`: the options asked for, in one call, with the
   warnings of those refused.
+- `KeepAwake(cpus)`: an idle-priority spinning thread per CPU (C, no GIL), so
+  the loop's CPU never halts between periods. On this project's virtual
+  machines a halted vCPU wakes late and cold: the user-space stand-in for the
+  kernel's `idle=poll`, for the `keep_cpu_awake` setting.
 - `lock_memory()` is process-wide (mlockall(MCL_CURRENT | MCL_FUTURE)): no page
   fault in the loop.
 - `GcPause`: gc.freeze() what exists (it is never collected again, so a
@@ -32,8 +36,9 @@ import ctypes.util
 import gc
 import os
 import sys
+from pathlib import Path
 
-__all__ = ["apply", "sched_fifo", "pin_cpus", "lock_memory", "set_switch_interval", "GcPause"]
+__all__ = ["apply", "KeepAwake", "keep_awake", "sched_fifo", "pin_cpus", "lock_memory", "set_switch_interval", "GcPause"]
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
@@ -81,6 +86,54 @@ def apply(priority: int = 0, cpus: tuple[int, ...] = (), mlock: bool = False) ->
     if mlock:
         results.append(lock_memory())
     return [w for w in results if w]
+
+
+class KeepAwake:
+    """`with KeepAwake(cpus) as awake:` one idle-priority (SCHED_IDLE) spinning thread per CPU in `cpus`,
+    so those CPUs never halt between a loop's periods (see _awake.c). `awake.warnings`: what could not
+    be done (no C compiler, a CPU that does not exist); the service runs without it. `KeepAwake(())`
+    does nothing."""
+
+    def __init__(self, cpus: tuple[int, ...]) -> None:
+        self.cpus = tuple(cpus)
+        self.warnings: list[str] = []
+        self._handles: list[int] = []
+        self._lib = None
+
+    def __enter__(self) -> KeepAwake:
+        if not self.cpus:
+            return self
+        from curvvae import native  # only when asked for: it may compile the C file
+
+        try:
+            lib = native.load(Path(__file__).with_name("_awake.c"), ["-O2", "-pthread"])
+        except native.NativeUnavailable as e:
+            self.warnings.append(f"keeping CPUs {list(self.cpus)} awake is unavailable ({e}): they may idle")
+            return self
+        lib.awake_start.restype, lib.awake_start.argtypes = ctypes.c_void_p, [ctypes.c_int, ctypes.c_void_p]
+        lib.awake_stop.restype, lib.awake_stop.argtypes = None, [ctypes.c_void_p]
+        self._lib = lib
+        for cpu in self.cpus:
+            err = ctypes.c_int(0)
+            handle = lib.awake_start(cpu, ctypes.byref(err))
+            if handle:
+                self._handles.append(handle)
+            else:
+                self.warnings.append(f"keeping CPU {cpu} awake refused ({os.strerror(err.value)}): it may idle")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        while self._handles:
+            self._lib.awake_stop(self._handles.pop())
+
+
+def keep_awake(enabled: bool, cpus: tuple[int, ...]) -> KeepAwake:
+    """The `keep_cpu_awake` setting: KeepAwake on the loop's CPUs, or nothing (a warning when it cannot
+    tell which CPUs)."""
+    awake = KeepAwake(cpus if enabled else ())
+    if enabled and not cpus:
+        awake.warnings.append("keep_cpu_awake needs cpu_affinity (the CPUs to keep awake): not done")
+    return awake
 
 
 def set_switch_interval(seconds: float) -> float:

@@ -48,6 +48,7 @@ def _run(argv: Sequence[str] | None) -> int:
                 brake_torque_scale=settings.brake_torque_scale) as arm, \
             SnapshotRenderer(mount=mount, scene=settings.scene, camera=settings.camera) as renderer, \
             _io_realtime(settings.io_rt_priority), \
+            realtime.keep_awake(settings.keep_cpu_awake, settings.cpu_affinity) as awake, \
             Service(settings, healthy=lambda: time.monotonic() - stats.heartbeat_s < 1.0) as svc:
         metrics = SimRobotMetrics(svc.metrics.registry, settings.name)
         metrics.watch(stats, arm, inbox)
@@ -64,7 +65,7 @@ def _run(argv: Sequence[str] | None) -> int:
             log.info("%s mode, physics %d Hz, state %d Hz; metrics at %s", settings.mode, settings.physics_hz,
                      settings.state_hz, svc.metrics.url)
             # on the physics thread only, after the session exists: Zenoh's threads keep normal scheduling
-            for warning in realtime.apply(settings.rt_priority, settings.cpu_affinity):
+            for warning in awake.warnings + realtime.apply(settings.rt_priority, settings.cpu_affinity):
                 log.warning("%s", warning)
             runner.run(svc.stopping)
         finally:

@@ -6,8 +6,10 @@ import gc
 import os
 import sys
 import threading
+import time
 
-from services.runtime.realtime import GcPause, apply, lock_memory, pin_cpus, sched_fifo, set_switch_interval
+from services.runtime.realtime import (GcPause, KeepAwake, apply, keep_awake, lock_memory, pin_cpus, sched_fifo,
+                                       set_switch_interval)
 
 
 def _in_a_thread(fn):
@@ -69,3 +71,47 @@ def test_the_gil_switch_interval_is_set_and_can_be_put_back():
     finally:
         set_switch_interval(previous)
     assert sys.getswitchinterval() == previous
+
+
+def _threads() -> set[int]:
+    return {int(t) for t in os.listdir("/proc/self/task")}
+
+
+SCHED_IDLE = getattr(os, "SCHED_IDLE", 5)
+
+
+def test_keep_awake_spins_one_idle_priority_thread_per_cpu_and_stops_them():
+    cpus = tuple(sorted(os.sched_getaffinity(0)))[:2]
+    before = _threads()
+
+    def start_and_look():
+        sched_fifo(10)  # the creator may be a realtime thread: the spinners must not inherit that
+        with KeepAwake(cpus) as awake:
+            spinners = _threads() - before - {threading.get_native_id()}
+            time.sleep(0.2)
+            looks = {tid: (os.sched_getscheduler(tid), os.sched_getaffinity(tid)) for tid in spinners}
+            busy = sum(_cpu_seconds(tid) for tid in spinners)
+        return awake.warnings, looks, busy
+
+    warnings, looks, busy = _in_a_thread(start_and_look)
+    assert warnings == []
+    assert sorted(a for _, a in looks.values()) == [{c} for c in cpus]
+    assert all(policy == SCHED_IDLE for policy, _ in looks.values())
+    assert busy > 0.05  # they spin
+    assert not set(looks) & _threads()  # and are gone after the block
+
+
+def _cpu_seconds(tid: int) -> float:
+    fields = open(f"/proc/self/task/{tid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_keep_awake_does_nothing_unasked_and_warns_about_what_it_cannot_do():
+    with KeepAwake(()) as awake:
+        assert awake.warnings == [] and awake._handles == []
+    with KeepAwake((100000,)) as awake:
+        assert len(awake.warnings) == 1 and "CPU 100000" in awake.warnings[0]
+    with keep_awake(True, ()) as awake:
+        assert "needs cpu_affinity" in awake.warnings[0]
+    with keep_awake(False, (0,)) as awake:
+        assert awake.warnings == [] and awake._handles == []
