@@ -11,6 +11,12 @@ run, and reads the controller's own record of every tick (timing_record_path).
 Then, in the same run, cyclictest (Debian's rt-tests, installed if missing and
 possible) at the same interval and priority, as the machine's own floor.
 
+The stack's realtime settings include keep_cpu_awake (an idle-priority spinner
+on each loop's CPU, so the vCPU never halts between periods); `--no-keep-cpu-awake`
+measures without it. With it, cyclictest runs a second time, pinned to the
+controller's CPU and kept awake the same way, for the floor under the loop's own
+conditions (the goal compares with the first, plain run).
+
 Reports the period deviation |period - 2 ms| p50/p99/p99.9/max, periods over
 4 ms, overruns, tick compute p99. Goals (issue #4): p99 deviation <= 2 x
 cyclictest's p99, no period over 4 ms, tick compute p99 <= 300 us. Last line JSON.
@@ -37,6 +43,7 @@ from curvvae.robot import HOME_Q_RAD
 from curvvae_proto.messages import JointTrajectory
 from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
+from services.runtime.realtime import KeepAwake
 from services.system.stack import REALTIME_ARGS, realtime_permitted
 
 PERIOD_US = 2000.0
@@ -57,7 +64,7 @@ def _trajectory(seconds: float) -> JointTrajectory:
     return JointTrajectory(trajectory_id="jitter", q_rad=q, time_to_goal_s=t, stamp_s=time.monotonic(), seq=0)
 
 
-def _cyclictest(seconds: float) -> dict | None:
+def _cyclictest(seconds: float, cpu: int | None = None) -> dict | None:
     exe = shutil.which("cyclictest")
     if exe is None and os.geteuid() == 0 and shutil.which("apt-get"):
         subprocess.run(["apt-get", "install", "-y", "-q", "--no-install-recommends", "rt-tests"],
@@ -67,7 +74,8 @@ def _cyclictest(seconds: float) -> dict | None:
         print("cyclictest not available (Debian's rt-tests; needs root to install): no floor to compare with")
         return None
     loops = int(seconds * 1e6 / PERIOD_US)
-    proc = subprocess.run([exe, "-m", "-q", f"-p{PRIORITY}", f"-i{int(PERIOD_US)}", f"-l{loops}", "-h", "20000"],
+    pin = [f"-a{cpu}"] if cpu is not None else []
+    proc = subprocess.run([exe, "-m", "-q", f"-p{PRIORITY}", f"-i{int(PERIOD_US)}", f"-l{loops}", "-h", "20000", *pin],
                           capture_output=True, text=True, timeout=seconds + 60)
     counts = np.zeros(20001, dtype=np.int64)
     for line in proc.stdout.splitlines():
@@ -88,20 +96,32 @@ def _cyclictest(seconds: float) -> dict | None:
             "overflows": overflows, "samples": int(counts.sum())}
 
 
+def _awake_cpu(args: list[str]) -> int | None:
+    """The CPU the controller's loop is pinned to and kept awake on, from its realtime arguments."""
+    if "--keep-cpu-awake" not in args or "--cpu-affinity" not in args:
+        return None
+    return int(args[args.index("--cpu-affinity") + 1])
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--keep-cpu-awake", action=argparse.BooleanOptionalAction, default=True,
+                    help="the stack's keep_cpu_awake (--no-keep-cpu-awake: the loops' CPUs may idle, as before)")
     args = ap.parse_args()
     rt = realtime_permitted()
+    awake_cpu = _awake_cpu(REALTIME_ARGS["rt_controller"]) if rt and args.keep_cpu_awake else None
+    extra = [] if args.keep_cpu_awake else ["--no-keep-cpu-awake"]
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     iso = ["--no-zenoh-embedded-mesh", "--no-zenoh-multicast-scouting", "--log-level", "warning"]
     with tempfile.TemporaryDirectory() as tmp:
         record = Path(tmp) / "timing.npz"
         sim = subprocess.Popen([sys.executable, "-m", "services.sim_robot.main", *iso, "--zenoh-listen", endpoint,
-                                *(REALTIME_ARGS["sim_robot"] if rt else [])])
+                                *(REALTIME_ARGS["sim_robot"] if rt else []), *extra])
         ctl = subprocess.Popen([sys.executable, "-m", "services.rt_controller.main", *iso, "--zenoh-connect", endpoint,
-                                "--timing-record-path", str(record), *(REALTIME_ARGS["rt_controller"] if rt else [])])
+                                "--timing-record-path", str(record), *(REALTIME_ARGS["rt_controller"] if rt else []),
+                                *extra])
         try:
             zs = ZenohSettings(connect=(endpoint,), embedded_mesh=False)
             with open_session(zs, "bench") as session:
@@ -133,6 +153,10 @@ def main() -> int:
             "overruns": overruns, "missed": missed,
             "compute_p99_us": float(np.percentile(compute, 99)), "ticks": int(len(period))}
     floor = _cyclictest(args.seconds)
+    awake_floor = None
+    if awake_cpu is not None and floor:  # the same floor under the loop's own conditions: pinned, kept awake
+        with KeepAwake((awake_cpu,)):
+            awake_floor = _cyclictest(args.seconds, awake_cpu)
     print(f"controller, {ours['ticks']} ticks over {args.seconds:g} s with a trajectory executing "
           f"(realtime scheduling {'on' if rt else 'NOT permitted: normal scheduling'})")
     print(f"  period deviation p50 {ours['p50_us']:.1f} us, p99 {ours['p99_us']:.1f} us, p99.9 {ours['p999_us']:.1f} us, "
@@ -144,13 +168,18 @@ def main() -> int:
         print(f"cyclictest -p{PRIORITY} -i{int(PERIOD_US)}: latency p50 {floor['p50_us']:.0f} us, p99 "
               f"{floor['p99_us']:.0f} us, p99.9 {floor['p999_us']:.0f} us, max {floor['max_us']:.0f} us; "
               f"woken > 2 ms late: {floor['late_over_period']} times")
+        if awake_floor:
+            print(f"  cyclictest pinned to CPU {awake_cpu} and kept awake like the loop: latency p50 "
+                  f"{awake_floor['p50_us']:.0f} us, p99 {awake_floor['p99_us']:.0f} us, max {awake_floor['max_us']:.0f} "
+                  f"us; woken > 2 ms late: {awake_floor['late_over_period']} times")
         met = met and ours["p99_us"] <= 2 * floor["p99_us"]
         print(f"  p99 deviation {ours['p99_us']:.1f} us vs 2 x cyclictest p99 = {2 * floor['p99_us']:.0f} us")
     else:
         met = False
     print(f"goals {'met' if met else 'NOT met'}")
     print(json.dumps({"bench": "control_jitter", "seconds": args.seconds, "realtime": rt, "controller": ours,
-                      "cyclictest": floor, "met": met}))
+                      "keep_cpu_awake": awake_cpu is not None, "cyclictest": floor, "cyclictest_awake": awake_floor,
+                      "met": met}))
     return 0
 
 
