@@ -29,6 +29,10 @@ off the loop: safety.check_trajectory). An accepted one replaces whatever was
 running, starting from the measured angles with a bumpless PID. A refusal
 leaves the current motion or hold untouched.
 
+The steady tick — nothing but time moved on — runs in C (fasttick.py: the same
+steps on the same arrays); `tick` falls back to the numpy steps below for every
+transition and where the C library is unavailable.
+
 `tick` never allocates arrays, logs or blocks: events are appended, as
 `(level, code, message, details)`, to `events` (a bounded deque) for a non-
 realtime thread to publish. Strings are only built on the rare transitions.
@@ -42,10 +46,9 @@ import dataclasses
 import math
 import numpy as np
 
+from curvvae.native import NativeUnavailable
 from curvvae.robot.gen3 import GEN3_LIMITS, JointLimits
 from curvvae_proto.messages import CONTROLLER_MODES
-
-from curvvae.native import NativeUnavailable
 
 from .dynamics import ArmDynamics
 from .fasttick import OK as KERNEL_OK, TickKernel

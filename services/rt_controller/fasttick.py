@@ -27,7 +27,8 @@ import pinocchio as pin
 
 from curvvae.native import NativeUnavailable, load as load_native
 
-__all__ = ["load", "kernel_unavailable", "TickKernel", "StateReader", "EffortEncoder", "NEW", "SEEN", "DECLINED", "OK", "BAIL"]
+__all__ = ["load", "kernel_unavailable", "TickKernel", "StateReader", "EffortEncoder", "NEW", "SEEN", "DECLINED",
+           "OK", "BAIL"]
 
 _SOURCE = Path(__file__).with_name("_tick.c")
 _FLAGS = ["-O2", "-ffp-contract=off", "-fno-math-errno"]
@@ -41,14 +42,23 @@ _P, _D, _I64 = ctypes.c_void_p, ctypes.c_double, ctypes.c_int64
 class _Ctl(ctypes.Structure):
     """ctl_t in _tick.c, field for field."""
 
-    _fields_ = [(name, _P) for name in ("q", "dq", "q_ref", "dq_ref", "err", "tau", "tau_ff", "sat_ticks",
-                                        "fs", "jump", "q_start", "q_goal", "slope", "traj_q", "traj_t")] + [
-        ("traj_n", _I64)] + [(name, _P) for name in ("kp", "ki", "kd", "ilim", "elim")] + [
-        ("vff", _D), ("handover_s", _D), ("ff_filter_s", _D)] + [
-        (name, _P) for name in ("integral", "handover", "dq_ff", "u", "raw", "saturated", "lo", "hi")] + [
-        ("vfault", _D), ("path_tol", _D), ("qp", _P), ("n_cont", _I64), ("n_rev", _I64)] + [
-        (name, _I64 * NJ) for name in ("cont_j", "cos_k", "sin_k", "rev_j", "rev_k")] + [
-        ("g", _P), ("M", _P)]
+    _fields_ = [
+        # controller (core.py)
+        *[(name, _P) for name in ("q", "dq", "q_ref", "dq_ref", "err", "tau", "tau_ff", "sat_ticks")],
+        # follower (interpolation.py) and the trajectory it follows
+        *[(name, _P) for name in ("fs", "jump", "q_start", "q_goal", "slope", "traj_q", "traj_t")],
+        ("traj_n", _I64),
+        # PID (pid.py)
+        *[(name, _P) for name in ("kp", "ki", "kd", "ilim", "elim")],
+        ("vff", _D), ("handover_s", _D), ("ff_filter_s", _D),
+        *[(name, _P) for name in ("integral", "handover", "dq_ff", "u", "raw", "saturated")],
+        # state check (safety.py) and path tolerance
+        ("lo", _P), ("hi", _P), ("vfault", _D), ("path_tol", _D),
+        # Pinocchio's configuration vector, its layout, and its data's g(q) and M(q)
+        ("qp", _P), ("n_cont", _I64), ("n_rev", _I64),
+        *[(name, _I64 * NJ) for name in ("cont_j", "cos_k", "sin_k", "rev_j", "rev_k")],
+        ("g", _P), ("M", _P),
+    ]
 
 
 _lib = None

@@ -23,7 +23,10 @@ Two clocks (setting `clock`):
   effort, at most once per `resend_after_s`.
 
 Undecodable payloads change nothing; they are counted by reason
-(`bad_states`, `bad_state_errors`) for the adapter to report.
+(`bad_states`, `bad_state_errors`) for the adapter to report. With the C tick
+(fasttick.py), canonical RobotState bytes are read straight into the core's
+arrays and the RobotEffort bytes are written in C; anything else goes through
+the codec, which words the errors.
 
 The effort's `stamp_s` is the tick's control time (monotonic in realtime,
 simulated in lockstep); `seq` counts efforts from 0.
