@@ -38,9 +38,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from curvvae.robot import HOME_Q_RAD
-from curvvae_proto.messages import JointTrajectory
+from curvvae_proto.messages import Event, JointTrajectory
 from services.runtime.config import ZenohSettings
 from services.runtime.session import open_session
 from services.runtime.realtime import KeepAwake
@@ -112,22 +113,31 @@ def main() -> int:
     rt = realtime_permitted()
     awake_cpu = _awake_cpu(REALTIME_ARGS["rt_controller"]) if rt and args.keep_cpu_awake else None
     extra = [] if args.keep_cpu_awake else ["--no-keep-cpu-awake"]
-    port = _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint, ctl_endpoint = f"tcp/127.0.0.1:{_free_port()}", f"tcp/127.0.0.1:{_free_port()}"
     iso = ["--no-zenoh-embedded-mesh", "--no-zenoh-multicast-scouting", "--log-level", "warning"]
     with tempfile.TemporaryDirectory() as tmp:
         record = Path(tmp) / "timing.npz"
         sim = subprocess.Popen([sys.executable, "-m", "services.sim_robot.main", *iso, "--zenoh-listen", endpoint,
                                 *(REALTIME_ARGS["sim_robot"] if rt else []), *extra])
+        # peers do not forward for each other: the bench connects to both, so its trajectory reaches the
+        # controller and the controller's events reach it
         ctl = subprocess.Popen([sys.executable, "-m", "services.rt_controller.main", *iso, "--zenoh-connect", endpoint,
+                                "--zenoh-listen", ctl_endpoint,
                                 "--timing-record-path", str(record), *(REALTIME_ARGS["rt_controller"] if rt else []),
                                 *extra])
         try:
-            zs = ZenohSettings(connect=(endpoint,), embedded_mesh=False)
+            zs = ZenohSettings(connect=(endpoint, ctl_endpoint), embedded_mesh=False, multicast_scouting=False)
             with open_session(zs, "bench") as session:
+                # the controller's events: the run is valid only if it tracked the whole time
+                events = session.declare_subscriber("curvvae/events/rt_controller", zenoh.handlers.FifoChannel(1024))
                 time.sleep(3.0)  # both up, the controller holding
                 session.put("curvvae/controller/trajectory", _trajectory(args.seconds + 5).encode())
                 time.sleep(args.seconds)
+                codes = []
+                while (sample := events.try_recv()) is not None:
+                    event = Event.decode(sample.payload.to_bytes())
+                    codes.append((event.code, event.details.get("mode")))
+                events.undeclare()
         finally:
             for p in (ctl, sim):
                 p.send_signal(signal.SIGTERM)
@@ -152,6 +162,12 @@ def main() -> int:
             "over_4ms_late_wakeup": int((long & (latency > PERIOD_US)).sum()),
             "overruns": overruns, "missed": missed,
             "compute_p99_us": float(np.percentile(compute, 99)), "ticks": int(len(period))}
+    # the trajectory must have been taken and kept: any other mode change (a fault, a path-tolerance hold)
+    # means part of the record is not "a trajectory executing"
+    start = next((i for i, (code, _) in enumerate(codes) if code == "tracking"), None)
+    interruptions = [code for code, mode in codes[start:] if mode not in (None, "TRACKING")] if start is not None else []
+    tracked = start is not None and not interruptions
+    ours["tracked_throughout"] = tracked
     floor = _cyclictest(args.seconds)
     awake_floor = None
     if awake_cpu is not None and floor:  # the same floor under the loop's own conditions: pinned, kept awake
@@ -163,7 +179,10 @@ def main() -> int:
           f"max {ours['max_us']:.1f} us; periods over 4 ms: {ours['over_4ms']} ({ours['over_4ms_late_wakeup']} of "
           f"them woken > 2 ms late); overruns {overruns}")
     print(f"  tick compute p99 {ours['compute_p99_us']:.1f} us (goal <= 300)")
-    met = ours["over_4ms"] == 0 and ours["compute_p99_us"] <= 300
+    print("  the trajectory was tracked throughout" if tracked else
+          f"  NOT tracked throughout (mode changes: {', '.join(interruptions) or 'the trajectory was not taken'}): "
+          "the figures mix in other modes")
+    met = tracked and ours["over_4ms"] == 0 and ours["compute_p99_us"] <= 300
     if floor:
         print(f"cyclictest -p{PRIORITY} -i{int(PERIOD_US)}: latency p50 {floor['p50_us']:.0f} us, p99 "
               f"{floor['p99_us']:.0f} us, p99.9 {floor['p999_us']:.0f} us, max {floor['max_us']:.0f} us; "

@@ -79,8 +79,8 @@ def realtime_permitted() -> bool:
 # On two or more CPUs the two loops are pinned apart (the sim, at the higher priority, would otherwise
 # preempt a controller tick on the same CPU: on the real system it is another computer), and each keeps
 # its CPU awake (an idle-priority spinner): on this project's virtual machines a halted vCPU wakes late
-# and cold — with it the controller's period deviation p99 went from 150-600 µs to 7 µs and its tick
-# p99 from 220-320 to 150 µs (docs/benchmarks.md).
+# and cold — with it, tracking, the controller's period deviation p99 went from 217-332 µs to 0.5-64 µs
+# and its tick p99 from 242-255 to 168-200 µs (docs/benchmarks.md).
 _TWO_CPUS = (os.cpu_count() or 1) >= 2
 REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", "--spin-us", "50",
                                *(["--cpu-affinity", "0", "--keep-cpu-awake"] if _TWO_CPUS else [])],
