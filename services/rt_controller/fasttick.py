@@ -34,7 +34,7 @@ _SOURCE = Path(__file__).with_name("_tick.c")
 _FLAGS = ["-O2", "-ffp-contract=off", "-fno-math-errno"]
 NJ = 7
 OK = 0
-BAIL = {1: "state check", 2: "arrived", 3: "path tolerance"}
+BAIL = {1: "state check", 2: "arrived", 3: "path tolerance"}  # ctl_reference's other answers: run the numpy tick
 
 _P, _D, _I64 = ctypes.c_void_p, ctypes.c_double, ctypes.c_int64
 
@@ -143,7 +143,8 @@ class TickKernel:
         self._arrays = (core, pid, follower, check, core.dynamics)  # the memory the struct points into stays alive
 
     def reference(self, t_s: float, tracking: bool) -> int:
-        """The reference, checks and error at `t_s`; OK, or why the general tick must run (nothing changed)."""
+        """The reference, checks and error at `t_s`; OK, or a BAIL code: why the general tick must run
+        (then nothing was changed)."""
         traj = self._follower.trajectory
         if traj is not self._bound:
             self._bind(traj)
