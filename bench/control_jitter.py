@@ -11,11 +11,12 @@ run, and reads the controller's own record of every tick (timing_record_path).
 Then, in the same run, cyclictest (Debian's rt-tests, installed if missing and
 possible) at the same interval and priority, as the machine's own floor.
 
-The stack's realtime settings include keep_cpu_awake (an idle-priority spinner
-on each loop's CPU, so the vCPU never halts between periods); `--no-keep-cpu-awake`
-measures without it. With it, cyclictest runs a second time, pinned to the
-controller's CPU and kept awake the same way, for the floor under the loop's own
-conditions (the goal compares with the first, plain run).
+`--keep-cpu-awake` adds keep_cpu_awake to both loops (an idle-priority spinner
+on each one's pinned CPU, so the vCPU never halts between periods; not part of
+the stack's settings, see services/system/stack.py). With it, cyclictest runs a
+second time, pinned to the controller's CPU and kept awake the same way, for
+the floor under the loop's own conditions (the goal compares with the first,
+plain run).
 
 Reports the period deviation |period - 2 ms| p50/p99/p99.9/max, periods over
 4 ms, overruns, tick compute p99. Goals (issue #4): p99 deviation <= 2 x
@@ -98,8 +99,8 @@ def _cyclictest(seconds: float, cpu: int | None = None) -> dict | None:
 
 
 def _awake_cpu(args: list[str]) -> int | None:
-    """The CPU the controller's loop is pinned to and kept awake on, from its realtime arguments."""
-    if "--keep-cpu-awake" not in args or "--cpu-affinity" not in args:
+    """The CPU the controller's loop is pinned to (and would be kept awake on), from its realtime arguments."""
+    if "--cpu-affinity" not in args:
         return None
     return int(args[args.index("--cpu-affinity") + 1])
 
@@ -107,12 +108,12 @@ def _awake_cpu(args: list[str]) -> int | None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--keep-cpu-awake", action=argparse.BooleanOptionalAction, default=True,
-                    help="the stack's keep_cpu_awake (--no-keep-cpu-awake: the loops' CPUs may idle, as before)")
+    ap.add_argument("--keep-cpu-awake", action="store_true",
+                    help="add keep_cpu_awake to both loops (an idle-priority spinner on each one's pinned CPU)")
     args = ap.parse_args()
     rt = realtime_permitted()
     awake_cpu = _awake_cpu(REALTIME_ARGS["rt_controller"]) if rt and args.keep_cpu_awake else None
-    extra = [] if args.keep_cpu_awake else ["--no-keep-cpu-awake"]
+    extra = ["--keep-cpu-awake"] if awake_cpu is not None else []
     endpoint, ctl_endpoint = f"tcp/127.0.0.1:{_free_port()}", f"tcp/127.0.0.1:{_free_port()}"
     iso = ["--no-zenoh-embedded-mesh", "--no-zenoh-multicast-scouting", "--log-level", "warning"]
     with tempfile.TemporaryDirectory() as tmp:

@@ -77,15 +77,18 @@ def realtime_permitted() -> bool:
 # Zenoh's threads in those two processes get SCHED_FIFO too, below the loops: a burst of other work
 # (a snapshot render, a plan) otherwise delays the 500 Hz messages themselves.
 # On two or more CPUs the two loops are pinned apart (the sim, at the higher priority, would otherwise
-# preempt a controller tick on the same CPU: on the real system it is another computer), and each keeps
-# its CPU awake (an idle-priority spinner): on this project's virtual machines a halted vCPU wakes late
-# and cold — with it, tracking, the controller's period deviation p99 went from 217-332 µs to 0.5-64 µs
-# and its tick p99 from 242-255 to 168-200 µs (docs/benchmarks.md).
+# preempt a controller tick on the same CPU: on the real system it is another computer).
+# keep_cpu_awake (an idle-priority spinner on each loop's CPU) is not among them: on this project's
+# virtual machines it cut the controller's period deviation p99 from 217-332 µs to 0.5-64 µs and its
+# tick p99 from 242-255 to 168-200 µs, but the runs with it had more multi-millisecond stalls (a vCPU
+# that never idles gets descheduled by the host) and more stale-state faults, and one demo run with it
+# faulted (docs/benchmarks.md). A stack that must work first time does without; pass
+# --keep-cpu-awake to try it.
 _TWO_CPUS = (os.cpu_count() or 1) >= 2
 REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", "--spin-us", "50",
-                               *(["--cpu-affinity", "0", "--keep-cpu-awake"] if _TWO_CPUS else [])],
+                               *(["--cpu-affinity", "0"] if _TWO_CPUS else [])],
                  "rt_controller": ["--rt-priority", "80", "--io-rt-priority", "70", "--spin-tail-us", "100",
-                                   *(["--cpu-affinity", "1", "--keep-cpu-awake"] if _TWO_CPUS else [])]}
+                                   *(["--cpu-affinity", "1"] if _TWO_CPUS else [])]}
 
 
 # The controller's stale-state limit on one machine. Its default, 10 ms, is the real robot's (a Gen3
