@@ -8,6 +8,11 @@ error), so callers can fall back to their Python path. The build writes a
 temporary file and renames it, so concurrent processes never load a half-
 written library.
 
+`Library(source, flags, signatures)` is the per-process side: built and loaded
+on first use, its functions' ctypes signatures declared, an optional check of
+the library against its Python side, and the reason when it is unavailable,
+all once per process (every C file of the project goes through one).
+
 `py=True` loads with `ctypes.PyDLL`: calls keep the GIL. That is what a
 microsecond kernel on a realtime thread wants — `CDLL` releases and re-takes
 the GIL around every call, and another thread may take it in between.
@@ -22,9 +27,11 @@ import platform
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
-__all__ = ["NativeUnavailable", "load", "cache_dir"]
+__all__ = ["NativeUnavailable", "Library", "load", "cache_dir"]
 
 
 class NativeUnavailable(RuntimeError):
@@ -70,3 +77,39 @@ def load(source: Path, flags: list[str], *, py: bool = False) -> ctypes.CDLL:
         return (ctypes.PyDLL if py else ctypes.CDLL)(str(out))
     except OSError as e:
         raise NativeUnavailable(f"loading {out} failed: {e}") from None
+
+
+class Library:
+    """One C file, loaded once per process on first `get()`.
+
+    `signatures`: name -> (restype, argtypes), declared on load. `check(lib)` returns an error text
+    when the library does not fit its Python side (a struct size, a vector width), else None.
+    """
+
+    def __init__(self, source: Path, flags: list[str], signatures: Mapping[str, tuple[Any, list]], *,
+                 check: Callable[[ctypes.CDLL], str | None] | None = None, py: bool = False) -> None:
+        self.source, self.flags, self.signatures, self.check, self.py = source, flags, signatures, check, py
+        self._lib: ctypes.CDLL | None = None
+        self._error: str | None = None
+
+    def get(self) -> ctypes.CDLL | None:
+        """The library, or None (then `error` says why)."""
+        if self._lib is None and self._error is None:
+            try:
+                lib = load(self.source, self.flags, py=self.py)
+            except NativeUnavailable as e:
+                self._error = str(e)
+                return None
+            for name, (res, args) in self.signatures.items():
+                fn = getattr(lib, name)
+                fn.restype, fn.argtypes = res, args
+            self._error = self.check(lib) if self.check is not None else None
+            if self._error is None:
+                self._lib = lib
+        return self._lib
+
+    @property
+    def error(self) -> str | None:
+        """Why the library is unavailable (None when it loads)."""
+        self.get()
+        return self._error

@@ -45,48 +45,30 @@ _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fassociative-math", "-fno
 MAX_DIM = 64  # the kernels keep per-row vectors on the stack
 VECTOR_WIDTH = 8  # VW in the C file: the hidden width must be a multiple of it
 MAX_THREADS = 64
-_lib = None
-_lib_error: str | None = None
 _I, _P, _D = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
 
 
-def _declare(lib) -> None:
-    sig = {  # the loss kernels (recon_fused, curv_fused) are only called from C, by the trainer
-        "fused_vector_width": (_I, []),
-        "sampler_new": (_P, [_P, _P] + [_I] * 7 + [_P] * 6 + [ctypes.c_uint64]),
-        "sampler_free": (None, [_P]),
-        "sampler_batch": (None, [_P]),
-        "sampler_curvature": (_I, [_P, _P, _D, _D, _D, _D]),
-        "trainer_new": (_P, [_P] * 9),
-        "trainer_free": (None, [_P]),
-        "trainer_threads": (_I, [_P]),
-        "trainer_recon": (None, [_P, _P]),
-        "trainer_curvature": (_D, [_P]),
-        "trainer_gradients": (None, [_P, _P]),
-        "trainer_step": (_I, [_P, _P, _P]),
-        "decode_grid": (None, [_I] * 5 + [_P] * 10),
-    }
-    for name, (res, args) in sig.items():
-        fn = getattr(lib, name)
-        fn.restype, fn.argtypes = res, args
+_LIB = native.Library(_SOURCE, _FLAGS, {  # the loss kernels (recon_fused, curv_fused) are only called from C
+    "fused_vector_width": (_I, []),
+    "sampler_new": (_P, [_P, _P] + [_I] * 7 + [_P] * 6 + [ctypes.c_uint64]),
+    "sampler_free": (None, [_P]),
+    "sampler_batch": (None, [_P]),
+    "sampler_curvature": (_I, [_P, _P, _D, _D, _D, _D]),
+    "trainer_new": (_P, [_P] * 9),
+    "trainer_free": (None, [_P]),
+    "trainer_threads": (_I, [_P]),
+    "trainer_recon": (None, [_P, _P]),
+    "trainer_curvature": (_D, [_P]),
+    "trainer_gradients": (None, [_P, _P]),
+    "trainer_step": (_I, [_P, _P, _P]),
+    "decode_grid": (None, [_I] * 5 + [_P] * 10),
+}, check=lambda lib: None if lib.fused_vector_width() == VECTOR_WIDTH else
+    f"kernel vector width {lib.fused_vector_width()} != {VECTOR_WIDTH}")
 
 
 def _load():
-    """Compile (once, cached) and load the library; None, with _lib_error set, when impossible."""
-    global _lib, _lib_error
-    if _lib is not None or _lib_error is not None:
-        return _lib
-    try:
-        lib = native.load(_SOURCE, _FLAGS)
-    except native.NativeUnavailable as e:
-        _lib_error = str(e)
-        return None
-    _declare(lib)
-    if lib.fused_vector_width() != VECTOR_WIDTH:
-        _lib_error = f"kernel vector width {lib.fused_vector_width()} != {VECTOR_WIDTH}"
-        return None
-    _lib = lib
-    return lib
+    """Compile (once, cached) and load the library; None when impossible (`unavailable_reason()`)."""
+    return _LIB.get()
 
 
 def available() -> bool:
@@ -94,8 +76,7 @@ def available() -> bool:
 
 
 def unavailable_reason() -> str | None:
-    _load()
-    return _lib_error
+    return _LIB.error
 
 
 def _ptr(a: np.ndarray) -> int:
@@ -113,7 +94,7 @@ class CSampler(SampleBuffers):
                  curv_samples: int, seed: int):
         lib = _load()
         if lib is None:
-            raise RuntimeError(f"fused kernels unavailable: {_lib_error}")
+            raise RuntimeError(f"fused kernels unavailable: {_LIB.error}")
         super().__init__(data, times, batch, latent_dim, curv_samples)
         self._lib = lib
         self.handle = lib.sampler_new(
@@ -168,7 +149,7 @@ class GridDecoder:
             raise ValueError("GridDecoder needs a one-hidden-layer trajectory VAE")
         lib = _load()
         if lib is None:
-            raise RuntimeError(f"fused kernels unavailable: {_lib_error}")
+            raise RuntimeError(f"fused kernels unavailable: {_LIB.error}")
         first, last = model.decoder[0], model.decoder[2]
         L = c.latent_dim
         w = first.weight.detach().numpy()
@@ -228,7 +209,7 @@ class FusedTrainer:
                              "inputs/outputs")
         lib = _load()
         if lib is None:
-            raise RuntimeError(f"fused kernels unavailable: {_lib_error}")
+            raise RuntimeError(f"fused kernels unavailable: {_LIB.error}")
         c = model.config
         self.model, self.sampler, self._lib = model, sampler, lib
         enc0, enc1, dec0, dec1 = model.encoder[0], model.encoder[2], model.decoder[0], model.decoder[2]

@@ -40,8 +40,6 @@ _SOURCE = Path(__file__).with_name("_fast_trajectory.c")
 # Plain IEEE arithmetic (no -ffast-math, no fused multiply-add) so the distance, the times and the
 # flags come out bit for bit as in Python; the heavy part is the fused kernel, built with its own flags.
 _FLAGS = ["-O2", "-std=c11", "-ffp-contract=off"]
-_lib = None
-_lib_error: str | None = None
 
 # what the C parser hard-codes about TrajectoryRequest; build() refuses to run if the message changes
 _REQUEST_FIELDS = ("latents", "model", "n_waypoints", "duration_s", "request_id")
@@ -68,21 +66,10 @@ class _Context(ctypes.Structure):
     ]
 
 
-def _load():
-    global _lib, _lib_error
-    if _lib is not None or _lib_error is not None:
-        return _lib
-    try:
-        lib = native.load(_SOURCE, _FLAGS)
-    except (RuntimeError, OSError) as e:
-        _lib_error = str(e)
-        return None
-    fn = lib.trajectory_one
-    fn.restype = ctypes.c_int64
-    fn.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int64, ctypes.c_double, ctypes.c_void_p,
-                   ctypes.c_int64, ctypes.c_void_p]
-    _lib = lib
-    return lib
+_LIB = native.Library(_SOURCE, _FLAGS, {
+    "trajectory_one": (ctypes.c_int64, [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int64, ctypes.c_double,
+                                        ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p]),
+})
 
 
 def _request_contract_unchanged() -> bool:
@@ -151,11 +138,11 @@ class FastTrajectory:
     def build(cls, name: str, model: LatentModel, mean, prec, lo, hi) -> "FastTrajectory | None":
         """The fast path for this model, or None (logged once per model) where it cannot run."""
         why = None
-        lib = _load()
+        lib = _LIB.get()
         if sys.byteorder != "little":
             why = "a big-endian machine ('<f8' arrays are copied as they are)"
         elif lib is None:
-            why = _lib_error
+            why = _LIB.error
         elif not _request_contract_unchanged():
             why = "TrajectoryRequest changed since _fast_trajectory.c was written"
         elif not model.is_trajectory_model or not 1 <= model.latent_dim <= 64:

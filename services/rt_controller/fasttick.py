@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from curvvae.native import NativeUnavailable, load as load_native
+from curvvae.native import Library, NativeUnavailable
 
 __all__ = ["load", "kernel_unavailable", "TickKernel", "StateReader", "EffortEncoder", "NEW", "SEEN", "DECLINED",
            "OK", "BAIL"]
@@ -61,37 +61,31 @@ class _Ctl(ctypes.Structure):
     ]
 
 
-_lib = None
-_error: str | None = None
+def _check(lib) -> str | None:
+    """The C structs and their ctypes mirrors (_Ctl, _Rd below) have the same size."""
+    for c_name, size, struct in (("ctl_t", lib.ctl_abi(), _Ctl), ("rd_t_out", lib.ctl_rd_abi(), _Rd)):
+        if size != ctypes.sizeof(struct):
+            return f"_tick.c's {c_name} is {size} bytes, fasttick.{struct.__name__} {ctypes.sizeof(struct)}"
+    return None
+
+
+_LIB = Library(_SOURCE, _FLAGS, {
+    "ctl_abi": (ctypes.c_int, []),
+    "ctl_reference": (ctypes.c_int, [_P, _D, ctypes.c_int, _P]),
+    "ctl_effort": (ctypes.c_int, [_P, _D]),
+    "ctl_encode_effort": (ctypes.c_int, [_P, _D, ctypes.c_uint64, _P]),
+    "ctl_rd_abi": (ctypes.c_int, []),
+    "ctl_decode_state": (ctypes.c_int, [ctypes.c_char_p, _I64, _P]),
+}, check=_check, py=True)
 
 
 def load():
     """The library, or None (then `kernel_unavailable()` says why)."""
-    global _lib, _error
-    if _lib is None and _error is None:
-        try:
-            lib = load_native(_SOURCE, _FLAGS, py=True)
-        except NativeUnavailable as e:
-            _error = str(e)
-            return None
-        for name, res, args in (("ctl_abi", ctypes.c_int, []),
-                                ("ctl_reference", ctypes.c_int, [_P, _D, ctypes.c_int, _P]),
-                                ("ctl_effort", ctypes.c_int, [_P, _D]),
-                                ("ctl_encode_effort", ctypes.c_int, [_P, _D, ctypes.c_uint64, _P]),
-                                ("ctl_rd_abi", ctypes.c_int, []),
-                                ("ctl_decode_state", ctypes.c_int, [ctypes.c_char_p, _I64, _P])):
-            fn = getattr(lib, name)
-            fn.restype, fn.argtypes = res, args
-        if lib.ctl_abi() != ctypes.sizeof(_Ctl):
-            _error = f"_tick.c's ctl_t is {lib.ctl_abi()} bytes, fasttick._Ctl {ctypes.sizeof(_Ctl)}"
-            return None
-        _lib = lib
-    return _lib
+    return _LIB.get()
 
 
 def kernel_unavailable() -> str | None:
-    load()
-    return _error
+    return _LIB.error
 
 
 def _addr(a: np.ndarray, dtype=np.float64, size: int = NJ) -> int:
@@ -106,7 +100,7 @@ class TickKernel:
     def __init__(self, core) -> None:
         lib = load()
         if lib is None:
-            raise NativeUnavailable(_error or "unavailable")
+            raise NativeUnavailable(_LIB.error or "unavailable")
         self._reference, self._effort = lib.ctl_reference, lib.ctl_effort
         pid, gains, follower, check = core.pid, core.pid.gains, core.follower, core.state_check
         kin = core.dynamics.kinematics
@@ -196,10 +190,7 @@ class StateReader:
     def __init__(self, q_rad: np.ndarray, dq_rad_s: np.ndarray) -> None:
         lib = load()
         if lib is None:
-            raise NativeUnavailable(_error or "unavailable")
-        if lib.ctl_rd_abi() != ctypes.sizeof(_Rd):
-            raise NativeUnavailable(f"_tick.c's rd_t_out is {lib.ctl_rd_abi()} bytes, fasttick._Rd "
-                                    f"{ctypes.sizeof(_Rd)}")
+            raise NativeUnavailable(_LIB.error or "unavailable")
         self._decode = lib.ctl_decode_state
         self.q_rad, self.dq_rad_s = q_rad, dq_rad_s  # kept alive: written by address
         self._rd = _Rd(q=_addr(q_rad), dq=_addr(dq_rad_s))
@@ -227,7 +218,7 @@ class EffortEncoder:
     def __init__(self, tau_nm: np.ndarray) -> None:
         lib = load()
         if lib is None:
-            raise NativeUnavailable(_error or "unavailable")
+            raise NativeUnavailable(_LIB.error or "unavailable")
         self._encode = lib.ctl_encode_effort
         self._tau = tau_nm  # kept alive: the C call reads it by address
         self._tau_ptr = _addr(tau_nm)

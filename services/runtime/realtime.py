@@ -38,6 +38,8 @@ import os
 import sys
 from pathlib import Path
 
+from curvvae import native
+
 __all__ = ["apply", "KeepAwake", "keep_awake", "sched_fifo", "pin_cpus", "lock_memory", "set_switch_interval", "GcPause"]
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
@@ -88,6 +90,12 @@ def apply(priority: int = 0, cpus: tuple[int, ...] = (), mlock: bool = False) ->
     return [w for w in results if w]
 
 
+_AWAKE = native.Library(Path(__file__).with_name("_awake.c"), ["-O2", "-pthread"], {
+    "awake_start": (ctypes.c_void_p, [ctypes.c_int, ctypes.c_void_p]),
+    "awake_stop": (None, [ctypes.c_void_p]),
+})
+
+
 class KeepAwake:
     """`with KeepAwake(cpus) as awake:` one idle-priority (SCHED_IDLE) spinning thread per CPU in `cpus`,
     so those CPUs never halt between a loop's periods (see _awake.c). `awake.warnings`: what could not
@@ -103,15 +111,11 @@ class KeepAwake:
     def __enter__(self) -> KeepAwake:
         if not self.cpus:
             return self
-        from curvvae import native  # only when asked for: it may compile the C file
-
-        try:
-            lib = native.load(Path(__file__).with_name("_awake.c"), ["-O2", "-pthread"])
-        except native.NativeUnavailable as e:
-            self.warnings.append(f"keeping CPUs {list(self.cpus)} awake is unavailable ({e}): they may idle")
+        lib = _AWAKE.get()  # built on first use only (it may compile the C file)
+        if lib is None:
+            self.warnings.append(f"keeping CPUs {list(self.cpus)} awake is unavailable ({_AWAKE.error}): "
+                                 "they may idle")
             return self
-        lib.awake_start.restype, lib.awake_start.argtypes = ctypes.c_void_p, [ctypes.c_int, ctypes.c_void_p]
-        lib.awake_stop.restype, lib.awake_stop.argtypes = None, [ctypes.c_void_p]
         self._lib = lib
         for cpu in self.cpus:
             err = ctypes.c_int(0)
