@@ -108,6 +108,13 @@ class Library:
                 self._lib = lib
         return self._lib
 
+    def require(self) -> ctypes.CDLL:
+        """The library, or NativeUnavailable saying why."""
+        lib = self.get()
+        if lib is None:
+            raise NativeUnavailable(self._error or f"{self.source.name} unavailable")
+        return lib
+
     @property
     def error(self) -> str | None:
         """Why the library is unavailable (None when it loads)."""

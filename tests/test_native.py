@@ -35,3 +35,9 @@ def test_a_failed_check_or_compile_makes_it_unavailable_with_the_reason(source, 
     assert bad.get() is None and "compiling _broken.c failed" in bad.error
     with pytest.raises(native.NativeUnavailable, match="compiling _broken.c failed"):
         native.load(broken, ["-O2"])
+
+
+def test_require_raises_the_reason(source):
+    lib = native.Library(source, ["-O2"], {}, check=lambda lib: "does not fit")
+    with pytest.raises(native.NativeUnavailable, match="does not fit"):
+        lib.require()

@@ -98,9 +98,7 @@ class TickKernel:
     """The C tick for one Controller (and its thread: Pinocchio's data is reused)."""
 
     def __init__(self, core) -> None:
-        lib = load()
-        if lib is None:
-            raise NativeUnavailable(_LIB.error or "unavailable")
+        lib = _LIB.require()
         self._reference, self._effort = lib.ctl_reference, lib.ctl_effort
         pid, gains, follower, check = core.pid, core.pid.gains, core.follower, core.state_check
         kin = core.dynamics.kinematics
@@ -188,9 +186,7 @@ class StateReader:
     """
 
     def __init__(self, q_rad: np.ndarray, dq_rad_s: np.ndarray) -> None:
-        lib = load()
-        if lib is None:
-            raise NativeUnavailable(_LIB.error or "unavailable")
+        lib = _LIB.require()
         self._decode = lib.ctl_decode_state
         self.q_rad, self.dq_rad_s = q_rad, dq_rad_s  # kept alive: written by address
         self._rd = _Rd(q=_addr(q_rad), dq=_addr(dq_rad_s))
@@ -216,9 +212,7 @@ class EffortEncoder:
     (identical bytes, tested)."""
 
     def __init__(self, tau_nm: np.ndarray) -> None:
-        lib = load()
-        if lib is None:
-            raise NativeUnavailable(_LIB.error or "unavailable")
+        lib = _LIB.require()
         self._encode = lib.ctl_encode_effort
         self._tau = tau_nm  # kept alive: the C call reads it by address
         self._tau_ptr = _addr(tau_nm)
