@@ -6,6 +6,7 @@
                           data fingerprint and split, metrics, latent statistics, loss curve,
                           and the sha256 of model.safetensors
       loss_curve.png      the training loss terms
+      (other files)       e.g. LICENSE.txt of an imported model (`save(..., extra_files=...)`)
 
 Loading checks everything before building a model: the format tag, the
 weights' checksum (a truncated or corrupted file fails here), every tensor's
@@ -19,6 +20,11 @@ finished model, e.g. the latents found for target start tilts
 (`curvvae latent-search --store`). Only the keys in `EXTRA_META` can be added
 this way (`update_meta`), each with its own check that `load` also runs; the
 weights are never rewritten, so their checksum stays valid.
+
+`latent_stats` says where a model's latents are expected to lie: "source"
+"training" (the embeddings of its training demonstrations, as `curvvae.fit`
+writes them; an artifact without the field is read as "training") or "prior"
+(N(0, I), for an imported model whose training latents are not published).
 """
 
 from __future__ import annotations
@@ -47,6 +53,8 @@ FORMAT = "curvvae.artifact/1"
 WEIGHTS = "model.safetensors"
 META = "model.json"
 CURVE_PNG = "loss_curve.png"
+# where latent_stats come from: the model's own training latents, or the VAE prior N(0, I)
+LATENT_STATS_SOURCES = ("training", "prior")
 
 
 class ArtifactError(ValueError):
@@ -82,6 +90,25 @@ EXTRA_META = {
 }
 
 
+def latent_stats_source(meta: dict) -> str:
+    """"training" or "prior": what the artifact's latent_stats describe (no field: "training")."""
+    stats = meta.get("latent_stats")
+    return stats.get("source", "training") if isinstance(stats, dict) else "training"
+
+
+def source_line(meta: dict) -> str:
+    """One short line saying where a model comes from (the model list shows it)."""
+    imported = (meta.get("provenance") or {}).get("source")
+    if imported:
+        licence = (meta["provenance"].get("licence") or {}).get("name")
+        return (f"imported from {imported.get('repository')}@{str(imported.get('commit'))[:12]}"
+                + (f" ({licence})" if licence else ""))
+    data = meta.get("data") or {}
+    n = data.get("n_demonstrations")
+    return f"trained on {n if n is not None else 'unknown'} demonstrations" + (
+        f" ({data['source']})" if data.get("source") else "")
+
+
 def _check_extra(meta: dict, where: Path) -> None:
     for key, check in EXTRA_META.items():
         if key in meta:
@@ -113,9 +140,14 @@ def _expected(family: str, config) -> dict[str, tuple[tuple[int, ...], torch.dty
     return {k: (tuple(v.shape), torch.float32) for k, v in VAE(config).state_dict().items()}
 
 
-def save(model: LatentModel, out_dir: str | os.PathLike, meta: dict, curve: dict | None = None) -> Path:
-    """Write model + metadata (+ loss curve) as an artifact folder; returns its path."""
+def save(model: LatentModel, out_dir: str | os.PathLike, meta: dict, curve: dict | None = None,
+         extra_files: dict[str, bytes] | None = None) -> Path:
+    """Write model + metadata (+ loss curve, + `extra_files` name -> bytes) as an artifact folder; returns its path."""
     out = Path(out_dir)
+    extra_files = dict(extra_files or {})
+    for name in extra_files:
+        if name in (WEIGHTS, META, CURVE_PNG) or Path(name).name != name or name.startswith("."):
+            raise ArtifactError(f"{out}: extra file name {name!r} is not a plain new file name")
     if out.exists() and not (out.is_dir() and (not any(out.iterdir()) or (out / META).exists())):
         raise ArtifactError(f"{out}: exists and is not an artifact folder; refusing to overwrite it")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -139,6 +171,8 @@ def save(model: LatentModel, out_dir: str | os.PathLike, meta: dict, curve: dict
         (tmp / META).write_text(json.dumps(full, indent=1, allow_nan=False))
         if curve and curve.get("batch"):
             plot_loss_curve(curve, tmp / CURVE_PNG, title=f"{model.family} training")
+        for name, content in extra_files.items():
+            (tmp / name).write_bytes(content)
         # Swap into place: old -> backup, new -> out, drop backup.
         backup = None
         if out.exists():
@@ -192,6 +226,9 @@ def load(path: str | os.PathLike) -> LatentModel:
     if normaliser.mean.shape != (config.data_dim,) or len(names) != config.data_dim or len(kinds) != config.data_dim:
         raise ArtifactError(f"{meta_path}: normalisation/pose layout does not match data_dim {config.data_dim}")
     _check_extra(meta, meta_path)
+    if latent_stats_source(meta) not in LATENT_STATS_SOURCES:
+        raise ArtifactError(f"{meta_path}: latent_stats source {latent_stats_source(meta)!r}, expected one of "
+                            f"{LATENT_STATS_SOURCES}")
     try:
         tensors = load_safetensors(blob)
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:

@@ -11,6 +11,8 @@
   curvvae latent-search ARTIFACT --tilt 30 45 60 [--store]
                                                  latents whose start pose tilts the prongs that far
   curvvae sweep --data clean.npz [--paper]       Fig. 4: beta-VAE vs CurvVAE vs PCA on the pose data
+  curvvae import authors CHECKPOINT -o ARTIFACT_DIR
+                                                 the paper authors' CurvVAE state dict as an artifact
 
 Every command accepts --json and then prints a one-line JSON summary last.
 Bad input exits 2 with `error: <what was wrong>` on stderr and no traceback;
@@ -117,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.set_defaults(func=run_pipeline)
     _add_latent_commands(sub)
     add_sweep_command(sub)
+    _add_import_commands(sub)
 
     from services.system.cli import add_system_commands  # up, send, demo: the robot system
 
@@ -167,6 +170,27 @@ def _add_latent_commands(sub) -> None:
                     help="write the latents into the artifact's model.json (tilt_latents), only if all are reached")
     ls.add_argument("--json", action="store_true")
     ls.set_defaults(func=run_latent_search)
+
+
+def _add_import_commands(sub) -> None:
+    """import authors: a model trained elsewhere, checked and written as an ordinary artifact."""
+    from curvvae import importers
+
+    imp = sub.add_parser("import", help="models trained elsewhere, as artifacts").add_subparsers(
+        dest="source", required=True)
+    au = imp.add_parser("authors", help="the paper authors' CurvVAE state dict (model_state_dict.pt of "
+                                        f"{importers.AUTHORS_REPOSITORY}); read weights-only, never unpickled")
+    au.add_argument("checkpoint", type=Path, help="the authors' model_state_dict.pt")
+    au.add_argument("-o", "--output", type=Path, required=True, help="artifact folder to write")
+    au.add_argument("--license", type=Path, default=None, dest="licence",
+                    help="the source repository's licence text, copied into the artifact "
+                         "(default: LICENSE.txt next to the checkpoint)")
+    au.add_argument("--repository", default=importers.AUTHORS_REPOSITORY, help="source repository (owner/name)")
+    au.add_argument("--branch", default=importers.AUTHORS_BRANCH, help="its branch")
+    au.add_argument("--commit", default=importers.AUTHORS_COMMIT, help="the commit the checkpoint is from")
+    au.add_argument("--path-in-repo", default=importers.AUTHORS_PATH, help="the checkpoint's path in the repository")
+    au.add_argument("--json", action="store_true")
+    au.set_defaults(func=run_import_authors)
 
 
 def _train_config(args) -> TrainConfig:
@@ -441,6 +465,29 @@ def run_latent_search(args) -> int:
     if args.json:
         print(json.dumps({"artifact": str(args.artifact), **result.to_dict(), "stored": stored}))
     return code
+
+
+def run_import_authors(args) -> int:
+    from curvvae import importers
+
+    source = importers.Source(repository=args.repository, branch=args.branch, commit=args.commit,
+                              path=args.path_in_repo)
+    try:
+        result = importers.import_authors(args.checkpoint, args.output, source=source, licence=args.licence)
+    except (importers.CheckpointError, *USER_ERRORS) as e:
+        return _error(e)
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    check = {True: "the published checkpoint's", False: "NOT the published checkpoint's",
+             None: "nothing published to compare with"}[result.matches_published]
+    print(f"imported {args.checkpoint} (sha256 {result.sha256[:12]}…, {check}) from {source.repository}"
+          f"@{source.commit[:12]}; latent statistics: the prior N(0, I)")
+    print(f"wrote {result.path}")
+    if args.json:
+        print(json.dumps({"artifact": str(result.path), "sha256": result.sha256,
+                          "published_sha256": result.published_sha256, "matches_published": result.matches_published,
+                          "warnings": result.warnings}))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

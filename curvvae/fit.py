@@ -33,16 +33,20 @@ class FitResult:
 
 
 def latent_stats(model: LatentModel, demos: DemoSet, split: Split) -> dict:
-    """Where the training data sits in latent space (for out-of-distribution flags and searches)."""
+    """Where the training data sits in latent space (for out-of-distribution flags and searches).
+
+    "source": "training" says these are the model's own training latents (an imported model whose
+    training latents are unknown has "prior" instead; curvvae.importers).
+    """
     x_train = split_data(model.normaliser.forward(demos.poses), split, "train")
     if model.latent_dim == 0:
-        return {"mean": [], "std": [], "min": [], "max": [], "cov": []}
+        return {"source": "training", "mean": [], "std": [], "min": [], "max": [], "cov": []}
     if model.is_trajectory_model:
         z = model.trajectory_latents(x_train, demos.t)  # one per demonstration
     else:
         z = model.encode_normalised(x_train)
     cov = np.atleast_2d(np.cov(z, rowvar=False)) if len(z) > 1 else np.zeros((model.latent_dim,) * 2)
-    return {"mean": z.mean(0).tolist(), "std": z.std(0).tolist(), "min": z.min(0).tolist(),
+    return {"source": "training", "mean": z.mean(0).tolist(), "std": z.std(0).tolist(), "min": z.min(0).tolist(),
             "max": z.max(0).tolist(), "cov": cov.tolist(), "count": int(len(z)),
             "per": "demonstration" if model.is_trajectory_model else "pose"}
 

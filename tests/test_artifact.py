@@ -55,7 +55,29 @@ def test_metadata_describes_the_model_and_its_data(saved, small_demos):
     assert set(meta["split"]["train"]).isdisjoint(meta["split"]["test"])
     assert meta["metrics"]["train_rmse"] > 0 and meta["training"]["batches"] == 40
     assert meta["loss_curve"]["batch"] and (saved["curvvae"] / artifact.CURVE_PNG).is_file()
-    assert len(meta["latent_stats"]["mean"]) == 3
+    assert len(meta["latent_stats"]["mean"]) == 3 and meta["latent_stats"]["source"] == "training"
+    assert artifact.source_line(meta) == f"trained on {small_demos.poses.shape[0]} demonstrations" + (
+        f" ({meta['data']['source']})" if meta["data"]["source"] else "")
+
+
+def test_latent_stats_without_a_source_are_training_ones_and_an_unknown_source_is_refused(copy):
+    meta = json.loads((copy / META).read_text())
+    del meta["latent_stats"]["source"]  # an artifact written before the field existed
+    (copy / META).write_text(json.dumps(meta))
+    assert artifact.latent_stats_source(artifact.load(copy).meta) == "training"
+    meta["latent_stats"]["source"] = "guessed"
+    (copy / META).write_text(json.dumps(meta))
+    _load_error(copy, "latent_stats source 'guessed'", "'training', 'prior'")
+
+
+def test_extra_files_are_written_with_the_artifact_and_plain_names_only(copy, tiny_fits):
+    model = tiny_fits["curvvae", "trajectory"].model
+    artifact.save(model, copy, {}, extra_files={"LICENSE.txt": b"MIT License\n"})
+    assert (copy / "LICENSE.txt").read_bytes() == b"MIT License\n" and artifact.load(copy)
+    for name in ("../x.txt", META, ".hidden"):
+        with pytest.raises(ArtifactError, match="not a plain new file name"):
+            artifact.save(model, copy.parent / "other", {}, extra_files={name: b""})
+    assert not (copy.parent / "other").exists()
 
 
 def _load_error(path, *words):

@@ -248,3 +248,30 @@ def test_latent_search_store_writes_tilt_latents_into_the_artifact(tmp_path, cap
 ])
 def test_latent_search_bad_input_exits_2(capsys, args, words):
     _assert_user_error(*_run(capsys, "latent-search", DEFAULT_MODELS / "curvvae", *args), *words)
+
+
+def test_import_authors_writes_an_artifact_and_says_whether_it_is_the_published_file(tmp_path, capsys):
+    from tests.test_importers import authors_state_dict, save_checkpoint
+
+    from curvvae import artifact
+
+    ckpt = save_checkpoint(tmp_path / "src", authors_state_dict())
+    code, out, err = _run(capsys, "import", "authors", ckpt, "-o", tmp_path / "banana", "--json")
+    assert code == 0 and "NOT the published checkpoint's" in out
+    assert err.startswith("warning: ") and "differs from the published" in err  # imported all the same
+    summary = _last_json(out)
+    assert summary["matches_published"] is False and summary["artifact"] == str(tmp_path / "banana")
+    assert artifact.load(tmp_path / "banana").meta["latent_stats"]["source"] == "prior"
+
+
+def test_import_authors_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
+    from tests.test_importers import authors_state_dict, save_checkpoint
+
+    state = authors_state_dict()
+    del state["fclogvar.weight"]
+    ckpt = save_checkpoint(tmp_path / "src", state)
+    _assert_user_error(*_run(capsys, "import", "authors", ckpt, "-o", tmp_path / "out"),
+                       "missing tensor fclogvar.weight (expected float32 (3, 1000))")
+    _assert_user_error(*_run(capsys, "import", "authors", tmp_path / "none.pt", "-o", tmp_path / "out",
+                             "--license", tmp_path / "src" / "LICENSE.txt"), "cannot read")
+    assert not (tmp_path / "out").exists()
