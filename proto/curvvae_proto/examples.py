@@ -49,9 +49,13 @@ def message_examples() -> dict[str, Message]:
             "trained": True, "notes": None}),
         "model_list": ModelList(models=[
             {"name": "curvvae", "family": "curvvae", "setting": "trajectory", "latent_dim": 3, "data_dim": 448,
-             "default": True},
+             "default": True, "source": "trained on 151 demonstrations (runs/raw)", "latent_stats": "training"},
+            {"name": "banana-authors", "family": "curvvae", "setting": "trajectory", "latent_dim": 3, "data_dim": 7,
+             "default": False, "source": "imported from travers-rhodes/IROS2022CurvVAE@f45f8f28d974 (MIT)",
+             "latent_stats": "prior"},
             {"name": "pca-pose", "family": "pca", "setting": "pose", "latent_dim": 2, "data_dim": 7,
-             "default": False, "explained_variance": 0.875},
+             "default": False, "source": "trained on 151 demonstrations", "latent_stats": "training",
+             "explained_variance": 0.875},
         ]),
         "latent_search_request": LatentSearchRequest(
             tilt_deg=[30.0, 45.0, 170.0], model="curvvae", tilt_tol_deg=0.5, azimuth_tol_deg=10.0, level_tol_deg=2.5,

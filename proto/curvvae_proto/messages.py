@@ -27,7 +27,7 @@ from .codec import Bool, Bytes, Float, Floats, Int, Json, ListOf, Message, Recor
 from .keys import NAME_PATTERN
 
 __all__ = [
-    "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES",
+    "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES", "LATENT_STATS_SOURCES",
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
     "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
     "Snapshot", "PlanReply", "LatentSearchRequest", "LatentSearchReply", "MESSAGES",
@@ -82,7 +82,7 @@ class TrajectoryReply(Message):
     poses: np.ndarray = wire(Floats(("K", "n", "D"), wire="bin"))  # (K, n, D), units per pose_names
     pose_names: tuple[str, ...] = wire(ListOf(LABEL, length="D", as_tuple=True))
     flags: list[list[str]] = wire(ListOf(ListOf(LABEL, max_items=64), length="K"))  # per trajectory
-    latent_mahalanobis: np.ndarray = wire(Floats(("K",), wire="bin", lo=0.0))  # (K,), distance to training data
+    latent_mahalanobis: np.ndarray = wire(Floats(("K",), wire="bin", lo=0.0))  # (K,), to the model's latent stats
     request_id: str = wire(ID, "")
 
     def encode(self) -> bytes:
@@ -107,9 +107,15 @@ class ModelInfo(Message):
     info: dict[str, Any] = wire(Json())
 
 
+# what a model's latent statistics (and so its out-of-distribution flags) measure to: its own training
+# latents, or the VAE prior N(0, I) where those are not published (curvvae.artifact's latent_stats "source")
+LATENT_STATS_SOURCES = ("training", "prior")
+
 _MODEL_ENTRY = Record({
     "name": MODEL, "family": LABEL, "setting": LABEL,
     "latent_dim": Int(1, 64), "data_dim": Int(1, 1 << 20), "default": Bool(),
+    "source": Str(256, min_len=1),  # one line: where the model comes from ("trained on ...", "imported from ...")
+    "latent_stats": Str(choices=LATENT_STATS_SOURCES),
 })
 
 
@@ -117,6 +123,8 @@ _MODEL_ENTRY = Record({
 class ModelList(Message):
     """model server -> client (``model/list``): the models it serves, at most one default."""
 
+    SCHEMA_VERSION: ClassVar[int] = 2  # 2: each entry says its source and latent_stats
+    SUPPORTED_VERSIONS: ClassVar[tuple[int, ...]] = (2,)
     models: list[dict[str, Any]] = wire(ListOf(_MODEL_ENTRY, max_items=1024))
 
     def _check_message(self) -> None:

@@ -38,7 +38,7 @@ typedef struct {
     decode_fn decode;
     const float *wz_t, *wt, *b1, *w2, *b2;
     const double *metric;                     /* the de-normalisation, LatentModel._metric */
-    const double *mean, *prec, *lo, *hi;      /* training latents: (L), (L, L), (L), (L) */
+    const double *mean, *prec, *lo, *hi;      /* the latent statistics: (L), (L, L), (L), (L) */
     int32_t n_lat, hidden, out_dim;
     int32_t schema_version;                   /* the one request version read here */
     int32_t n_min, n_max, n_default;          /* n_waypoints */
@@ -252,7 +252,9 @@ static void put_array(Writer *w, const Context *c, const int64_t *shape, int ndi
 #define REPLY_SLACK 256
 
 /* The reply to one request, in out[0 .. return value); 0: take the Python path instead.
- * flags_out: bit 0 latent_outside_training_distribution, bit 1 latent_outside_training_range. */
+ * ood: the model's distance limit. flags_out: bit 0 beyond it (latent_outside_training_distribution, or
+ * latent_outside_prior_distribution for a model with prior statistics), bit 1 outside [lo, hi]
+ * (latent_outside_training_range; lo/hi are infinite where there is no training range). */
 int64_t trajectory_one(const Context *c, const uint8_t *data, int64_t len, double ood, uint8_t *out, int64_t cap,
                        int32_t *flags_out)
 {

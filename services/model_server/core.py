@@ -8,6 +8,16 @@
                    against a store, raising `RequestError` (code + message) for
                    bad requests
 
+Out-of-distribution flags, per model, from its `latent_stats` (curvvae.artifact):
+
+  "training"  the model's own training latents: `latent_outside_training_distribution` when the
+              Mahalanobis distance to their Gaussian exceeds `ood_mahalanobis` (3),
+              `latent_outside_training_range` outside their per-latent min/max;
+  "prior"     an imported model whose training latents are not published: the distance is to
+              the prior N(0, I), `latent_outside_prior_distribution` beyond `ood_prior_mahalanobis`
+              (5: keeps all but ~1.5e-5 of the prior's mass and the paper's latents, |z| <= 4.6);
+              no range flag (there is no training range).
+
 Never raises anything but RequestError for a request, and never lets a bad
 request or a broken artifact take the served models down.
 """
@@ -37,7 +47,9 @@ from .fast_path import FastTrajectory
 log = logging.getLogger(__name__)
 
 FLAG_OUTSIDE_DISTRIBUTION = "latent_outside_training_distribution"
+FLAG_OUTSIDE_PRIOR = "latent_outside_prior_distribution"  # the same check, for models with prior latent_stats
 FLAG_OUTSIDE_RANGE = "latent_outside_training_range"
+OUT_OF_DISTRIBUTION_FLAGS = (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR)  # what a planner refuses
 
 
 class RequestError(Exception):
@@ -59,31 +71,41 @@ class Served:
     signature: tuple  # (mtime_ns, size) of model.json and the weights: changes when either is replaced
     latent_mean: np.ndarray
     latent_prec: np.ndarray  # (pseudo-)inverse covariance of the training latents, (L, L)
-    latent_min: np.ndarray
+    latent_min: np.ndarray  # -inf where there is no training range (prior statistics)
     latent_max: np.ndarray
+    latent_source: str = "training"  # what latent_stats describe: "training" or "prior" (module docstring)
     # the same as plain Python lists: one latent (the common query) is cheaper in floats than in numpy
     _scalar: tuple = ()
     fast: FastTrajectory | None = None  # one latent -> reply bytes in one C call; None: Python path only
+
+    @property
+    def far_flag(self) -> str:
+        """The flag of a latent beyond the distance limit: it names the distribution it was measured to."""
+        return FLAG_OUTSIDE_PRIOR if self.latent_source == "prior" else FLAG_OUTSIDE_DISTRIBUTION
 
     @classmethod
     def load(cls, name: str, path: Path) -> "Served":
         signature = _signature(path)
         model = artifact.load(path)
         stats = model.meta.get("latent_stats", {})
+        source = artifact.latent_stats_source(model.meta)
         L = model.latent_dim
         mean = np.asarray(stats.get("mean", [0.0] * L), dtype=np.float64)
         cov = np.asarray(stats.get("cov", np.eye(L).tolist()), dtype=np.float64).reshape(L, L)
         # pinv: a degenerate covariance (e.g. a latent that never varied) still gives finite distances
         prec = np.linalg.pinv(cov) if L else np.zeros((0, 0))
-        lo = np.asarray(stats.get("min", [-np.inf] * L), dtype=np.float64)
-        hi = np.asarray(stats.get("max", [np.inf] * L), dtype=np.float64)
+        ranged = source == "training"  # the prior has no range: its bounds never flag
+        lo = np.asarray(stats.get("min", [-np.inf] * L) if ranged else [-np.inf] * L, dtype=np.float64)
+        hi = np.asarray(stats.get("max", [np.inf] * L) if ranged else [np.inf] * L, dtype=np.float64)
         scalar = (mean.tolist(), prec.tolist(), lo.tolist(), hi.tolist())
         if model.is_trajectory_model and L:
             # decode once now: builds (and, first time on a machine, compiles) the fused decoder, so the
             # first real query is as fast as the rest instead of paying seconds for it
             model.decode(mean[None, :], 2)
-        fast = FastTrajectory.build(name, model, mean, prec, lo, hi) if model.is_trajectory_model and L else None
-        return cls(name, path, model, signature, mean, prec, lo, hi, scalar, fast)
+        far = FLAG_OUTSIDE_PRIOR if source == "prior" else FLAG_OUTSIDE_DISTRIBUTION
+        fast = (FastTrajectory.build(name, model, mean, prec, lo, hi, flags=(far, FLAG_OUTSIDE_RANGE))
+                if model.is_trajectory_model and L else None)
+        return cls(name, path, model, signature, mean, prec, lo, hi, source, scalar, fast)
 
 
 def _signature(path: Path) -> tuple:
@@ -153,6 +175,7 @@ class ModelStore:
 class ServiceConfig:
     default_model: str = "curvvae"
     ood_mahalanobis: float = 3.0  # flag latents farther than this from the training latents
+    ood_prior_mahalanobis: float = 5.0  # ... from N(0, I), for models whose latent_stats are the prior
     max_latents: int = 10000  # per request
     search_cache: int = 256  # latent-search answers kept (searches are deterministic: a hit is exact)
 
@@ -164,6 +187,10 @@ class ModelService:
         # (model name, artifact signature, search config, target) -> TiltLatent; a reloaded artifact
         # has a new signature, so its old answers are never served
         self._searches: dict[tuple, object] = {}
+
+    def ood_limit(self, served: Served) -> float:
+        """The Mahalanobis distance beyond which this model's latents are flagged (module docstring)."""
+        return self.config.ood_prior_mahalanobis if served.latent_source == "prior" else self.config.ood_mahalanobis
 
     def _served(self, name: str) -> Served:
         models = self.store.models
@@ -206,8 +233,8 @@ class ModelService:
         served = self.store.models.get(model_name) if model_name else None
         if served is None or served.fast is None or self.config.max_latents < 1:
             return None
-        out = served.fast(payload, self.config.ood_mahalanobis)
-        return None if out is None else (out[0], FastTrajectory.flag_names(out[1]))
+        out = served.fast(payload, self.ood_limit(served))
+        return None if out is None else (out[0], served.fast.flag_names(out[1]))
 
     def latent_search(self, request: LatentSearchRequest, model_name: str = "") -> LatentSearchReply:
         """Latents for target start tilts (curvvae.latent_search), one answer per target, misses included."""
@@ -272,26 +299,34 @@ class ModelService:
 
     def _flags(self, served: Served, z: np.ndarray, dist: np.ndarray) -> list[list[str]]:
         """Per latent: the warnings it earns (most latents earn none, hence the one-test fast paths)."""
+        limit, far_flag = self.ood_limit(served), served.far_flag
         if len(z) == 1:
             lo, hi = served._scalar[2], served._scalar[3]
-            far = float(dist[0]) > self.config.ood_mahalanobis
+            far = float(dist[0]) > limit
             outside = any(v < a or v > b for v, a, b in zip(z[0].tolist(), lo, hi))
-            return [[f for f, on in ((FLAG_OUTSIDE_DISTRIBUTION, far), (FLAG_OUTSIDE_RANGE, outside)) if on]]
-        far = dist > self.config.ood_mahalanobis
+            return [[f for f, on in ((far_flag, far), (FLAG_OUTSIDE_RANGE, outside)) if on]]
+        far = dist > limit
         outside = ((z < served.latent_min) | (z > served.latent_max)).any(axis=1)
         if not (far.any() or outside.any()):
             return [[] for _ in range(len(z))]
-        return [[f for f, on in ((FLAG_OUTSIDE_DISTRIBUTION, a), (FLAG_OUTSIDE_RANGE, b)) if on]
+        return [[f for f, on in ((far_flag, a), (FLAG_OUTSIDE_RANGE, b)) if on]
                 for a, b in zip(far.tolist(), outside.tolist())]
 
     def info(self, model_name: str = "") -> ModelInfo:
         served = self._served(model_name)
         meta = served.model.meta
         keep = ("family", "setting", "architecture", "normalisation", "pose_names", "pose_kinds", "training",
-                "metrics", "latent_stats", "tilt_latents", "created", "library_version", "weights_sha256")
+                "metrics", "latent_stats", "tilt_latents", "provenance", "created", "library_version",
+                "weights_sha256")
         info = {k: meta[k] for k in keep if k in meta}
         info["data"] = {k: v for k, v in meta.get("data", {}).items() if k != "times"}
         info["path"] = str(served.path)
+        info["source"] = artifact.source_line(meta)
+        info["out_of_distribution"] = {
+            "latent_stats": served.latent_source, "mahalanobis_limit": self.ood_limit(served),
+            "flag": served.far_flag, "range_flag": FLAG_OUTSIDE_RANGE if served.latent_source == "training" else None,
+            "reference": ("the training latents' Gaussian" if served.latent_source == "training"
+                          else "the prior N(0, I) (the training latents are not published)")}
         return ModelInfo(model=served.name, info=info)
 
     def list(self) -> ModelList:
@@ -300,7 +335,8 @@ class ModelService:
             m = s.model
             rows.append({"name": name, "family": m.family, "setting": "trajectory" if m.is_trajectory_model else "pose",
                          "latent_dim": m.latent_dim, "data_dim": m.data_dim,
-                         "default": name == self.config.default_model})
+                         "default": name == self.config.default_model, "source": artifact.source_line(m.meta),
+                         "latent_stats": s.latent_source})
         return ModelList(models=rows)
 
 

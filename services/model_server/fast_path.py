@@ -43,8 +43,11 @@ _FLAGS = ["-O2", "-std=c11", "-ffp-contract=off"]
 
 # what the C parser hard-codes about TrajectoryRequest; build() refuses to run if the message changes
 _REQUEST_FIELDS = ("latents", "model", "n_waypoints", "duration_s", "request_id")
-_FLAG_LISTS = ((), ("latent_outside_training_distribution",), ("latent_outside_training_range",),
-               ("latent_outside_training_distribution", "latent_outside_training_range"))
+
+
+def _flag_lists(far: str, outside: str) -> tuple[tuple[str, ...], ...]:
+    """The reply's flag list for each value of the C flag bits (1: beyond the distance limit, 2: out of range)."""
+    return (), (far,), (outside,), (far, outside)
 
 
 class _Piece(ctypes.Structure):
@@ -96,7 +99,7 @@ class FastTrajectory:
     """
 
     def __init__(self, name: str, model: LatentModel, mean: np.ndarray, prec: np.ndarray, lo: np.ndarray,
-                 hi: np.ndarray, lib, decoder: fused.GridDecoder, metric: np.ndarray):
+                 hi: np.ndarray, flags: tuple[str, str], lib, decoder: fused.GridDecoder, metric: np.ndarray):
         fn_addr, (L, H, D), weights = decoder.kernel()
         self._keep = [decoder, metric]  # what the context points into stays alive with it
         stats = [np.ascontiguousarray(a, dtype=np.float64) for a in (mean, prec, lo, hi)]
@@ -113,7 +116,8 @@ class FastTrajectory:
             "array_keys": _pack("dtype", "<f8", "shape"),
             "data_key": _pack("data"),
         }
-        flag_lists = [_pack([list(f)]) for f in _FLAG_LISTS]
+        self._flag_lists = _flag_lists(*flags)
+        flag_lists = [_pack([list(f)]) for f in self._flag_lists]
         self._keep += list(pieces.values()) + flag_lists
         ctx = _Context(
             decode=fn_addr, wz_t=weights[0], wt=weights[1], b1=weights[2], w2=weights[3], b2=weights[4],
@@ -135,8 +139,13 @@ class FastTrajectory:
         self._local = threading.local()  # one output buffer per callback thread
 
     @classmethod
-    def build(cls, name: str, model: LatentModel, mean, prec, lo, hi) -> "FastTrajectory | None":
-        """The fast path for this model, or None (logged once per model) where it cannot run."""
+    def build(cls, name: str, model: LatentModel, mean, prec, lo, hi, *, flags: tuple[str, str]
+              ) -> "FastTrajectory | None":
+        """The fast path for this model, or None (logged once per model) where it cannot run.
+
+        flags: the model's names for (beyond the distance limit, outside the range), as the Python path
+        writes them (services.model_server.core: they depend on the model's latent statistics).
+        """
         why = None
         lib = _LIB.get()
         if sys.byteorder != "little":
@@ -152,10 +161,13 @@ class FastTrajectory:
         if why is not None:
             log.info("model %r: one-latent queries take the Python path (%s)", name, why)
             return None
-        return cls(name, model, mean, prec, lo, hi, lib, *grid)
+        return cls(name, model, mean, prec, lo, hi, tuple(flags), lib, *grid)
 
     def __call__(self, payload: bytes, ood: float) -> tuple[bytearray, int] | None:
-        """(reply bytes, flag bits: 1 outside the distribution, 2 outside the range), or None: use the Python path."""
+        """(reply bytes, flag bits: 1 outside the distribution, 2 outside the range), or None: use the Python path.
+
+        ood: this model's distance limit (`ModelService.ood_limit`), so both paths flag alike.
+        """
         if type(payload) is not bytes:
             return None
         local = self._local
@@ -169,6 +181,5 @@ class FastTrajectory:
         n = self._fn(self._ctx_addr, payload, len(payload), ood, local.addr, self._cap, local.flags_addr)
         return (buf[:n], local.flags.value) if n else None
 
-    @staticmethod
-    def flag_names(bits: int) -> tuple[str, ...]:
-        return _FLAG_LISTS[bits]
+    def flag_names(self, bits: int) -> tuple[str, ...]:
+        return self._flag_lists[bits]

@@ -43,6 +43,7 @@ def _run(argv: Sequence[str] | None) -> int:
         raise StartupError(f"no model to serve in {settings.models_dir} ({problems})")
     service = ModelService(store, ServiceConfig(default_model=settings.default_model,
                                                 ood_mahalanobis=settings.ood_mahalanobis,
+                                                ood_prior_mahalanobis=settings.ood_prior_mahalanobis,
                                                 max_latents=settings.max_latents))
     with Service(settings) as svc:
         metrics = ModelServerMetrics(svc.metrics.registry)

@@ -28,7 +28,7 @@ from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.latent import parse_latent_command
 from curvvae_proto.messages import (ControllerState, ErrorReply, JointTrajectory, LatentCommand, PlanReply,
                                     RobotState, TrajectoryReply, TrajectoryRequest)
-from services.model_server.core import FLAG_OUTSIDE_DISTRIBUTION
+from services.model_server.core import FLAG_OUTSIDE_PRIOR, OUT_OF_DISTRIBUTION_FLAGS
 from services.runtime.session import reply_error, undeclare_all
 
 from .config import PlannerSettings
@@ -212,12 +212,10 @@ class PlannerAdapter:
                                             f"{self.settings.state_timeout_s:g} s (is the robot up?)")
         reply = self._trajectory(command)
         flags = reply.flags[0]
-        if FLAG_OUTSIDE_DISTRIBUTION in flags and not self.settings.allow_out_of_distribution:
-            raise Refused("latent_out_of_distribution",
-                          f"latent {command.latent.tolist()} refused: {reply.latent_mahalanobis[0]:.1f} Mahalanobis "
-                          f"units from model {reply.model!r}'s training latents (flags: {', '.join(flags)}); "
-                          "set allow_out_of_distribution to execute such latents",
-                          mahalanobis=float(reply.latent_mahalanobis[0]), flags=flags)
+        if not self.settings.allow_out_of_distribution:
+            refused = out_of_distribution(command, reply)
+            if refused is not None:
+                raise refused
         try:
             plan = self.planner.plan(reply.poses[0], reply.t_s, state.q_rad)
         except PlanError as e:
@@ -257,6 +255,29 @@ class PlannerAdapter:
                                                f"server: {err.message}")
         raise Refused("model_server_unavailable", f"latent refused: no model server answered on {key} within "
                                                   f"{self.settings.model_timeout_s:g} s")
+
+
+def out_of_distribution(command: LatentCommand, reply: TrajectoryReply) -> Refused | None:
+    """The refusal of a latent the model server flagged as out of distribution, worded for what it measured to.
+
+    The flag names the distribution (services.model_server.core): the model's training latents
+    (limit `ood_mahalanobis`), or the prior N(0, I) of a model whose training latents are not
+    published (limit `ood_prior_mahalanobis`).
+    """
+    flags = reply.flags[0]
+    if not any(f in flags for f in OUT_OF_DISTRIBUTION_FLAGS):
+        return None
+    if FLAG_OUTSIDE_PRIOR in flags:
+        where = f"the prior N(0, I) of model {reply.model!r}, whose training latents are not published"
+        limit = "ood_prior_mahalanobis"
+    else:
+        where, limit = f"model {reply.model!r}'s training latents", "ood_mahalanobis"
+    distance = float(reply.latent_mahalanobis[0])
+    return Refused("latent_out_of_distribution",
+                   f"latent {command.latent.tolist()} refused: {distance:.1f} Mahalanobis units from {where}, "
+                   f"beyond the model server's limit {limit} (flags: {', '.join(flags)}); "
+                   "set allow_out_of_distribution to execute such latents",
+                   mahalanobis=distance, flags=flags, limit=limit)
 
 
 def _encoding(encoding) -> str | None:

@@ -126,6 +126,10 @@ def _rep(name, **changes):
     return name, changes
 
 
+_ENTRY = {"name": "m", "family": "pca", "setting": "pose", "latent_dim": 2, "data_dim": 7, "default": True,
+          "source": "trained on 3 demonstrations", "latent_stats": "training"}
+
+
 INVALID = [
     # TrajectoryRequest
     (*_rep("trajectory_request", latents=[[0.0, math.inf]]), "latents: expected a finite number, got inf at [0][1]"),
@@ -169,11 +173,13 @@ INVALID = [
     (*_rep("model_info", info={"a": 2**64}), "info: expected an integer that fits 64 bits"),
     (*_rep("model_info", info={"a": _nested_lists(16)}), "info: expected nesting of at most 16 levels"),
     # ModelList
-    (*_rep("model_list", models=[{"name": "m", "family": "pca"}]), "models: missing key(s) 'setting', 'latent_dim', 'data_dim', 'default' at [0]"),
-    (*_rep("model_list", models=[{"name": "m", "family": "pca", "setting": "pose", "latent_dim": 0, "data_dim": 7, "default": True}]), "models: expected an integer in 1..64, got 0 at [0]['latent_dim']"),
-    (*_rep("model_list", models=[{"name": "m", "family": "pca", "setting": "pose", "latent_dim": 2, "data_dim": 7, "default": 1}]), "models: expected a bool, got int 1 at [0]['default']"),
-    (*_rep("model_list", models=[{"name": n, "family": "pca", "setting": "pose", "latent_dim": 2, "data_dim": 7, "default": False} for n in "aa"]), "models: duplicate model name 'a' at [1]['name']"),
-    (*_rep("model_list", models=[{"name": n, "family": "pca", "setting": "pose", "latent_dim": 2, "data_dim": 7, "default": True} for n in "ab"]), "models: expected at most one default model, got 2 at [1]['default']"),
+    (*_rep("model_list", models=[{"name": "m", "family": "pca"}]), "models: missing key(s) 'setting', 'latent_dim', 'data_dim', 'default', 'source', 'latent_stats' at [0]"),
+    (*_rep("model_list", models=[{**_ENTRY, "latent_dim": 0}]), "models: expected an integer in 1..64, got 0 at [0]['latent_dim']"),
+    (*_rep("model_list", models=[{**_ENTRY, "default": 1}]), "models: expected a bool, got int 1 at [0]['default']"),
+    (*_rep("model_list", models=[{**_ENTRY, "source": ""}]), "models: expected 1..256 characters, got 0 at [0]['source']"),
+    (*_rep("model_list", models=[{**_ENTRY, "latent_stats": "guessed"}]), "models: expected one of 'training', 'prior', got str 'guessed' at [0]['latent_stats']"),
+    (*_rep("model_list", models=[{**_ENTRY, "name": n, "default": False} for n in "aa"]), "models: duplicate model name 'a' at [1]['name']"),
+    (*_rep("model_list", models=[{**_ENTRY, "name": n, "default": True} for n in "ab"]), "models: expected at most one default model, got 2 at [1]['default']"),
     # ErrorReply, Event
     (*_rep("error_reply", code="Bad Request"), "code: expected a string matching"),
     (*_rep("error_reply", message="x" * 4097), "message: expected 0..4096 characters, got 4097"),
@@ -282,6 +288,8 @@ WIRE_INVALID = [
     ("robot_effort", _set("schema_version", 2), "RobotEffort.schema_version: unsupported version int 2"),
     ("robot_effort", _set("schema_version", True), "RobotEffort.schema_version: unsupported version bool True"),
     ("robot_effort", _set("schema_version", "1"), "unsupported version str '1'"),
+    # version 2 entries carry source and latent_stats: a version 1 list is refused, not misread
+    ("model_list", _set("schema_version", 1), "ModelList.schema_version: unsupported version int 1 (this decoder reads 2)"),
     ("robot_effort", lambda w: [w], "RobotEffort: expected a msgpack map, got list"),
     ("robot_effort", _set("tau_nm", bin_array(np.zeros(7))), "RobotEffort.tau_nm: expected a msgpack array of numbers, got dict"),
     ("robot_effort", _set("tau_nm", [0.0] * 65), "RobotEffort.tau_nm: expected at most 64 numbers, got 65"),

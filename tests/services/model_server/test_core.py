@@ -11,8 +11,8 @@ import pytest
 import curvvae
 from curvvae import fork
 from curvvae_proto.messages import LatentSearchReply, LatentSearchRequest, TrajectoryReply, TrajectoryRequest
-from services.model_server.core import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_RANGE, ModelService, ModelStore,
-                                        RequestError, ServiceConfig, start_tilt_deg)
+from services.model_server.core import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
+                                        ModelService, ModelStore, RequestError, ServiceConfig, start_tilt_deg)
 
 DEFAULTS = Path(curvvae.__file__).parent / "default_models"
 
@@ -138,3 +138,58 @@ def test_one_latent_takes_the_scalar_path_with_the_same_answer_as_a_batch(servic
         two = service.trajectory(TrajectoryRequest(latents=np.stack([z, z])))
         assert one.latent_mahalanobis[0] == pytest.approx(two.latent_mahalanobis[0], rel=1e-12)
         assert one.flags[0] == two.flags[0] == two.flags[1]
+
+
+# --- out-of-distribution policy per model: training statistics vs the prior -------------------------
+
+
+@pytest.fixture(scope="module")
+def mixed(tmp_path_factory):
+    """A synthetic-trained model (training statistics) beside the authors' imported one (the prior)."""
+    root = tmp_path_factory.mktemp("mixed")
+    for name in ("curvvae", "banana-authors"):
+        shutil.copytree(DEFAULTS / name, root / name)
+    store = ModelStore(root)
+    store.reload()
+    return ModelService(store, ServiceConfig(default_model="curvvae"))
+
+
+PAPER_LATENTS = [(0.0, -1.2, 0.1), (0.0, -2.3, -1.5), (0.0, -3.4, -3.1)]
+
+
+def test_a_prior_model_keeps_the_papers_latents_and_flags_far_ones_against_n01(mixed):
+    s = mixed.store.models["banana-authors"]
+    assert s.latent_source == "prior" and s.far_flag == FLAG_OUTSIDE_PRIOR
+    assert mixed.ood_limit(s) == mixed.config.ood_prior_mahalanobis == 5.0
+    near = np.array(PAPER_LATENTS + [(0.0, 0.0, 0.0), (2.5, -2.5, 2.5)])  # |z| up to 4.6
+    far = np.array([(10.0, 0.0, 0.0), (0.0, 0.0, 6.0), (-3.0, 3.0, -3.0)])  # |z| 10, 6, 5.2
+    for batch in (near, far, np.concatenate([near, far])):
+        reply = mixed.trajectory(TrajectoryRequest(latents=batch), "banana-authors")
+        assert np.allclose(reply.latent_mahalanobis, np.linalg.norm(batch, axis=1), rtol=1e-12)
+        assert reply.flags == [[FLAG_OUTSIDE_PRIOR] if np.linalg.norm(z) > 5.0 else [] for z in batch]
+        for z in batch:  # the one-latent path agrees
+            one = mixed.trajectory(TrajectoryRequest(latents=z[None]), "banana-authors")
+            assert one.flags[0] == ([FLAG_OUTSIDE_PRIOR] if np.linalg.norm(z) > 5.0 else [])
+    # the synthetic model's policy is unchanged: training statistics, limit 3 and the range flag
+    c = mixed.store.models["curvvae"]
+    assert c.latent_source == "training" and mixed.ood_limit(c) == 3.0
+    reply = mixed.trajectory(TrajectoryRequest(latents=(c.latent_max + 10.0)[None]), "curvvae")
+    assert reply.flags == [[FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_RANGE]]
+
+
+def test_info_and_list_show_provenance_and_latent_statistics(mixed):
+    from curvvae import artifact
+    from curvvae_proto.messages import LATENT_STATS_SOURCES, ModelInfo, ModelList
+
+    assert LATENT_STATS_SOURCES == artifact.LATENT_STATS_SOURCES  # one vocabulary on disk and on the wire
+    info = ModelInfo.decode(mixed.info("banana-authors").encode()).info
+    assert info["provenance"]["source"]["repository"] == "travers-rhodes/IROS2022CurvVAE"
+    assert info["provenance"]["licence"]["name"] == "MIT" and info["latent_stats"]["source"] == "prior"
+    assert info["out_of_distribution"] == {
+        "latent_stats": "prior", "mahalanobis_limit": 5.0, "flag": FLAG_OUTSIDE_PRIOR, "range_flag": None,
+        "reference": "the prior N(0, I) (the training latents are not published)"}
+    assert mixed.info("curvvae").info["out_of_distribution"]["range_flag"] == FLAG_OUTSIDE_RANGE
+    rows = {r["name"]: r for r in ModelList.decode(mixed.list().encode()).models}
+    assert rows["banana-authors"]["latent_stats"] == "prior" and rows["curvvae"]["latent_stats"] == "training"
+    assert rows["banana-authors"]["source"] == "imported from travers-rhodes/IROS2022CurvVAE@f45f8f28d974 (MIT)"
+    assert rows["curvvae"]["source"].startswith("trained on 151 demonstrations")

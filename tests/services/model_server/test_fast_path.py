@@ -21,8 +21,8 @@ from hypothesis import strategies as st
 
 import curvvae
 from curvvae_proto.messages import TrajectoryRequest, _fast_trajectory_request
-from services.model_server.core import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_RANGE, ModelService, ModelStore,
-                                        ServiceConfig)
+from services.model_server.core import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
+                                        ModelService, ModelStore, ServiceConfig)
 from services.model_server.fast_path import FastTrajectory
 from tests.proto.msgpack_forms import pack_any
 
@@ -33,7 +33,7 @@ SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[Heal
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
     root = tmp_path_factory.mktemp("models")
-    for name in ("curvvae", "betavae", "pca"):
+    for name in ("curvvae", "betavae", "pca", "banana-authors"):  # banana-authors: prior latent statistics
         shutil.copytree(DEFAULTS / name, root / name)
     store = ModelStore(root)
     store.reload()
@@ -57,7 +57,7 @@ def check_agrees(service: ModelService, data: bytes, model: str = "curvvae") -> 
 
 def test_the_common_request_takes_the_fast_path_with_the_python_bytes(service):
     mean = service.store.models["curvvae"].latent_mean
-    for model in ("curvvae", "betavae"):
+    for model in ("curvvae", "betavae", "banana-authors"):
         for req in (TrajectoryRequest(latents=np.array([[0.0, -1.2, 0.1]])),  # the bench's query
                     TrajectoryRequest(latents=mean[None], model="curvvae", n_waypoints=4096, duration_s=1e-3,
                                       request_id="r" * 128),
@@ -71,6 +71,29 @@ def test_flags_come_back_with_the_reply(service):
     _, flags = service.trajectory_bytes(data, "curvvae")
     assert flags == (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_RANGE)
     assert check_agrees(service, data)
+
+
+def test_a_prior_statistics_model_gets_its_own_limit_and_flag_on_both_paths(service):
+    """banana-authors: distance to N(0, I), limit ood_prior_mahalanobis (5), no range flag; same bytes."""
+    assert service.store.models["banana-authors"].fast is not None
+    rng = np.random.default_rng(7)
+    limit = service.config.ood_prior_mahalanobis
+    seen = set()
+    for r in (0.0, 1.2, 3.5, 4.6, limit - 1e-9, limit + 1e-9, 6.0, 10.0):
+        for u in rng.normal(size=(4, 3)):
+            z = r * u / np.linalg.norm(u)
+            data = TrajectoryRequest(latents=z[None], request_id=f"r{r}").encode()
+            assert check_agrees(service, data, "banana-authors")
+            flags = service.trajectory_bytes(data, "banana-authors")[1]
+            assert flags == ((FLAG_OUTSIDE_PRIOR,) if np.linalg.norm(z) > limit else ()), (z, flags)
+            seen.add(flags)
+    assert seen == {(), (FLAG_OUTSIDE_PRIOR,)}
+    # a different limit reaches the C path too
+    strict = ModelService(service.store, ServiceConfig(ood_prior_mahalanobis=1.0))
+    data = TrajectoryRequest(latents=np.array([[0.0, -1.2, 0.1]])).encode()
+    assert strict.trajectory_bytes(data, "banana-authors")[1] == (FLAG_OUTSIDE_PRIOR,)
+    assert bytes(strict.trajectory_bytes(data, "banana-authors")[0]) == strict.trajectory(
+        TrajectoryRequest.decode(data), "banana-authors").encode()
 
 
 @pytest.mark.parametrize("fields", [
@@ -166,4 +189,5 @@ def test_duplicate_keys_are_declined(service):
 
 def test_build_declines_without_a_fused_decoder(service):
     s = service.store.models["pca"]
-    assert FastTrajectory.build("pca", s.model, s.latent_mean, s.latent_prec, s.latent_min, s.latent_max) is None
+    assert FastTrajectory.build("pca", s.model, s.latent_mean, s.latent_prec, s.latent_min, s.latent_max,
+                                flags=(FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_RANGE)) is None

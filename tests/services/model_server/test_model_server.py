@@ -41,7 +41,7 @@ class Server:
 
 def _copy_defaults(root: Path) -> Path:
     out = root / "models"
-    for name in ("curvvae", "betavae", "pca"):
+    for name in ("curvvae", "betavae", "pca", "banana-authors"):
         shutil.copytree(DEFAULTS / name, out / name)
     return out
 
@@ -130,6 +130,11 @@ def test_serves_metric_trajectories_for_one_latent_and_for_a_batch(client):
     far = TrajectoryReply.decode(_ok(client, KEYS.model_trajectory("curvvae"),
                                      TrajectoryRequest(latents=np.array([[40.0, 0.0, 0.0]])).encode()))
     assert "latent_outside_training_distribution" in far.flags[0]
+    # the authors' model has prior latent statistics: the paper's farthest latent passes, |z| = 6 is flagged
+    for z, flags in (((0.0, -3.4, -3.1), []), ((0.0, 0.0, 6.0), ["latent_outside_prior_distribution"])):
+        reply = TrajectoryReply.decode(_ok(client, KEYS.model_trajectory("banana-authors"),
+                                           TrajectoryRequest(latents=np.array([z])).encode()))
+        assert reply.flags == [flags] and reply.latent_mahalanobis[0] == pytest.approx(np.linalg.norm(z))
 
 
 @pytest.mark.parametrize("payload,code,words", [
@@ -173,8 +178,13 @@ def test_a_bad_latent_search_gets_a_clear_error(client):
 
 def test_info_and_list_describe_the_served_models(client):
     listed = ModelList.decode(_ok(client, KEYS.model_list)).models
-    assert {m["name"] for m in listed} == {"curvvae", "betavae", "pca"}
+    assert {m["name"] for m in listed} == {"curvvae", "betavae", "pca", "banana-authors"}
     assert [m["name"] for m in listed if m["default"]] == ["curvvae"]
+    rows = {m["name"]: m for m in listed}
+    assert rows["banana-authors"]["latent_stats"] == "prior" and "IROS2022CurvVAE" in rows["banana-authors"]["source"]
+    assert rows["pca"]["latent_stats"] == "training" and rows["pca"]["source"].startswith("trained on")
+    provenance = ModelInfo.decode(_ok(client, KEYS.model_info("banana-authors"))).info["provenance"]
+    assert provenance["source"]["sha256"] == provenance["source"]["published_sha256"]
     info = ModelInfo.decode(_ok(client, KEYS.model_info("curvvae"))).info
     assert info["family"] == "curvvae" and info["architecture"]["hidden"] == [1000]
     assert len(info["normalisation"]["mean"]) == 7 and "test_rmse" in info["metrics"]
