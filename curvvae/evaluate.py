@@ -107,3 +107,32 @@ def evaluate(model: LatentModel, demos: DemoSet, split: Split | None = None) -> 
     train, test = split_data(x_norm, split, "train"), split_data(x_norm, split, "test")
     return {"train_rmse": rmse(model, train, times), "test_rmse": rmse(model, test, times) if len(test) else None,
             "n_train": len(train), "n_test": len(test)}
+
+
+def decoder_range(model: LatentModel, radii, directions: int = 256, seed: int = 0, n: int = 64) -> list[dict]:
+    """How the decoder behaves as |z - center| grows along random directions: evidence of its useful range.
+
+    center: the mean of the model's latent statistics (0 for the prior). Per radius, over `directions`
+    seeded random unit directions and every waypoint: the raw (de-normalised, before renormalisation)
+    quaternion's distance from unit length |‖q‖ - 1| (median and 95th percentile; 0 for a decoder that
+    stays on the data it learned from), and the median distance of the decoded start position from
+    the center's (mm).
+    """
+    q = model.quat_slice
+    if q is None or not model.is_trajectory_model:
+        raise ValueError("decoder_range needs a trajectory model with quaternion outputs")
+    stats = model.meta.get("latent_stats") or {}
+    center = np.asarray(stats.get("mean", [0.0] * model.latent_dim), dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(directions, model.latent_dim))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    start0 = model.normaliser.inverse(model.decode_normalised(center[None], n))[0, 0, :3]
+    rows = []
+    for r in radii:
+        raw = model.normaliser.inverse(model.decode_normalised(center + float(r) * u, n))  # (K, n, D)
+        off = np.abs(np.linalg.norm(raw[..., q], axis=-1) - 1.0)
+        start_mm = 1e3 * np.linalg.norm(raw[:, 0, :3] - start0, axis=-1)
+        rows.append({"radius": float(r), "quat_norm_error_median": float(np.median(off)),
+                     "quat_norm_error_p95": float(np.percentile(off, 95)),
+                     "start_offset_mm_median": float(np.median(start_mm))})
+    return rows

@@ -4,20 +4,45 @@
 # CurvVAE + beta-VAE (3000 batches, seed 0) and PCA, then copy the three artifact folders and store
 # in each model.json the latents whose start pose tilts the prongs 30, 45 and 60 deg off vertical
 # (tilt_latents; what the robot demo executes).
-#   --metadata-only: keep the shipped weights and only redo the latent search (seconds, no training)
+#   --metadata-only          keep the shipped weights and only redo the latent search (seconds, no training)
+#   --authors CHECKPOINT     also re-import banana-authors (the paper authors' CurvVAE, curvvae import
+#                            authors) from CHECKPOINT, with the LICENSE.txt next to it; or set
+#                            CURVVAE_AUTHORS_CHECKPOINT. Without it the shipped banana-authors is left as it is.
+#   --authors-only           with --authors: only that import (no training, no latent search)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=runs/default-models
-if [ "${1:-}" != "--metadata-only" ]; then
-    .venv/bin/curvvae pipeline --out "$out" --subjects 12 --data-seed 0 --seed 0 --batches 3000 --quiet
+metadata_only=0 authors_only=0
+authors="${CURVVAE_AUTHORS_CHECKPOINT:-}"
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --metadata-only) metadata_only=1 ;;
+        --authors) authors="${2:?--authors needs the checkpoint path}"; shift ;;
+        --authors-only) authors_only=1 ;;
+        *) echo "error: unknown option $1" >&2; exit 2 ;;
+    esac
+    shift
+done
+if [ "$authors_only" = 1 ] && [ -z "$authors" ]; then
+    echo "error: --authors-only needs --authors CHECKPOINT (or CURVVAE_AUTHORS_CHECKPOINT)" >&2
+    exit 2
+fi
+if [ "$authors_only" = 0 ]; then
+    if [ "$metadata_only" = 0 ]; then
+        .venv/bin/curvvae pipeline --out "$out" --subjects 12 --data-seed 0 --seed 0 --batches 3000 --quiet
+        for m in curvvae betavae pca; do
+            rm -rf "curvvae/default_models/$m"
+            mkdir -p curvvae/default_models
+            cp -r "$out/models/$m" "curvvae/default_models/$m"
+        done
+    fi
     for m in curvvae betavae pca; do
-        rm -rf "curvvae/default_models/$m"
-        mkdir -p curvvae/default_models
-        cp -r "$out/models/$m" "curvvae/default_models/$m"
+        # exits non-zero (and stores nothing) if a tilt cannot be reached: then the script fails here
+        .venv/bin/curvvae latent-search "curvvae/default_models/$m" --tilt 30 45 60 --store
     done
 fi
-for m in curvvae betavae pca; do
-    # exits non-zero (and stores nothing) if a tilt cannot be reached: then the script fails here
-    .venv/bin/curvvae latent-search "curvvae/default_models/$m" --tilt 30 45 60 --store
-done
+if [ -n "$authors" ]; then
+    # checked before anything is written; the artifact is replaced whole (a fresh model.json)
+    .venv/bin/curvvae import authors "$authors" -o curvvae/default_models/banana-authors
+fi
 echo "default models written to curvvae/default_models/"

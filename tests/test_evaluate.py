@@ -82,3 +82,19 @@ def test_evaluate_without_a_split_treats_everything_as_test(tiny_fits, small_dem
 def test_evaluate_refuses_data_of_another_layout(tiny_fits, make_demos):
     with pytest.raises(DataError, match="D=7"):
         evaluate(tiny_fits["pca", "trajectory"].model, make_demos(("position",) * 3))
+
+
+def test_decoder_range_measures_how_far_the_decoder_leaves_unit_quaternions():
+    from pathlib import Path
+
+    import curvvae
+    from curvvae import artifact
+    from curvvae.evaluate import decoder_range
+
+    m = artifact.load(Path(curvvae.__file__).parent / "default_models" / "banana-authors")
+    rows = decoder_range(m, [0, 3, 10], directions=32)
+    assert [r["radius"] for r in rows] == [0.0, 3.0, 10.0] and rows[0]["start_offset_mm_median"] == 0.0
+    err = [r["quat_norm_error_median"] for r in rows]
+    assert err[0] < 0.01 and err[2] > 5 * err[1]  # near unit length inside the prior's mass, far off at |z| = 10
+    assert all(r["quat_norm_error_p95"] >= r["quat_norm_error_median"] for r in rows)
+    assert rows == decoder_range(m, [0, 3, 10], directions=32)  # seeded
