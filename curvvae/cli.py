@@ -291,7 +291,8 @@ def run_query(args) -> int:
     print(f"  start  xyz {pos_mm[0].round(1).tolist()} mm, quat (w,x,y,z) {poses[0, 3:7].round(3).tolist()}")
     print(f"  end    xyz {pos_mm[-1].round(1).tolist()} mm, quat (w,x,y,z) {poses[-1, 3:7].round(3).tolist()}")
     print(f"  path length {length:.1f} mm, start tilt {tilt:.1f} deg off vertical, "
-          f"Mahalanobis distance to the training latents {traj.latent_mahalanobis[0]:.2f}")
+          f"Mahalanobis distance {traj.latent_mahalanobis[0]:.2f} (to the model's training latents, or to "
+          "N(0, I) where its latent_stats are the prior)")
     if traj.flags[0]:
         print(f"  warning: {', '.join(traj.flags[0])}")
     if args.json:
