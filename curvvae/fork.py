@@ -1,24 +1,22 @@
 """Fork geometry of decoded poses: the start pose, where the prongs point, and whether they are level.
 
 Frames: the world is the demonstrations' robot-style frame (X forward, Y left,
-Z up, table at Z = 0); the fork frame has +z along the prongs
-(food_dataset.md, step 1). Quantities, all in degrees:
+Z up, table at Z = 0). The fork frame is the dataset's (`curvvae.data.raw`):
++z along the fork's centre line (marker at the handle's end -> tip), the tines
+bent PRONG_BEND_RAD (0.4 rad, 22.9°) off it toward +y, spread along +x.
+Quantities, all in degrees:
 
-  tilt        angle between the prongs (+z of the fork frame) and straight down
-  azimuth     heading of the prongs' horizontal part, atan2(p_y, p_x): the
+  tilt        angle between the tines (PRONGS_FORK) and straight down: the
+              paper's "prongs 30° off vertical"
+  azimuth     heading of the tines' horizontal part, atan2(p_y, p_x): the
               direction the fork leans toward, i.e. the side it approaches from
-  prong line  elevation of the line the prongs spread along above the
-              horizontal; 0 means no prong is lower than the others
+  prong line  elevation of the line the tines spread along (PRONG_LINE_FORK,
+              the fork frame's x) above the horizontal; 0 means no prong is
+              lower than the others
 
-Which fork-frame direction the prongs spread along is not recorded in the
-dataset (the fork frame comes from a motion-capture marker; only its +z is
-tied to the fork). We take the axis that the demonstrators keep level: the
-unit vector u perpendicular to +z minimising the sum over start poses of
-(R u)_z^2, R the fork's orientation (`level_axis`). For a model, the start poses
-are those it decodes from its training latents' Gaussian (`model_prong_axis`).
-On the synthetic data this is the fork frame's (x - y)/sqrt(2) diagonal to
-about a degree; on other data it adapts, and every search or plot can be given
-an explicit axis instead.
+docs/reproduction.md gives the evidence for this reading of the fork frame
+(the authors' notebooks, their start-angle measure, the paper's tilts).
+Searches and plots can be given another prong-line axis.
 
 Pure numpy on top of `LatentModel.decode`; never reads or writes files.
 """
@@ -30,11 +28,9 @@ import math
 import numpy as np
 
 from curvvae.data.geometry import quat_to_matrix
+from curvvae.data.raw import PRONG_BEND_RAD, PRONG_LINE_FORK, PRONGS_FORK, TIP_OFFSET_M
 from curvvae.model import LatentModel
 
-EZ = np.array([0.0, 0.0, 1.0])
-AXIS_SAMPLES = 256  # in-distribution latents decoded to estimate a model's prong line
-AXIS_SEED = 0
 
 
 def start_quats(model: LatentModel, z: np.ndarray) -> np.ndarray:
@@ -53,22 +49,32 @@ def start_poses(model: LatentModel, z: np.ndarray) -> np.ndarray:
 
 
 def prongs(quats: np.ndarray) -> np.ndarray:
-    """(K, 4) -> (K, 3) unit prong directions in the world."""
+    """(K, 4) -> (K, 3) unit directions the tines point along, in the world."""
+    return quat_to_matrix(quats) @ PRONGS_FORK
+
+
+def centre_line(quats: np.ndarray) -> np.ndarray:
+    """(K, 4) -> (K, 3) unit direction of the fork's centre line (handle end -> tip), the fork frame's +z."""
     return quat_to_matrix(quats)[..., :, 2]
 
 
+def off_down_deg(v: np.ndarray) -> np.ndarray:
+    """(..., 3) unit directions -> their angle from straight down, degrees."""
+    return np.degrees(np.arccos(np.clip(-np.asarray(v)[..., 2], -1.0, 1.0)))
+
+
 def tilt_deg(quats: np.ndarray) -> np.ndarray:
-    """(K, 4) -> (K,) angle between the prongs and straight down."""
-    return np.degrees(np.arccos(np.clip(-prongs(quats)[..., 2], -1.0, 1.0)))
+    """(K, 4) -> (K,) angle between the tines and straight down."""
+    return off_down_deg(prongs(quats))
 
 
 def azimuth_deg(quats: np.ndarray) -> np.ndarray:
-    """(K, 4) -> (K,) heading of the prongs' horizontal part in (-180, 180]; arbitrary when tilt is ~0."""
+    """(K, 4) -> (K,) heading of the tines' horizontal part in (-180, 180]; arbitrary when tilt is ~0."""
     p = prongs(quats)
     return np.degrees(np.arctan2(p[..., 1], p[..., 0]))
 
 
-def prong_line_deg(quats: np.ndarray, axis_fork: np.ndarray) -> np.ndarray:
+def prong_line_deg(quats: np.ndarray, axis_fork: np.ndarray = PRONG_LINE_FORK) -> np.ndarray:
     """(K, 4) -> (K,) elevation of the prong line (fork-frame axis_fork) above horizontal, in [-90, 90]."""
     u = quat_to_matrix(quats) @ np.asarray(axis_fork, dtype=np.float64)
     return np.degrees(np.arcsin(np.clip(u[..., 2], -1.0, 1.0)))
@@ -80,35 +86,49 @@ def wrap_deg(a: np.ndarray) -> np.ndarray:
 
 
 def check_axis(axis_fork) -> np.ndarray:
-    """A fork-frame prong-line axis: 3 finite numbers, normalised, perpendicular to the prongs (+z)."""
+    """A fork-frame prong-line axis: 3 finite numbers, normalised, perpendicular to the tines (PRONGS_FORK)."""
     a = np.asarray(axis_fork, dtype=np.float64)
     if a.shape != (3,) or not np.all(np.isfinite(a)):
         raise ValueError(f"prong axis: expected 3 finite numbers (a fork-frame direction), got {axis_fork!r}")
     n = float(np.linalg.norm(a))
-    if n == 0.0 or abs(a[2]) > 1e-6 * n:
-        raise ValueError(f"prong axis: expected a non-zero direction perpendicular to the prongs (+z of the "
-                         f"fork frame, so its z component 0), got {axis_fork!r}")
+    if n == 0.0 or abs(float(a @ PRONGS_FORK)) > 1e-6 * n:
+        raise ValueError(f"prong axis: expected a non-zero direction perpendicular to the tines (fork-frame "
+                         f"{np.round(PRONGS_FORK, 4).tolist()}), got {axis_fork!r}")
     return a / n
 
 
 def level_axis(quats: np.ndarray) -> np.ndarray:
-    """The fork-frame axis perpendicular to the prongs that these orientations hold most level.
+    """The fork-frame axis perpendicular to the tines that these orientations hold most level.
 
-    Least squares: u = (cos a, sin a, 0) minimising sum_i (R_i u)_z^2, the smallest right
-    singular vector of the (K, 2) matrix of R_i[2, 0:2]. Sign fixed so u_x >= 0 (a line has no direction).
+    Least squares: u = cos(a) e1 + sin(a) e2 (e1 = PRONG_LINE_FORK, e2 = PRONGS_FORK x e1, the plane
+    perpendicular to the tines) minimising sum_i (R_i u)_z^2: the smallest right singular vector of the
+    (K, 2) matrix of the two axes' heights. What the demonstrators keep level, for comparing with the
+    fork's geometry (`curvvae analyse fork`). Sign fixed so u . e1 >= 0 (a line has no direction).
     """
     r = quat_to_matrix(quats)
     if r.ndim != 3 or len(r) < 2:
         raise ValueError(f"need at least 2 orientations to find the level axis, got {len(r) if r.ndim == 3 else 1}")
-    _, _, vt = np.linalg.svd(r[:, 2, :2], full_matrices=False)
-    u = np.array([vt[-1, 0], vt[-1, 1], 0.0])
-    if u[0] < 0 or (u[0] == 0 and u[1] < 0):
-        u = -u
-    return u
+    e = np.stack([PRONG_LINE_FORK, np.cross(PRONGS_FORK, PRONG_LINE_FORK)], axis=1)  # (3, 2)
+    _, _, vt = np.linalg.svd(r[:, 2, :] @ e, full_matrices=False)
+    u = e @ vt[-1]
+    return -u if u @ PRONG_LINE_FORK < 0 else u
+
+
+def authors_start_angle_deg(quats: np.ndarray) -> np.ndarray:
+    """(K, 4) -> (K,) the start angle as the paper's authors measured it (shared/data/authors-banana-curvvae).
+
+    q' = (0, 0, 1, 0) q (a half turn about the world's Y), e_x its first static-xyz Euler angle, and
+    angle = PRONG_BEND_RAD - e_x. It equals `tilt_deg` when the prong line is level (e_y = 0) and drifts
+    from it as the fork rolls; kept as their definition, to compare with ours.
+    """
+    r = quat_to_matrix(quats)
+    r = r * np.array([-1.0, 1.0, -1.0])[:, None]  # R' = R_y(pi) R: negate rows x and z
+    e_x = np.arctan2(r[..., 2, 1], r[..., 2, 2])
+    return np.degrees(PRONG_BEND_RAD - e_x)
 
 
 def latent_gaussian(model: LatentModel) -> tuple[np.ndarray, np.ndarray]:
-    """Mean (L,) and covariance (L, L) of the training latents (latent_stats); N(0, I) where absent."""
+    """Mean (L,) and covariance (L, L) of the model's latents (latent_stats); N(0, I) where absent."""
     L = model.latent_dim
     stats = model.meta.get("latent_stats") or {}
     mean = np.asarray(stats.get("mean") or np.zeros(L), dtype=np.float64)
@@ -118,31 +138,30 @@ def latent_gaussian(model: LatentModel) -> tuple[np.ndarray, np.ndarray]:
     return mean, cov
 
 
-def model_prong_axis(model: LatentModel) -> np.ndarray:
-    """The prong line of a model: `level_axis` of the start poses it decodes from its training latents.
-
-    Deterministic: AXIS_SAMPLES seeded draws from N(mean, cov) of the training latents.
-    """
+def latent_draws(model: LatentModel, n: int, seed: int = 0) -> np.ndarray:
+    """(n, L) seeded draws from the Gaussian of the model's latents (`latent_gaussian`)."""
     mean, cov = latent_gaussian(model)
     # eigh, not Cholesky: a singular covariance (a latent the data never moved) still gives samples
     w, v = np.linalg.eigh(cov)
-    draws = np.random.default_rng(AXIS_SEED).standard_normal((AXIS_SAMPLES, model.latent_dim))
-    z = mean + (draws * np.sqrt(np.clip(w, 0.0, None))) @ v.T
-    return level_axis(start_quats(model, z))
+    draws = np.random.default_rng(seed).standard_normal((n, model.latent_dim))
+    return mean + (draws * np.sqrt(np.clip(w, 0.0, None))) @ v.T
 
 
-def fork_glyph(quat: np.ndarray, tip_m: np.ndarray, axis_fork: np.ndarray, *, prong_m: float = 0.03,
-               handle_m: float = 0.12, width_m: float = 0.024, n_prongs: int = 4) -> list[np.ndarray]:
+def fork_glyph(quat: np.ndarray, tip_m: np.ndarray, axis_fork: np.ndarray = PRONG_LINE_FORK, *,
+               prong_m: float = 0.03, handle_m: float = 0.12, width_m: float = 0.024,
+               n_prongs: int = 4) -> list[np.ndarray]:
     """Line segments ((2, 3) arrays, metres, world frame) drawing a fork with its tip at tip_m.
 
-    A handle along -z of the fork frame, a cross bar and n_prongs prongs spread along axis_fork.
+    n_prongs tines along PRONGS_FORK, spread along axis_fork, a cross bar where they meet, and the
+    handle from there toward the handle's end (TIP_OFFSET_M back along the centre line).
     """
     r = quat_to_matrix(quat)
-    z_w = r[:, 2]
+    p_w = r @ PRONGS_FORK
     u_w = r @ check_axis(axis_fork)
     tip = np.asarray(tip_m, dtype=np.float64)
-    base = tip - prong_m * z_w
-    segments = [np.stack([base, base - handle_m * z_w])]
+    base = tip - prong_m * p_w
+    to_end = (tip - TIP_OFFSET_M * r[:, 2]) - base
+    segments = [np.stack([base, base + handle_m * to_end / np.linalg.norm(to_end)])]
     half = 0.5 * width_m
     segments.append(np.stack([base - half * u_w, base + half * u_w]))
     for s in np.linspace(-half, half, n_prongs):

@@ -63,7 +63,7 @@ class SearchConfig:
     level_tol_deg: float = 2.0
     bound: float = 3.0  # the box |z_i| <= bound, latent units (the prior's +-3 sigma, as in the paper)
     reference_latent: tuple[float, ...] | None = None  # None: the training latents' mean
-    prong_axis_fork: tuple[float, float, float] | None = None  # None: the model's level axis (curvvae.fork)
+    prong_axis_fork: tuple[float, float, float] | None = None  # None: the fork's (curvvae.fork.PRONG_LINE_FORK)
     mahalanobis_weight: float = 0.05  # cost of one unit of Mahalanobis distance, in tolerances
     starts: int = 64  # seeded uniform starts in the box
     refine: int = 8  # best starts polished by Levenberg-Marquardt
@@ -249,7 +249,7 @@ def search_tilts(model: LatentModel, tilts_deg, config: SearchConfig | None = No
     ref = mean if cfg.reference_latent is None else np.asarray(cfg.reference_latent, dtype=np.float64)
     if ref.shape != (L,):
         raise LatentSearchError(f"reference_latent: expected {L} numbers for this model, got {len(ref)}")
-    axis = fork.model_prong_axis(model) if cfg.prong_axis_fork is None else np.asarray(cfg.prong_axis_fork)
+    axis = fork.PRONG_LINE_FORK if cfg.prong_axis_fork is None else np.asarray(cfg.prong_axis_fork)
     q_ref = fork.start_quats(model, ref[None])
     ref_tilt = float(fork.tilt_deg(q_ref)[0])
     ref_az = float(fork.azimuth_deg(q_ref)[0])

@@ -41,7 +41,7 @@ def default_clean(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def small_demos(small_clean) -> DemoSet:
-    """42 cleaned fork demonstrations x 64 samples x 7 (xyz + quaternion), metric units."""
+    """38 cleaned fork demonstrations x 64 samples x 7 (xyz + quaternion), metric units."""
     return small_clean.demos
 
 

@@ -51,9 +51,11 @@ def test_fused_and_autograd_first_batch_losses_agree(small_demos, pose):
     assert b.fused and not a.fused
     for k in ("recon", "kl"):
         assert b.curve[k][0] == pytest.approx(a.curve[k][0], rel=1e-5), k
-    # Two float32 finite differences with steps of ~1e-3: each path is within 1e-3 of the float64
-    # value (tests/models/test_fused.py), so they are within 2e-3 of each other.
-    assert b.curve["curvature"][0] == pytest.approx(a.curve["curvature"][0], rel=2e-3)
+    # Two float32 finite differences with steps of ~1e-3 of the same draws. On unit-scale data each is
+    # within 1e-3 of the float64 value (tests/models/test_fused.py pins that); on these demonstrations,
+    # whose normalised quaternion components spread up to 2.4, one float32 estimate was measured up to
+    # 3.6e-3 from float64 (5 draws at this model's initial weights), so the two paths differ by up to ~5e-3.
+    assert b.curve["curvature"][0] == pytest.approx(a.curve["curvature"][0], rel=5e-3)
 
 
 def test_the_pose_setting_trains(small_demos):

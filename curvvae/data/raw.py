@@ -46,8 +46,15 @@ _POS = slice(7, 10)
 _EULER = slice(10, 13)
 
 # Step 1 constants (food_dataset.md).
-TIP_OFFSET_M = 0.274  # fork tip along the marker frame's +z
-MARKER_TO_FORK_QUAT = np.array([0.5, 0.5, -0.5, 0.5])  # right-multiplied: fork +z runs along the prongs
+TIP_OFFSET_M = 0.274  # fork tip along the fork frame's +z
+MARKER_TO_FORK_QUAT = np.array([0.5, 0.5, -0.5, 0.5])  # right-multiplied: the fork frame (below)
+# The fork frame: +z is the fork's centre line, from the marker at the handle's end to the tip; +x points
+# across the fork, along the line the tines spread on (the authors' cleaning notebook: "X horizontally to
+# the fork's left"); the tines are bent PRONG_BEND_RAD off the centre line toward +y (their angle notebook:
+# "the fork tips are (negative) 0.4 radians off of the fork centerline"). docs/reproduction.md has the evidence.
+PRONG_BEND_RAD = 0.4
+PRONGS_FORK = np.array([0.0, math.sin(PRONG_BEND_RAD), math.cos(PRONG_BEND_RAD)])  # where the tines point
+PRONG_LINE_FORK = np.array([1.0, 0.0, 0.0])  # the line the tines spread along
 Y_UP_TO_Z_UP_QUAT = np.array([math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0])  # +90 deg about X: +Y -> +Z
 # Hemisphere for the fork quaternion: the real clean data's mean orientation (robot-style frame).
 REFERENCE_FORK_QUAT = np.array([-0.049, 0.373, -0.894, -0.019])

@@ -7,22 +7,30 @@ Y left, Z up, table at Z = 0) as a fork-tip pose plus an axial force, then
 converted back to the raw marker / Y-up / ZYX-Euler representation with
 `raw.tip_pose_to_marker`, so `raw` + `clean` recover it.
 
-A recording: still start, lift to a comfortable pose, approach along a
-direction that follows the fork's tilt, food contact, table impact (F_z
-spike), scoop/tilt, lift and travel to a mouth, hold, partial return.
+A recording: still start, lift to a comfortable pose, approach to just
+above the slice, a slow push through it along a direction between the
+vertical and the tines, table impact (F_z spike), a scoop that tips the tines
+further from vertical while the fork lifts and slides toward the mouth's side,
+travel to the mouth, hold, partial return.
 
-Style: a 3-vector s in [-1, 1]^3 (subject habit + per-trial variation):
-  s[0] rotation of the fork about the vertical      (yaw  = 40 deg * s0)
-  s[1] tilt toward/away (handle toward the person)  (a    = 42 deg + 25 deg * s1)
-  s[2] tilt left/right                              (b    = 25 deg * s2)
-so the prongs start 17..70 deg off vertical; the approach direction, scoop
-angle and drag depend nonlinearly on the tilt (see `_style_pose`).
+The fork is the dataset's (`raw`: centre line +z, tines bent 0.4 rad toward
++y). Style: a 3-vector s in [-1, 1]^3 (subject habit + per-trial variation)
+turning the real data's mean start orientation (REFERENCE_FORK_QUAT: centre
+line 6 deg off vertical, tines 24 deg off it):
+  s[0] rotation of the fork about the vertical              (25 deg * s0)
+  s[1] handle toward/away: about the horizontal axis across (10 deg * s1)
+       the tines' heading, so the tines tilt 14..34 deg
+  s[2] handle left/right: about the tines' heading          (9 deg * s2)
+The approach direction, skewer, scoop angle and drag depend nonlinearly on the
+tilt (see `_style_pose`). Sizes and timing follow the authors' CurvVAE of the
+real data (docs/reproduction.md compares the two).
 
 Planted cases, one per attempt, named by the cleaning step that should drop
 them (clean.REASON_*): a left-to-right subject, re-acquisition dips starting
 below 5 cm, complicated (hesitating / re-stabbing) attempts, attempts without
 a detectable impact (sensor dropout or a < 10-sample tap) and orientation
-outliers (fork turned 135-180 deg about its prongs). `truth.json` records all of it.
+outliers (fork turned 135-180 deg in the hand, about its centre line). `truth.json`
+records all of it.
 
 Deterministic for a given seed. Never touches anything outside out_dir.
 """
@@ -48,24 +56,18 @@ from .clean import (
 )
 from .demos import DataError
 from .geometry import quat_from_axis_angle, quat_multiply, quat_normalize, quat_slerp, rotate
-from .raw import REFERENCE_FORK_QUAT, tip_pose_to_marker, write_recording
+from .raw import PRONGS_FORK, REFERENCE_FORK_QUAT, tip_pose_to_marker, write_recording
 
 TRUTH_FORMAT = "curvvae.synth-truth/1"
 _DEG = math.pi / 180.0
 _EZ = np.array([0.0, 0.0, 1.0])
 
 
-def _prongs_down(q_ref: np.ndarray) -> np.ndarray:
-    """q_ref turned by the smallest rotation that makes its prongs (+z) point straight down."""
-    q_ref = quat_normalize(q_ref)
-    p = rotate(q_ref, _EZ)
-    axis = np.cross(p, -_EZ)
-    angle = math.acos(float(np.clip(-p[2], -1.0, 1.0)))
-    return quat_multiply(quat_from_axis_angle(axis, angle), q_ref)
-
-
-# Zero-style orientation: the real data's mean heading, prongs vertical; styles tilt it.
-Q_PRONGS_DOWN = _prongs_down(REFERENCE_FORK_QUAT)
+# Zero-style orientation: the real data's mean; styles turn it.
+Q_MEAN = quat_normalize(REFERENCE_FORK_QUAT)
+_TINES0 = rotate(Q_MEAN, PRONGS_FORK)
+_HEADING0 = np.array([_TINES0[0], _TINES0[1], 0.0]) / math.hypot(_TINES0[0], _TINES0[1])  # where they lean
+_ACROSS0 = np.cross(_EZ, _HEADING0)  # horizontal, across that heading: turning about it tilts the tines
 
 
 @dataclass(frozen=True)
@@ -121,6 +123,7 @@ class _Plan:
     contacts: list[_Contact] = field(default_factory=list)
     attempts: list[dict] = field(default_factory=list)
     mouth_s: float = math.inf  # the slice is eaten here
+    lift_quat: np.ndarray | None = None  # where the last attempt's scoop turns the fork as it lifts
 
     @property
     def now(self) -> float:
@@ -147,49 +150,71 @@ class _Plan:
         return pos, quat_slerp(q[k], q[k + 1], blend)
 
 
+def _min_jerk_time(fraction: float) -> float:
+    """The time fraction at which a minimum-jerk move has covered `fraction` of its way (bisection)."""
+    lo, hi = 0.0, 1.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if mid ** 3 * (10.0 - 15.0 * mid + 6.0 * mid * mid) < fraction:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
 def _style_pose(style: np.ndarray, side: float) -> dict:
     """Start orientation and the nonlinear couplings of one style vector."""
     s0, s1, s2 = style
-    yaw = side * 40.0 * _DEG * s0
-    tilt_fwd = (42.0 + 25.0 * s1) * _DEG
-    tilt_side = side * 25.0 * _DEG * s2
-    q = quat_multiply(quat_from_axis_angle([0, 0, 1], yaw),
-                      quat_multiply(quat_from_axis_angle([0, 1, 0], -tilt_fwd),
-                                    quat_multiply(quat_from_axis_angle([1, 0, 0], tilt_side), Q_PRONGS_DOWN)))
-    prong = rotate(q, _EZ)
-    tilt = math.acos(float(np.clip(-prong[2], -1, 1)))
-    # The hand skewers partly along the prongs: steeper forks come straight down, tilted ones slide in.
-    w = 0.25 + 0.5 * math.sin(tilt)
-    approach = (1 - w) * -_EZ + w * prong
+    yaw = side * 50.0 * _DEG * s0
+    tip_away = (13.0 * s1 + 21.0 * max(s1, 0.0) ** 2) * _DEG  # a long tail of steep tilts
+    tip_side = side * 12.0 * _DEG * s2
+    q = quat_multiply(quat_from_axis_angle(_EZ, yaw),
+                      quat_multiply(quat_from_axis_angle(_ACROSS0, -tip_away),
+                                    quat_multiply(quat_from_axis_angle(_HEADING0, tip_side), Q_MEAN)))
+    tines = rotate(q, PRONGS_FORK)
+    tilt = math.acos(float(np.clip(-tines[2], -1, 1)))
+    heading = np.array([tines[0], tines[1], 0.0])
+    heading /= max(np.linalg.norm(heading), 1e-9)
+    across = np.cross(_EZ, heading)  # turning about +across brings the tines toward vertical
+    # The hand pushes partly along the tines: the more they lean, the more the push follows them.
+    w = 0.15 + 0.5 * math.sin(tilt)
+    approach = (1 - w) * -_EZ + w * tines
     approach /= np.linalg.norm(approach)
-    horiz = np.array([prong[0], prong[1], 0.0])
-    horiz /= max(np.linalg.norm(horiz), 1e-9)
-    # Scoop: a near-vertical fork is rotated more to get under the slice.
-    scoop_rad = (10.0 + 18.0 * math.cos(tilt) ** 2) * _DEG
-    scoop_axis = np.cross(horiz, _EZ)  # tips the prongs further from vertical
-    q_scoop = quat_multiply(quat_from_axis_angle(-scoop_axis, scoop_rad), q)
-    drag_m = 0.005 + 0.008 * math.cos(tilt_side) * (1.0 + 0.3 * s0 * s1)
-    # People drag sideways more the more they have turned or tipped the fork sideways.
-    drag_dir = rotate(quat_from_axis_angle(_EZ, yaw + 1.2 * tilt_side), horiz)
-    return {"q": q, "prong": prong, "tilt_rad": tilt, "approach": approach, "drag_dir": drag_dir,
-            "q_scoop": q_scoop, "drag_m": drag_m}
+    # Pushing in straightens the fork a little; the scoop then tips the tines further from vertical,
+    # more so when they started steep, and goes on turning as the fork lifts.
+    q_bottom = quat_multiply(quat_from_axis_angle(across, (3.0 + 4.0 * math.cos(tilt)) * _DEG), q)
+    scoop_rad = (24.0 + 16.0 * math.cos(tilt) ** 2) * _DEG
+    q_scoop = quat_multiply(quat_from_axis_angle(-across, 0.55 * scoop_rad), q_bottom)
+    q_lift = quat_multiply(quat_from_axis_angle(-across, 1.3 * scoop_rad), q_bottom)
+    drag_m = 0.005 + 0.003 * math.cos(tip_side) * (1.0 + 0.3 * s0 * s1)
+    # People drag between the way the tines lean and the mouth's side, further round the more they
+    # tipped the fork sideways.
+    toward = heading + np.array([0.0, side, 0.0])
+    drag_dir = rotate(quat_from_axis_angle(_EZ, 1.2 * tip_side), toward / np.linalg.norm(toward))
+    return {"q": q, "tines": tines, "tilt_rad": tilt, "approach": approach, "drag_dir": drag_dir,
+            "q_bottom": q_bottom, "q_scoop": q_scoop, "q_lift": q_lift, "drag_m": drag_m}
 
 
 def _attempt(plan: _Plan, rng: np.random.Generator, subj: _Subject, style: np.ndarray, food_xy: np.ndarray,
              start_z: float, defect: str | None, reason: str | None, cfg: SynthConfig) -> dict:
-    """Append one attempt (move to its start peak ... end of scoop); returns its truth entry (end filled later)."""
+    """Append one attempt (move to its start peak ... end of scoop); returns its truth entry (end filled later).
+
+    Leaves the orientation the fork turns to as it lifts in `plan.lift_quat`.
+    """
     sp = _style_pose(style, subj.side)
-    q, q_scoop = sp["q"], sp["q_scoop"]
+    q, q_bottom, q_scoop, q_lift = sp["q"], sp["q_bottom"], sp["q_scoop"], sp["q_lift"]
     if defect == REASON_ORIENTATION_OUTLIER:
-        # Fork turned over about its own prongs (tines curving the other way): same tilt, different grip.
+        # Fork turned over in the hand, about its centre line (tines curving the other way): a different grip.
         turn = quat_from_axis_angle(_EZ, rng.choice([-1.0, 1.0]) * rng.uniform(135, 180) * _DEG)
-        q, q_scoop = quat_multiply(q, turn), quat_multiply(q_scoop, turn)
+        q, q_bottom, q_scoop, q_lift = (quat_multiply(v, turn) for v in (q, q_bottom, q_scoop, q_lift))
     spd = subj.speed * rng.uniform(0.88, 1.14)
-    food_top = rng.uniform(0.008, 0.014)
+    food_top = rng.uniform(0.011, 0.016)
     plate_z = rng.uniform(0.0015, 0.003)
     contact = np.r_[food_xy, food_top]
     d = sp["approach"]
     start = contact - d * (start_z - food_top) / -d[2]
+    hover_z = food_top + rng.uniform(0.008, 0.013)
+    hover = contact - d * (hover_z - food_top) / -d[2]
     t_start = plan.key(rng.uniform(0.6, 1.0) * spd, start, q)  # lift / move to the start peak
     plan.hold(rng.uniform(0.1, 0.4) * spd)
     if defect == REASON_COMPLICATED and rng.random() < 0.5:
@@ -198,21 +223,22 @@ def _attempt(plan: _Plan, rng: np.random.Generator, subj: _Subject, style: np.nd
         low = contact - d * (z_h - food_top) / -d[2]
         plan.key(rng.uniform(0.3, 0.5) * spd, low, q)
         plan.key(rng.uniform(0.15, 0.3) * spd, low + np.r_[0, 0, rng.uniform(0.004, 0.012)], q)
-        plan.key(rng.uniform(0.25, 0.4) * spd, contact, q)
         restab = False
     else:
-        plan.key(rng.uniform(0.45, 0.8) * spd, contact, q)
         restab = defect == REASON_COMPLICATED
-    t_food = plan.now
-    prong = sp["prong"]
-    bottom = contact + prong * (food_top - plate_z) / -prong[2]  # skewer along the prongs
-    t_table = plan.key(rng.uniform(0.10, 0.2) * spd, bottom, q)
+    plan.key(rng.uniform(0.45, 0.8) * spd, hover, q)  # slows to just above the slice
+    # One slow push through the slice to the plate, along the approach: it meets the slice on the way.
+    bottom = contact + d * (food_top - plate_z) / -d[2]
+    t_hover, push_s = plan.now, rng.uniform(0.55, 0.9) * spd
+    t_food = t_hover + push_s * _min_jerk_time((hover_z - food_top) / (hover_z - plate_z))
+    t_table = plan.key(push_s, bottom, q_bottom)
     if restab:
         # Re-stab: pull up a few mm inside the slice and push down again.
-        plan.key(rng.uniform(0.1, 0.2) * spd, bottom + np.r_[0, 0, rng.uniform(0.004, 0.008)], q)
-        t_table = plan.key(rng.uniform(0.1, 0.2) * spd, bottom, q)
-    scoop_end = bottom + sp["drag_dir"] * sp["drag_m"] + np.r_[0, 0, rng.uniform(0.002, 0.004)]
-    t_release = plan.key(rng.uniform(0.25, 0.45) * spd, scoop_end, q_scoop)
+        plan.key(rng.uniform(0.1, 0.2) * spd, bottom + np.r_[0, 0, rng.uniform(0.004, 0.008)], q_bottom)
+        t_table = plan.key(rng.uniform(0.1, 0.2) * spd, bottom, q_bottom)
+    scoop_end = bottom + sp["drag_dir"] * sp["drag_m"] + np.r_[0, 0, rng.uniform(0.003, 0.005)]
+    t_release = plan.key(rng.uniform(0.12, 0.22) * spd, scoop_end, q_scoop)
+    plan.lift_quat = q_lift
     kind = "normal"
     if defect == REASON_NO_IMPACT:
         kind = "tap" if rng.random() < 0.4 else "dropout"
@@ -220,7 +246,8 @@ def _attempt(plan: _Plan, rng: np.random.Generator, subj: _Subject, style: np.nd
                                   rng.uniform(4.0, 12.0), rng.uniform(0.8, 2.0)))
     return {"start_s": t_start, "impact_s": t_table, "first_contact_s": t_food, "last_contact_s": t_release,
             "survive": reason is None, "reason": reason, "defect": defect, "contact": kind,
-            "start_tilt_deg": math.degrees(sp["tilt_rad"]), "style": [float(v) for v in style]}
+            "start_tilt_deg": math.degrees(math.acos(float(np.clip(-rotate(q, PRONGS_FORK)[2], -1.0, 1.0)))),
+            "style": [float(v) for v in style]}
 
 
 def _recording_plan(rng: np.random.Generator, subj: _Subject, style: np.ndarray, left_to_right: bool,
@@ -229,7 +256,7 @@ def _recording_plan(rng: np.random.Generator, subj: _Subject, style: np.ndarray,
     plan = _Plan()
     side = subj.side
     rest = np.r_[subj.plate_xy + np.r_[-0.06, -0.10 * side], rng.uniform(0.03, 0.06)]
-    q_rest = quat_multiply(quat_from_axis_angle([1, 0, 0], side * 35 * _DEG), Q_PRONGS_DOWN)
+    q_rest = quat_multiply(quat_from_axis_angle([1, 0, 0], side * 35 * _DEG), Q_MEAN)
     plan.key(0.0, rest, q_rest)
     plan.hold(rng.uniform(0.6, 1.5))  # still start
 
@@ -268,10 +295,10 @@ def _recording_plan(rng: np.random.Generator, subj: _Subject, style: np.ndarray,
         truths[-1]["end_s"] = re["start_s"]
         truths.append(re)
     # Lift and travel to the mouth (the last attempt's end peak), hold, return part-way.
-    lift = plan.pos_m[-1] + np.r_[-0.01, 0.03 * side * style[2] + 0.01 * side, rng.uniform(0.07, 0.11) - plan.pos_m[-1][2]]
-    plan.key(rng.uniform(0.4, 0.6) * subj.speed, lift, plan.quat[-1])
+    lift = plan.pos_m[-1] + np.r_[0.002, side * (0.008 + 0.006 * style[2]), rng.uniform(0.07, 0.11) - plan.pos_m[-1][2]]
+    plan.key(rng.uniform(0.4, 0.6) * subj.speed, lift, plan.lift_quat)
     q_mouth = quat_multiply(quat_from_axis_angle([0, 0, 1], side * 50 * _DEG),
-                            quat_multiply(quat_from_axis_angle([0, 1, 0], -70 * _DEG), Q_PRONGS_DOWN))
+                            quat_multiply(quat_from_axis_angle([0, 1, 0], -70 * _DEG), Q_MEAN))
     truths[-1]["end_s"] = plan.key(rng.uniform(1.0, 1.5) * subj.speed, subj.mouth + rng.normal(0, 0.01, 3), q_mouth)
     plan.mouth_s = plan.now
     plan.hold(rng.uniform(0.6, 1.0))
@@ -295,7 +322,9 @@ def _axial_force(plan: _Plan, t: np.ndarray, prong_z: np.ndarray, rng: np.random
             n_tap = rng.integers(3, 7)
             fz += np.where(np.abs(t - c.t_table_s) < n_tap / (2 * cfg.rate_hz), rng.uniform(1.5, 4.0), 0.0)
             continue
-        ramp = np.clip((t - c.t_food_s) / (c.t_table_s - c.t_food_s), 0, 1) * (t < c.t_table_s)
+        # the tines meet the slice (a step), then push through it (a ramp) to the plate
+        ramp = (0.35 + 0.65 * np.clip((t - c.t_food_s) / (c.t_table_s - c.t_food_s), 0, 1)) * (
+            (t >= c.t_food_s) & (t < c.t_table_s))
         frac = np.clip((t - c.t_table_s) / (c.t_release_s - c.t_table_s), 0, 1)
         scoop = c.scoop_n * (1 - 0.6 * frac) * ((t >= c.t_table_s) & (t <= c.t_release_s))
         decay = 0.4 * c.scoop_n * np.exp(-np.clip(t - c.t_release_s, 0, None) / 0.012) * (t > c.t_release_s)

@@ -8,8 +8,9 @@ gripper"), never from constants in the code that uses it.
 
 Frames: `base_link` is the robot base; `end_effector_link` is the tool flange;
 `gripper_link` is the 2F-85's body; `grasp_link` is the point between the
-fingers; `fork_tip` has its +z along the prongs (the convention of the
-demonstration data).
+fingers; `fork_tip` is the demonstration data's fork frame (`curvvae.data.raw`):
++z along the fork's centre line toward the tip, the tines bent PRONG_BEND_RAD
+off it toward +y and spread along +x.
 
 This module only builds data and text: no pybullet, no Pinocchio.
 """
@@ -23,6 +24,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from curvvae.data.raw import PRONG_BEND_RAD, PRONGS_FORK
 
 N_JOINTS = 7
 JOINT_NAMES = tuple(f"joint_{i}" for i in range(1, N_JOINTS + 1))
@@ -82,8 +85,8 @@ GEN3_LIMITS = JointLimits(
     effort_nm=(39.0,) * 4 + (9.0,) * 3,
 )
 
-# Where the arm starts and rests: the fork tip ~0.5 m in front of the base, ~0.25 m up, prongs straight down
-# (the demonstrations' start). Each service's settings can override it.
+# Where the arm starts and rests: the fork tip ~0.5 m in front of the base, ~0.25 m up, the fork's centre line
+# straight down (the demonstrations start within ~20 deg of that). Each service's settings can override it.
 HOME_Q_RAD = tuple(math.radians(d) for d in (0.0, 27.0, 180.0, -52.5, 0.0, -100.5, 90.0))
 
 # (parent, child, xyz, rpy) for the seven actuated joints, from the table.
@@ -126,14 +129,15 @@ _COLLISION = {
 GRIPPER_MASS_KG = 0.925
 GRIPPER_GRASP_Z_M = 0.14  # the 2F-85's grasp point beyond end_effector_link (reference: 0.12-0.16 m)
 FORK_MASS_KG = 0.05
+FORK_TINES_M = 0.04  # length of the bent head (tines) of the fork, back from the tip
 
 
 @dataclasses.dataclass(frozen=True)
 class ForkMount:
     """Where the fork tip sits in the gripper: offset (m) and rotation (rpy, rad) from `grasp_link`.
 
-    The default holds a 0.16 m fork straight out of the fingers, prongs along the
-    gripper's +z, so the tip is 0.30 m beyond the tool flange.
+    The default holds the fork's centre line straight out of the fingers, along the
+    gripper's +z, the tip 0.16 m beyond the grasp point (0.30 m beyond the tool flange).
     """
 
     xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.16)
@@ -186,6 +190,21 @@ def _fixed(name, parent, child, xyz, rpy) -> str:
             f'<origin xyz="{_v(xyz)}" rpy="{_v(rpy)}"/></joint>\n')
 
 
+def _rotation(rpy) -> np.ndarray:
+    """URDF rpy (fixed axes x, y, z) -> rotation matrix Rz(y) Ry(p) Rx(r)."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def _rpy_along(d) -> tuple[float, float, float]:
+    """URDF rpy of a frame whose +z points along d (Ry(p) Rx(r) e_z = d, no yaw)."""
+    d = np.asarray(d, dtype=np.float64) / np.linalg.norm(d)
+    return (-math.asin(float(np.clip(d[1], -1.0, 1.0))), math.atan2(float(d[0]), float(d[2])), 0.0)
+
+
 def _box_inertia(mass, sx, sy, sz):
     return (mass * (sy**2 + sz**2) / 12, 0.0, 0.0, mass * (sx**2 + sz**2) / 12, 0.0, mass * (sx**2 + sy**2) / 12)
 
@@ -219,11 +238,16 @@ def urdf(mount: ForkMount = ForkMount(), limits: JointLimits = GEN3_LIMITS) -> s
     out.append(_fixed("gripper_mount", "end_effector_link", "gripper_link", (0, 0, 0), (0, 0, 0)))
     out.append(_empty_link("grasp_link"))
     out.append(_fixed("grasp_point", "gripper_link", "grasp_link", (0, 0, GRIPPER_GRASP_Z_M), (0, 0, 0)))
-    # the fork's handle and prongs: a thin box from the grasp point to the tip, in the tip's frame
-    length = float(np.linalg.norm(mount.xyz_m))
+    # the fork, in the tip's frame: the tines (a thin box along PRONGS_FORK back from the tip) and the handle
+    # (a box from where the tines start to the grasp point)
+    base = -FORK_TINES_M * PRONGS_FORK
+    grasp = -_rotation(mount.rpy_rad).T @ np.asarray(mount.xyz_m, dtype=np.float64)
+    handle = grasp - base
+    length = max(float(np.linalg.norm(handle)), 1e-3)
     out.append(f'  <link name="fork_link">\n'
-               f'{_inertial((0, 0, -length / 2), FORK_MASS_KG, _box_inertia(FORK_MASS_KG, 0.02, 0.004, length))}'
-               f'{_box((0.02, 0.004, max(length, 1e-3)), (0, 0, -length / 2))}  </link>\n')
+               f'{_inertial((base + grasp) / 2, FORK_MASS_KG, _box_inertia(FORK_MASS_KG, 0.02, 0.004, length))}'
+               f'{_box((0.02, 0.004, FORK_TINES_M), base / 2, (-PRONG_BEND_RAD, 0, 0))}'
+               f'{_box((0.012, 0.004, length), (base + grasp) / 2, _rpy_along(handle))}  </link>\n')
     out.append(_empty_link("fork_tip"))
     out.append(_fixed("fork_mount", "grasp_link", "fork_tip", mount.xyz_m, mount.rpy_rad))
     out.append(_fixed("fork_body", "fork_tip", "fork_link", (0, 0, 0), (0, 0, 0)))

@@ -151,8 +151,14 @@ def test_default_set_cleans_like_the_paper_with_high_precision_and_recall(defaul
     assert len(meta["style_truth"]) == len(r.demos.ids) and all(len(s) == 3 for s in meta["style_truth"])
     assert meta["funnel"] == r.funnel and meta["cleaning_config"]["n_samples"] == 64
     assert all("#" in i and i.startswith("subject") for i in r.demos.ids)
-    flat = r.demos.poses.reshape(-1, 7)
-    assert np.all((flat[:, :3].var(0) > 1e-5) & (flat[:, :3].var(0) < 2e-4))  # mm..cm spread like the real data
+    var = r.demos.poses.reshape(-1, 7).var(0)
+    # positions spread like the authors' model of the real data decodes them (x, y, z: 3.4e-6, 1.0e-5,
+    # 4.8e-5 m^2 over prior latents; docs/reproduction.md) ...
+    ratio = var[:3] / np.array([3.4e-6, 1.0e-5, 4.8e-5])
+    assert np.all((ratio > 0.5) & (ratio < 3.0)), ratio
+    # ... and orientations like the real data: the authors' s = 5.599 is 1/sqrt of the largest variance of
+    # the seven dimensions (a quaternion component's, 0.0319)
+    assert 1.0 / np.sqrt(var.max()) == pytest.approx(5.599, rel=0.12) and var.argmax() >= 3
 
 
 def test_clean_set_saves_and_loads_with_its_funnel(small_clean, tmp_path):

@@ -5,6 +5,7 @@ import numpy as np
 from curvvae.data.clean import REASONS, TRUTH_FILE
 from curvvae.data.raw import read_dataset
 from curvvae.data.synth import synthesize
+from curvvae.fork import tilt_deg as fork_tilt_deg
 
 
 def _files(d):
@@ -36,12 +37,9 @@ def test_reader_recovers_the_generated_robot_frame(small_raw):
         for att in truth["recordings"][rec.key]["attempts"]:
             i = int(np.argmin(np.abs(rec.time_s - att["impact_s"])))
             assert -0.001 < pose[i, 2] < 0.005  # plate height, table at Z = 0
-            # Start tilt as recorded in the truth, measured on the read-back orientation.
-            j = int(np.argmin(np.abs(rec.time_s - att["first_contact_s"])))
-            from curvvae.data.geometry import rotate
-            prong = rotate(pose[j, 3:], [0, 0, 1])
-            tilt = np.degrees(np.arccos(-prong[2]))
-            assert abs(tilt - att["start_tilt_deg"]) < 1.0
+            # Start tilt of the tines as recorded in the truth, measured on the read-back orientation.
+            j = int(np.argmin(np.abs(rec.time_s - att["start_s"])))
+            assert abs(fork_tilt_deg(pose[j, 3:]) - att["start_tilt_deg"]) < 1.0
 
 
 def test_truth_file_describes_every_recording_and_attempt(small_raw):
@@ -64,4 +62,6 @@ def test_default_set_size_and_planted_cases(tmp_path):
         assert summary["reasons"].get(reason, 0) >= 3, reason
     truth = json.loads((tmp_path / TRUTH_FILE).read_text())
     tilts = [a["start_tilt_deg"] for r in truth["recordings"].values() for a in r["attempts"] if a["survive"]]
-    assert min(tilts) < 30 and max(tilts) > 60  # 30/45/60 degree starts are inside the data
+    # like the authors' model of the real data (median 24 deg), with a tail of steep starts: 30 and 45 degree
+    # starts are inside the data, 60 a few degrees beyond its steepest
+    assert 20 < np.median(tilts) < 30 and min(tilts) < 20 and 50 < max(tilts) < 60
