@@ -6,10 +6,13 @@
   curvvae evaluate ARTIFACT --data clean.npz
   curvvae pipeline [--out runs/pipeline]        synthesise -> clean -> train -> evaluate
   curvvae plot latents ARTIFACT [--out PNG]      Fig. 5: the fork's start pose as each latent is swept
+  curvvae plot tilts ARTIFACT... [--out PNG]     start tilts reachable against the latent box; tilt maps
   curvvae analyse latents ARTIFACT... [--data clean.npz [--truth truth.json]]
                                                  rotation axis/angle per latent; latent/style correlations
+  curvvae analyse motions ARTIFACT...            spans, heights, path, tilt, rotation of typical motions
+  curvvae analyse fork ARTIFACT                  what its start poses say about the fork frame
   curvvae latent-search ARTIFACT --tilt 30 45 60 [--store]
-                                                 latents whose start pose tilts the prongs that far
+                                                 latents whose start pose tilts the tines that far
   curvvae sweep --data clean.npz [--paper]       Fig. 4: beta-VAE vs CurvVAE vs PCA on the pose data
   curvvae import authors CHECKPOINT -o ARTIFACT_DIR
                                                  the paper authors' CurvVAE state dict as an artifact
@@ -139,6 +142,14 @@ def _add_latent_commands(sub) -> None:
     pl.add_argument("--delta", type=float, default=1.0, help="half-width for the rotation in the titles")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=run_plot_latents)
+    pt = plot.add_parser("tilts", help="the start tilts models cover: highest reachable tilt against the latent "
+                                       "box, and tilt maps of the first model (PNG)")
+    pt.add_argument("artifacts", type=Path, nargs="+", help="one or more artifacts (the maps show the first)")
+    pt.add_argument("--out", type=Path, default=None, help="PNG to write (default tilts_<first folder>.png)")
+    pt.add_argument("--bounds", type=float, nargs="+", default=[2.0, 2.5, 3.0, 3.5, 4.0, 5.0],
+                    help="box bounds |z_i| <= b to search in (default 2 2.5 3 3.5 4 5)")
+    pt.add_argument("--json", action="store_true")
+    pt.set_defaults(func=run_plot_tilts)
 
     analyse = sub.add_parser("analyse", help="numbers about an artifact").add_subparsers(dest="what", required=True)
     an = analyse.add_parser("latents", help="per latent: the start-pose rotation it makes; with --data: "
@@ -152,8 +163,20 @@ def _add_latent_commands(sub) -> None:
                     help="rotation between the training mean -+ delta along each latent (default 1)")
     an.add_argument("--json", action="store_true")
     an.set_defaults(func=run_analyse_latents)
+    am = analyse.add_parser("motions", help="what typical decoded motions look like (spans, heights, path, tilt, "
+                                            "rotation), models side by side, each against the first")
+    am.add_argument("artifacts", type=Path, nargs="+", help="trajectory models; the first is the reference")
+    am.add_argument("--samples", type=int, default=300, help="latents drawn from each model's latent Gaussian")
+    am.add_argument("--json", action="store_true")
+    am.set_defaults(func=run_analyse_motions)
+    af = analyse.add_parser("fork", help="what a model's start poses say about the fork frame: centre line, tines, "
+                                         "the authors' start angle, which axis is held level")
+    af.add_argument("artifact", type=Path)
+    af.add_argument("--samples", type=int, default=300, help="latents drawn from the model's latent Gaussian")
+    af.add_argument("--json", action="store_true")
+    af.set_defaults(func=run_analyse_fork)
 
-    ls = sub.add_parser("latent-search", help="latents whose start pose puts the prongs T degrees off vertical "
+    ls = sub.add_parser("latent-search", help="latents whose start pose puts the tines T degrees off vertical "
                                               "(same approach direction, prongs level)")
     ls.add_argument("artifact", type=Path)
     ls.add_argument("--tilt", type=float, nargs="+", required=True, metavar="DEG", help="target tilts, degrees")
@@ -165,7 +188,7 @@ def _add_latent_commands(sub) -> None:
     ls.add_argument("--reference", type=float, nargs="+", default=None, metavar="Z",
                     help="latent whose approach direction to keep (default: the training latents' mean)")
     ls.add_argument("--prong-axis", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                    help="fork-frame axis the prongs spread along (default: the one the model keeps level)")
+                    help="fork-frame axis the tines spread along (default: the fork frame's x)")
     ls.add_argument("--store", action="store_true",
                     help="write the latents into the artifact's model.json (tilt_latents), only if all are reached")
     ls.add_argument("--json", action="store_true")
@@ -367,6 +390,75 @@ def run_plot_latents(args) -> int:
     if args.json:
         print(json.dumps({"artifact": str(args.artifact), "figure": str(path), "range": args.latent_range,
                           "rotations": [r.to_dict() for r in rotations]}))
+    return 0
+
+
+def run_plot_tilts(args) -> int:
+    from curvvae.interpret import reachable_tilts
+    from curvvae.plots import tilt_coverage
+
+    try:
+        models = {p.name: artifact.load(p) for p in args.artifacts}
+        reach = {name: reachable_tilts(m, tuple(args.bounds)) for name, m in models.items()}
+        out = args.out or Path(f"tilts_{args.artifacts[0].name}.png")
+        path = tilt_coverage(models, reach, out)
+    except USER_ERRORS as e:
+        return _error(e)
+    print("highest start tilt reached with the paper's criteria, by box bound |z_i| <= b:")
+    print(f"  {'model':<16}" + "".join(f"{'b = ' + format(b, 'g'):>10}" for b in args.bounds))
+    for name, by_bound in reach.items():
+        print(f"  {name:<16}" + "".join(f"{by_bound[float(b)]:>9.0f}°" for b in args.bounds))
+    print(f"wrote {path}")
+    if args.json:
+        print(json.dumps({"figure": str(path), "reachable_tilt_deg": {n: {format(b, "g"): v for b, v in r.items()}
+                                                                      for n, r in reach.items()}}))
+    return 0
+
+
+def run_analyse_motions(args) -> int:
+    from curvvae.interpret import MOTION_QUANTITIES, motion_stats
+
+    try:
+        stats = {str(p): motion_stats(artifact.load(p), args.samples) for p in args.artifacts}
+    except USER_ERRORS as e:
+        return _error(e)
+    names = list(stats)
+    print(f"median [5th, 95th percentile] over {args.samples} latents drawn from each model's latent Gaussian; "
+          f"ratio: median over {names[0]}'s")
+    print(f"  {'':<16}" + "".join(f"{Path(n).name[:24]:>26}{'ratio' if k else '':>7}" for k, n in enumerate(names)))
+    for key, _, what in MOTION_QUANTITIES:
+        ref = stats[names[0]][key]["p50"]
+        cells = []
+        for k, n in enumerate(names):
+            s = stats[n][key]
+            cells.append(f"{s['p50']:>8.1f} [{s['p5']:>6.1f}, {s['p95']:>6.1f}]"
+                         + (f"{s['p50'] / ref:>7.2f}" if k and ref else " " * 7 * bool(k)))
+        print(f"  {key:<16}" + "".join(f"{c:>26}" if k == 0 else c for k, c in enumerate(cells)))
+    if args.json:
+        print(json.dumps({"samples": args.samples, "stats": stats}))
+    return 0
+
+
+def run_analyse_fork(args) -> int:
+    from curvvae.interpret import fork_frame_evidence
+
+    try:
+        ev = fork_frame_evidence(artifact.load(args.artifact), args.samples)
+    except USER_ERRORS as e:
+        return _error(e)
+    rows = (("centre_line_deg", "centre line (fork z) off vertical"),
+            ("tine_tilt_deg", "tines off vertical (the tilt)"),
+            ("authors_angle_deg", "the authors' start angle"),
+            ("authors_minus_tilt_deg", "authors' angle - tilt"),
+            ("x_elevation_deg", "|elevation| of fork x (prong line)"),
+            ("y_elevation_deg", "|elevation| of fork y"))
+    print(f"{args.artifact}: start poses of {ev['samples']} latents from its latent Gaussian, "
+          f"5th / 50th / 95th percentile (deg)")
+    for key, what in rows:
+        print(f"  {what:<38}" + "".join(f"{v:>8.1f}" for v in ev[key]))
+    print(f"  the axis across the tines held most level: {ev['level_axis_from_x_deg']:+.1f}° from fork x")
+    if args.json:
+        print(json.dumps(ev))
     return 0
 
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from curvvae import fork
 from curvvae.data.demos import DataError, DemoSet
-from curvvae.data.geometry import quat_conjugate, quat_multiply
+from curvvae.data.geometry import quat_conjugate, quat_multiply, quat_to_matrix
 from curvvae.evaluate import Split
 from curvvae.model import LatentModel
 
@@ -72,7 +72,7 @@ def latent_rotations(model: LatentModel, delta: float = 1.0, centre: np.ndarray 
     c = mean if centre is None else np.asarray(centre, dtype=np.float64)
     if c.shape != (L,):
         raise ValueError(f"centre: expected {L} numbers, got shape {c.shape}")
-    axis_fork = fork.model_prong_axis(model) if prong_axis_fork is None else fork.check_axis(prong_axis_fork)
+    axis_fork = fork.PRONG_LINE_FORK if prong_axis_fork is None else fork.check_axis(prong_axis_fork)
     ends = np.repeat(c[None], 2 * L, axis=0)  # rows 2i, 2i+1: latent i at centre - delta, centre + delta
     for i in range(L):
         ends[2 * i, i] -= delta
@@ -179,3 +179,97 @@ def style_correlation(model: LatentModel, demos: DemoSet, styles: np.ndarray) ->
     return StyleCorrelation(family=model.family, n=int(len(idx)), which=which,
                             corr=tuple(tuple(float(v) for v in row) for row in corr),
                             r2=tuple(float(v) for v in r2))
+
+
+# --- what the decoded motions look like --------------------------------------------------------
+
+# (name, unit, what it measures) of `motion_stats`, in table order
+MOTION_QUANTITIES = (
+    ("span_x_mm", "mm", "extent of the tip's path along x (forward)"),
+    ("span_y_mm", "mm", "extent along y (left)"),
+    ("span_z_mm", "mm", "extent along z (up)"),
+    ("start_z_mm", "mm", "height of the start"),
+    ("lowest_z_mm", "mm", "height of the lowest point"),
+    ("end_z_mm", "mm", "height of the end"),
+    ("path_mm", "mm", "length of the tip's path"),
+    ("start_tilt_deg", "deg", "start tilt of the tines off vertical (curvvae.fork)"),
+    ("centre_line_deg", "deg", "start angle of the fork's centre line off vertical"),
+    ("rotation_deg", "deg", "rotation of the fork from start to end"),
+)
+
+
+def motion_quantities(poses: np.ndarray, quat: slice = slice(3, 7)) -> dict[str, np.ndarray]:
+    """(K, n, 7) metric trajectories -> {quantity: (K,)} for every name in MOTION_QUANTITIES."""
+    p_mm = np.asarray(poses[..., :3], dtype=np.float64) * 1e3
+    q0, q1 = poses[:, 0, quat], poses[:, -1, quat]
+    span = p_mm.max(axis=1) - p_mm.min(axis=1)
+    dot = np.clip(np.abs((q0 * q1).sum(axis=1)), 0.0, 1.0)
+    return {"span_x_mm": span[:, 0], "span_y_mm": span[:, 1], "span_z_mm": span[:, 2],
+            "start_z_mm": p_mm[:, 0, 2], "lowest_z_mm": p_mm[:, :, 2].min(axis=1), "end_z_mm": p_mm[:, -1, 2],
+            "path_mm": np.linalg.norm(np.diff(p_mm, axis=1), axis=2).sum(axis=1),
+            "start_tilt_deg": fork.tilt_deg(q0), "centre_line_deg": fork.off_down_deg(fork.centre_line(q0)),
+            "rotation_deg": np.degrees(2.0 * np.arccos(dot))}
+
+
+def motion_stats(model: LatentModel, samples: int = 300, seed: int = 0, n: int = 64) -> dict[str, dict[str, float]]:
+    """Median and 5th / 95th percentiles of each MOTION_QUANTITIES entry over `samples` decoded motions.
+
+    The latents are seeded draws from the model's latent Gaussian (`fork.latent_draws`: its training
+    latents, or the prior where those are unknown), so two models are compared on what each calls typical.
+    """
+    if not model.is_trajectory_model or model.quat_slice is None:
+        raise ValueError(f"model {model.family!r}: motion statistics need a trajectory model of fork poses")
+    if not 1 <= samples <= 100_000:
+        raise ValueError(f"samples: expected 1..100000, got {samples}")
+    values = motion_quantities(model.decode(fork.latent_draws(model, samples, seed), n), model.quat_slice)
+    return {k: {"p50": float(np.median(v)), "p5": float(np.percentile(v, 5)), "p95": float(np.percentile(v, 95))}
+            for k, v in values.items()}
+
+
+def reachable_tilts(model: LatentModel, bounds=(2.0, 2.5, 3.0, 3.5, 4.0, 5.0), targets=None,
+                    config=None) -> dict[float, float]:
+    """Per box bound b: the highest target start tilt that `curvvae.latent_search` reaches with |z_i| <= b.
+
+    Targets are tried upward on a 1-degree grid (default 10..80), MAX_TARGETS at a time, until a whole
+    batch is missed; the answer is the highest one reached (nan: none).
+    """
+    from dataclasses import replace
+
+    from curvvae.latent_search import MAX_TARGETS, SearchConfig, search_tilts
+
+    grid = [float(t) for t in (np.arange(10.0, 81.0, 1.0) if targets is None else targets)]
+    base = config or SearchConfig()
+    out = {}
+    for b in bounds:
+        best = float("nan")
+        for lo in range(0, len(grid), MAX_TARGETS):
+            result = search_tilts(model, grid[lo:lo + MAX_TARGETS], replace(base, bound=float(b)))
+            reached = [r.target_tilt_deg for r in result.results if r.reached]
+            if not reached and best == best:  # above the highest reachable tilt
+                break
+            best = max(reached, default=best)
+        out[float(b)] = best
+    return out
+
+
+def fork_frame_evidence(model: LatentModel, samples: int = 300, seed: int = 0) -> dict:
+    """What a model's start poses say about the fork frame (docs/reproduction.md, "the fork frame").
+
+    Over seeded draws from the model's latent Gaussian, percentiles (5, 50, 95) of: the centre line's
+    angle off vertical (what the tilt would be if the tines ran along the fork frame's +z), the tines'
+    tilt (PRONGS_FORK), the authors' start angle (their notebook's measure), the gap between those two,
+    and the elevations of the fork frame's x (our prong line) and y; plus the axis across the tines that
+    these start poses hold most level, as its angle from x about the tines.
+    """
+    q = fork.start_quats(model, fork.latent_draws(model, samples, seed))
+    r = quat_to_matrix(q)
+    tilt, authors = fork.tilt_deg(q), fork.authors_start_angle_deg(q)
+    level = fork.level_axis(q)
+    across = np.cross(fork.PRONGS_FORK, fork.PRONG_LINE_FORK)
+    pct = lambda v: [float(x) for x in np.percentile(v, (5, 50, 95))]  # noqa: E731
+    return {"samples": samples, "centre_line_deg": pct(fork.off_down_deg(r[..., :, 2])),
+            "tine_tilt_deg": pct(tilt), "authors_angle_deg": pct(authors),
+            "authors_minus_tilt_deg": pct(authors - tilt),
+            "x_elevation_deg": pct(np.abs(fork.prong_line_deg(q))),
+            "y_elevation_deg": pct(np.abs(fork.prong_line_deg(q, np.array([0.0, 1.0, 0.0])))),
+            "level_axis_from_x_deg": float(np.degrees(np.arctan2(level @ across, level @ fork.PRONG_LINE_FORK)))}

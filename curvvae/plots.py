@@ -100,7 +100,7 @@ def latent_sweep(model: LatentModel, path: Path, latent_range: float = 3.0, step
         raise ValueError(f"model {model.family!r} has no latents to sweep")
     plt = _pyplot()
     mean, _ = fork.latent_gaussian(model)
-    axis = fork.model_prong_axis(model) if prong_axis_fork is None else fork.check_axis(prong_axis_fork)
+    axis = fork.PRONG_LINE_FORK if prong_axis_fork is None else fork.check_axis(prong_axis_fork)
     offsets = np.linspace(-latent_range, latent_range, steps)
     z = np.repeat(mean[None], L * steps, axis=0)  # (L * steps, L): block i sweeps latent i
     for i in range(L):
@@ -206,6 +206,65 @@ def fig4_sweep(rows: list[dict], summary: dict, path: Path) -> Path:
     if vals and "3" in pca:  # keep the interesting band readable; PCA 0-2 sit far above it
         top = max(float(np.percentile(vals, 98)), pca["3"]["test_rmse"]) * 1.15
         bx.set_ylim(min(min(vals), pca["3"]["test_rmse"]) * 0.9, top)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def tilt_coverage(models: dict[str, LatentModel], reach: dict[str, dict[float, float]], path: Path,
+                  extent: float = 5.0, grid: int = 81) -> Path:
+    """Which start tilts a model covers: the highest reachable tilt against the latent box, and tilt maps.
+
+    Left: per model, the highest start tilt `curvvae.latent_search` reaches with the paper's criteria
+    (tilt, approach direction, level prong line) inside |z_i| <= b, against b (`reach`, from
+    `interpret.reachable_tilts`); the paper's 30/45/60 deg and its box b = 3 marked. Right: for the first
+    model, the start tilt over each plane of two latents through its latent mean (the third held there),
+    out to +-extent, with the +-3 box, contours at 30/45/60 deg and its stored tilt latents.
+    """
+    from curvvae import fork
+    from curvvae.latent_search import stored_tilt_latents
+
+    plt = _pyplot()
+    first_name, first = next(iter(models.items()))
+    L = first.latent_dim
+    pairs = [(i, j) for i in range(L) for j in range(i + 1, L)][:3]
+    fig, axes = plt.subplots(1, 1 + len(pairs), figsize=(4.6 * (1 + len(pairs)), 4.2))
+    ax = axes[0]
+    for name, by_bound in reach.items():
+        b = sorted(by_bound)
+        ax.plot(b, [by_bound[k] for k in b], "o-", lw=1.5, ms=4, label=name)
+    for t in (30, 45, 60):
+        ax.axhline(t, color="0.6", lw=0.8, ls=":")
+    ax.axvline(3.0, color="0.3", lw=0.8, ls="--", label="the paper's box |z_i| <= 3")
+    ax.set_xlabel("box bound b (latent units)")
+    ax.set_ylabel("highest start tilt reached (deg)")
+    ax.set_title("tilts reachable with the paper's criteria", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    mean, _ = fork.latent_gaussian(first)
+    stored = stored_tilt_latents(first)
+    u = np.linspace(-extent, extent, grid)
+    levels = np.arange(0, 91, 5)
+    for ax, (i, j) in zip(axes[1:], pairs):
+        z = np.repeat(mean[None], grid * grid, axis=0)
+        z[:, i] = np.repeat(u, grid) + mean[i]
+        z[:, j] = np.tile(u, grid) + mean[j]
+        tilt = fork.tilt_deg(fork.start_quats(first, z)).reshape(grid, grid)  # [i index, j index]
+        im = ax.contourf(u + mean[j], u + mean[i], tilt, levels=levels, cmap="viridis")
+        cs = ax.contour(u + mean[j], u + mean[i], tilt, levels=[30, 45, 60], colors="w", linewidths=1.0)
+        ax.clabel(cs, fmt="%d°", fontsize=7)
+        ax.plot([-3, 3, 3, -3, -3], [-3, -3, 3, 3, -3], "r--", lw=1.0)
+        for t, zt in stored.items():
+            ax.plot(zt[j], zt[i], "r*", ms=9)
+            ax.annotate(f"{t:g}°", (zt[j], zt[i]), textcoords="offset points", xytext=(4, 4), fontsize=7, color="r")
+        others = [k for k in range(L) if k not in (i, j)]
+        held = ", ".join(f"z{k + 1} = {mean[k]:+.2f}" for k in others)
+        ax.set_xlabel(f"z{j + 1}")
+        ax.set_ylabel(f"z{i + 1}")
+        ax.set_title(f"{first_name}: start tilt ({held})", fontsize=9)
+        fig.colorbar(im, ax=ax, shrink=0.85, label="deg off vertical")
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=100)

@@ -173,6 +173,42 @@ def test_plot_latents_refuses_bad_settings_and_writes_nothing(tmp_path, capsys, 
     assert _listing(tmp_path) == []
 
 
+def test_plot_tilts_writes_the_coverage_figure_and_the_highest_tilt_per_box(tmp_path, capsys):
+    png = tmp_path / "tilts.png"
+    code, out, err = _run(capsys, "plot", "tilts", DEFAULT_MODELS / "pca", "--out", png, "--bounds", "2", "3",
+                          "--json")
+    assert code == 0, err
+    reach = _last_json(out)["reachable_tilt_deg"]["pca"]
+    assert set(reach) == {"2", "3"} and 45.0 <= reach["3"] and reach["2"] <= reach["3"]
+    assert "highest start tilt reached" in out and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_tilts_refuses_a_bad_box_and_writes_nothing(tmp_path, capsys):
+    _assert_user_error(*_run(capsys, "plot", "tilts", DEFAULT_MODELS / "pca", "--out", tmp_path / "t.png",
+                             "--bounds", "0"), "bound")
+    assert _listing(tmp_path) == []
+
+
+def test_analyse_motions_compares_models_against_the_first(capsys):
+    code, out, err = _run(capsys, "analyse", "motions", DEFAULT_MODELS / "banana-authors", DEFAULT_MODELS / "pca",
+                          "--samples", "50", "--json")
+    assert code == 0, err
+    stats = _last_json(out)["stats"]
+    a, b = (stats[str(DEFAULT_MODELS / n)] for n in ("banana-authors", "pca"))
+    assert set(a) >= {"span_x_mm", "start_tilt_deg", "rotation_deg"} and a["span_z_mm"]["p5"] <= a["span_z_mm"]["p50"]
+    ratio = f"{b['span_y_mm']['p50'] / a['span_y_mm']['p50']:.2f}"
+    assert any(line.split()[0] == "span_y_mm" and ratio in line for line in out.splitlines())
+    _assert_user_error(*_run(capsys, "analyse", "motions", DEFAULT_MODELS / "pca", "--samples", "0"), "samples")
+
+
+def test_analyse_fork_reports_the_centre_line_the_tines_and_the_authors_angle(capsys):
+    code, out, err = _run(capsys, "analyse", "fork", DEFAULT_MODELS / "banana-authors", "--json")
+    assert code == 0, err
+    ev = _last_json(out)
+    # the tines are bent off the centre line, so they sit further from vertical
+    assert ev["centre_line_deg"][1] < ev["tine_tilt_deg"][1] and "the authors' start angle" in out
+
+
 def test_analyse_latents_prints_rotations_and_the_correlation_table_side_by_side(clean_npz, capsys):
     arts = [DEFAULT_MODELS / m for m in ("curvvae", "betavae", "pca")]
     code, out, err = _run(capsys, "analyse", "latents", *arts, "--data", clean_npz, "--json")
@@ -232,11 +268,11 @@ def test_latent_search_store_writes_tilt_latents_into_the_artifact(tmp_path, cap
     from curvvae import artifact
 
     art = shutil.copytree(DEFAULT_MODELS / "betavae", tmp_path / "b")
-    code, out, err = _run(capsys, "latent-search", art, "--tilt", "35", "50", "--store", "--json")
+    code, out, err = _run(capsys, "latent-search", art, "--tilt", "35", "40", "--store", "--json")
     assert code == 0, err
-    assert _last_json(out)["stored"] and "stored tilt_latents ['35', '50']" in out
+    assert _last_json(out)["stored"] and "stored tilt_latents ['35', '40']" in out
     meta = artifact.load(art).meta
-    assert sorted(meta["tilt_latents"]) == ["35", "50"]
+    assert sorted(meta["tilt_latents"]) == ["35", "40"]
     assert meta["tilt_latents"]["35"] == _last_json(out)["results"][0]["latent"]
 
 
@@ -244,7 +280,7 @@ def test_latent_search_store_writes_tilt_latents_into_the_artifact(tmp_path, cap
     (["--tilt", "200"], ["tilt: expected angles in [0, 180] degrees off vertical, got 200.0"]),
     (["--tilt", "30", "--tilt-tol", "0"], ["tilt_tol_deg: expected a number in (0, 10], got 0.0"]),
     (["--tilt", "30", "--reference", "0", "1"], ["reference_latent: expected 3 numbers for this model, got 2"]),
-    (["--tilt", "30", "--prong-axis", "0", "0", "1"], ["prong axis", "perpendicular to the prongs"]),
+    (["--tilt", "30", "--prong-axis", "0", "0", "1"], ["prong axis", "perpendicular to the tines"]),
 ])
 def test_latent_search_bad_input_exits_2(capsys, args, words):
     _assert_user_error(*_run(capsys, "latent-search", DEFAULT_MODELS / "curvvae", *args), *words)

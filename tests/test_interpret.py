@@ -1,18 +1,30 @@
 """Latent interpretation: rotation axis/angle per latent on a PCA of known rotations; style correlations."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from curvvae import fork
+import curvvae
+from curvvae import artifact, fork, interpret
 from curvvae.data.demos import FORK_POSE_KINDS, FORK_POSE_NAMES, DataError, DemoSet
-from curvvae.data.geometry import quat_from_axis_angle, quat_multiply
+from curvvae.data.geometry import quat_from_axis_angle, quat_multiply, quat_slerp
 from curvvae.evaluate import make_split
 from curvvae.fit import fit, latent_stats
 from curvvae.interpret import demo_styles, latent_rotations, relative_rotation, style_correlation
+from curvvae.latent_search import SearchConfig, search_tilts
 
 YAW_DEG, PITCH_DEG = 30.0, 10.0  # half-ranges of the uniform yaw and pitch styles
+# tines straight down, the prong line along world y (the fork frame turned by bend - 180 deg about its x,
+# then 90 deg about the vertical): a pitch about y then tilts the tines by exactly its angle
+DOWN_TINES = quat_multiply(quat_from_axis_angle([0, 0, 1], math.pi / 2),
+                           quat_from_axis_angle([1, 0, 0], fork.PRONG_BEND_RAD - math.pi))
+
+
+@pytest.fixture(scope="module")
+def models_pca():
+    return artifact.load(Path(curvvae.__file__).parent / "default_models" / "pca")
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +36,7 @@ def known():
     grid = np.linspace(-1, 1, 8)
     n, T = grid.size ** 2, 8
     styles = np.stack([np.repeat(grid, grid.size), np.tile(grid, grid.size), rng.uniform(-1, 1, n)], axis=1)
-    q0 = quat_from_axis_angle([1, 0, 0], math.pi)  # prongs straight down
+    q0 = DOWN_TINES
     pitch = quat_from_axis_angle([0, 1, 0], -np.radians(PITCH_DEG) * styles[:, 1])
     yaw = quat_from_axis_angle([0, 0, 1], np.radians(YAW_DEG) * styles[:, 0])
     q = quat_multiply(yaw, quat_multiply(pitch, quat_multiply(quat_from_axis_angle([0, 1, 0], -0.7), q0)))
@@ -109,3 +121,41 @@ def test_styles_come_from_truth_json_by_recording_or_from_the_cleaned_set(known)
     bare = DemoSet(demos.poses, demos.t, demos.names, demos.kinds, demos.ids, demos.normaliser, {})
     with pytest.raises(DataError, match="pass --truth"):
         demo_styles(bare)
+
+
+# --- motions and the fork frame
+
+
+def test_motion_quantities_of_a_known_trajectory():
+    n = 64
+    t = np.linspace(0.0, 1.0, n)
+    poses = np.zeros((1, n, 7))
+    poses[0, :, 0] = 0.004 * t  # 4 mm forward
+    poses[0, :, 1] = 0.01 * np.sin(np.pi * t)  # out 10 mm to the left and back
+    poses[0, :, 2] = 0.02 * (1.0 - t) + 0.03 * t ** 2  # from 20 mm down, then up to 30 mm
+    turn = quat_multiply(quat_from_axis_angle([1, 0, 0], math.radians(20.0)), DOWN_TINES)
+    poses[0, :, 3:] = quat_slerp(DOWN_TINES, turn, t)
+    q = interpret.motion_quantities(poses)
+    assert q["span_x_mm"][0] == pytest.approx(4.0) and q["span_y_mm"][0] == pytest.approx(10.0, abs=0.02)
+    assert q["start_z_mm"][0] == pytest.approx(20.0) and q["end_z_mm"][0] == pytest.approx(30.0)
+    lowest = min(0.02 * (1 - s) + 0.03 * s * s for s in t) * 1e3
+    assert q["lowest_z_mm"][0] == pytest.approx(lowest) and q["span_z_mm"][0] == pytest.approx(30.0 - lowest)
+    assert q["path_mm"][0] == pytest.approx(np.linalg.norm(np.diff(poses[0, :, :3], axis=0), axis=1).sum() * 1e3)
+    assert q["rotation_deg"][0] == pytest.approx(20.0) and q["start_tilt_deg"][0] == pytest.approx(0.0, abs=1e-6)
+    assert q["centre_line_deg"][0] == pytest.approx(math.degrees(fork.PRONG_BEND_RAD))
+
+
+def test_the_highest_reachable_tilt_grows_with_the_box(models_pca):
+    reach = interpret.reachable_tilts(models_pca, bounds=(1.0, 3.0), targets=range(20, 60, 2))
+    assert 30.0 <= reach[3.0] and reach[1.0] <= reach[3.0]
+    above = search_tilts(models_pca, [reach[3.0] + 2.0], SearchConfig(bound=3.0)).results[0]
+    assert not above.reached  # the next target up is missed
+
+
+def test_fork_frame_evidence_reads_the_start_poses(models_pca):
+    ev = interpret.fork_frame_evidence(models_pca, samples=100)
+    q = fork.start_quats(models_pca, fork.latent_draws(models_pca, 100, 0))
+    assert ev["tine_tilt_deg"] == pytest.approx(np.percentile(fork.tilt_deg(q), (5, 50, 95)).tolist())
+    assert ev["authors_angle_deg"] == pytest.approx(
+        np.percentile(fork.authors_start_angle_deg(q), (5, 50, 95)).tolist())
+    assert -90.0 <= ev["level_axis_from_x_deg"] <= 90.0
