@@ -76,7 +76,7 @@ def test_vae_rmse_averages_over_every_pair_of_times(tiny_fits, small_demos):
 
 def test_evaluate_without_a_split_treats_everything_as_test(tiny_fits, small_demos):
     m = evaluate(tiny_fits["pca", "pose"].model, small_demos)
-    assert m["train_rmse"] is None and m["n_test"] == 42 * 64 and m["test_rmse"] > 0
+    assert m["train_rmse"] is None and m["n_test"] == small_demos.poses.shape[0] * 64 and m["test_rmse"] > 0
 
 
 def test_evaluate_refuses_data_of_another_layout(tiny_fits, make_demos):

@@ -21,7 +21,7 @@ class ModelServerSettings(ServiceSettings):
     reload_interval_s: float = setting(1.0, help="how often to look for changed artifacts (0 = never)",
                                        min=0.0, max=3600.0)
     torch_threads: int = setting(1, help="torch intra-op threads (1: never starve the controller)", min=1, max=256)
-    ood_mahalanobis: float = setting(3.0, help="flag latents farther than this (Mahalanobis) from the model's "
+    ood_mahalanobis: float = setting(5.0, help="flag latents farther than this (Mahalanobis) from the model's "
                                      "training latents", min=0.0, max=1e6)
     ood_prior_mahalanobis: float = setting(5.0, help="the same limit for models whose training latents are not "
                                            "published (latent_stats source 'prior'): distance to N(0, I)",

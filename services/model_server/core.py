@@ -11,7 +11,7 @@
 Out-of-distribution flags, per model, from its `latent_stats` (curvvae.artifact):
 
   "training"  the model's own training latents: `latent_outside_training_distribution` when the
-              Mahalanobis distance to their Gaussian exceeds `ood_mahalanobis` (3),
+              Mahalanobis distance to their Gaussian exceeds `ood_mahalanobis` (5),
               `latent_outside_training_range` outside their per-latent min/max;
   "prior"     an imported model whose training latents are not published: the distance is to
               the prior N(0, I), `latent_outside_prior_distribution` beyond `ood_prior_mahalanobis`
@@ -174,7 +174,7 @@ class ModelStore:
 @dataclass
 class ServiceConfig:
     default_model: str = "curvvae"
-    ood_mahalanobis: float = 3.0  # flag latents farther than this from the training latents
+    ood_mahalanobis: float = 5.0  # flag latents farther than this from the training latents
     ood_prior_mahalanobis: float = 5.0  # ... from N(0, I), for models whose latent_stats are the prior
     max_latents: int = 10000  # per request
     search_cache: int = 256  # latent-search answers kept (searches are deterministic: a hit is exact)

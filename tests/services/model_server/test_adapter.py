@@ -101,7 +101,7 @@ def test_the_latent_search_queryable_is_declared_on_its_key(wired):
 
 def test_a_search_is_answered_and_its_targets_counted(wired):
     session, events, metrics = wired
-    q = _ask(session, "pca", LatentSearchRequest(tilt_deg=[30.0, 60.0], request_id="a").encode())
+    q = _ask(session, "pca", LatentSearchRequest(tilt_deg=[30.0, 45.0], request_id="a").encode())
     reply = LatentSearchReply.decode(q.ok)
     assert q.err is None and reply.reached == [True, True] and reply.model == "pca" and reply.request_id == "a"
     assert _count(metrics, "curvvae_model_server_requests_total", endpoint="latent_search", outcome="ok") == 1

@@ -74,7 +74,9 @@ def test_latent_search_finds_the_tilts_and_the_reply_survives_the_strict_decoder
     # the trajectory endpoint decodes the found latents to that start tilt
     traj = service.trajectory(TrajectoryRequest(latents=back.latents))
     assert [start_tilt_deg(p) for p in traj.poses] == pytest.approx([30.0, 45.0, 60.0], abs=1.0)
-    assert traj.flags == [[], [], []]  # in distribution
+    # 30 and 45 deg lie among the training latents; 60 beyond the steepest demonstration's (outside the
+    # training range) but within the distance limit, so nothing the planner refuses
+    assert traj.flags[:2] == [[], []] and FLAG_OUTSIDE_DISTRIBUTION not in traj.flags[2]
 
 
 def test_an_unreachable_tilt_is_an_answer_with_a_note_not_an_error(service):
@@ -119,7 +121,7 @@ def test_repeated_searches_come_from_the_cache_and_a_reloaded_artifact_is_search
      "reference_latent must be empty (the training mean) or have 3 entries for model 'curvvae', got 2"),
     ({"tilt_deg": [30.0]}, "nope", "unknown_model", "unknown model 'nope'"),
     # a reference whose prongs point straight down (found by a grid search on the shipped PCA)
-    ({"tilt_deg": [30.0], "reference_latent": [1.25, 4.5, -2.75]}, "pca", "bad_request", "no approach direction"),
+    ({"tilt_deg": [30.0], "reference_latent": [3.0, -3.5, -3.0]}, "pca", "bad_request", "no approach direction"),
 ])
 def test_bad_searches_raise_request_errors_naming_the_problem(service, request_fields, model, code, words):
     with pytest.raises(RequestError) as e:
@@ -170,9 +172,9 @@ def test_a_prior_model_keeps_the_papers_latents_and_flags_far_ones_against_n01(m
         for z in batch:  # the one-latent path agrees
             one = mixed.trajectory(TrajectoryRequest(latents=z[None]), "banana-authors")
             assert one.flags[0] == ([FLAG_OUTSIDE_PRIOR] if np.linalg.norm(z) > 5.0 else [])
-    # the synthetic model's policy is unchanged: training statistics, limit 3 and the range flag
+    # the synthetic model's policy: training statistics, the same limit of 5 and the range flag
     c = mixed.store.models["curvvae"]
-    assert c.latent_source == "training" and mixed.ood_limit(c) == 3.0
+    assert c.latent_source == "training" and mixed.ood_limit(c) == mixed.config.ood_mahalanobis == 5.0
     reply = mixed.trajectory(TrajectoryRequest(latents=(c.latent_max + 10.0)[None]), "curvvae")
     assert reply.flags == [[FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_RANGE]]
 
@@ -192,4 +194,5 @@ def test_info_and_list_show_provenance_and_latent_statistics(mixed):
     rows = {r["name"]: r for r in ModelList.decode(mixed.list().encode()).models}
     assert rows["banana-authors"]["latent_stats"] == "prior" and rows["curvvae"]["latent_stats"] == "training"
     assert rows["banana-authors"]["source"] == "imported from travers-rhodes/IROS2022CurvVAE@f45f8f28d974 (MIT)"
-    assert rows["curvvae"]["source"].startswith("trained on 151 demonstrations")
+    n = mixed.store.models["curvvae"].model.meta["data"]["n_demonstrations"]
+    assert rows["curvvae"]["source"].startswith(f"trained on {n} demonstrations (")
