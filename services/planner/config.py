@@ -31,9 +31,10 @@ class PlannerSettings(ServiceSettings):
     food_xyz_m: tuple[float, ...] = setting((0.5, 0.0, 0.015), help="where the trajectories' origin (impact "
                                             "point, lowest Z) goes in the robot base frame (m): the plate's top "
                                             "under the food", check=_n(3))
-    food_yaw_deg: float = setting(90.0, help="heading of the demonstrations' frame about the base's vertical (deg); "
-                                  "90 leans the fork handle to the arm's side, where the wrist has room for 60° tilts",
-                                  min=-180.0, max=180.0)
+    food_yaw_deg: float = setting(180.0, help="heading of the demonstrations' frame about the base's vertical (deg), "
+                                  "tried first; 180 puts the demonstrator across the plate from the arm, where most "
+                                  "motions fit the wrist. A motion that does not fit is tried at other headings (the "
+                                  "plate is round); the plan report says which one it uses", min=-180.0, max=180.0)
     approach_height_m: float = setting(0.08, help="come down onto the trajectory's start from this far above it",
                                        min=0.0, max=0.5)
     approach_speed_m_s: float = setting(0.1, help="nominal fork-tip speed of the approach", min=0.005, max=1.0)
@@ -48,7 +49,8 @@ class PlannerSettings(ServiceSettings):
     busy_policy: Literal["refuse", "preempt"] = setting("refuse", help="a latent that arrives while a trajectory "
                                                         "executes: refuse it (event) or replace the motion")
     allow_out_of_distribution: bool = setting(False, help="execute latents the model server flags as outside "
-                                              "its training distribution")
+                                              "the model's latent distribution (its training latents, or the prior "
+                                              "N(0, I) where those are not published)")
     model_timeout_s: float = setting(2.0, help="how long to wait for the model server", min=0.05, max=60.0)
     state_timeout_s: float = setting(0.5, help="robot state older than this is no basis for a plan",
                                      min=0.01, max=60.0)

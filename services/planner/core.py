@@ -26,6 +26,11 @@ from .placement import descent, place, transfer, unwrap
 from .timing import TimingConfig, TimingError, time_path
 
 
+def _wrap_deg(a: float) -> float:
+    """An angle in degrees into (-180, 180]."""
+    return 180.0 - (180.0 - a) % 360.0
+
+
 class PlanError(ValueError):
     """A plan the planner refuses: `code` is machine-readable, `details` names waypoint/joint/value/limit."""
 
@@ -34,13 +39,21 @@ class PlanError(ValueError):
         self.code, self.message, self.details = code, message, details
 
 
+# Refusals that another heading of the demonstrations' frame may cure: the arm's reach and range.
+REACH_CODES = frozenset(("ik_residual", "joint_limit", "transfer_too_low", "joint_speed"))
+
+
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
     food_xyz_m: tuple[float, float, float] = (0.5, 0.0, 0.02)  # where the data frame's origin goes in base
-    # Heading of the data frame about the base's z. The demonstrations' handle leans toward their -x; at
-    # +90° it leans to the arm's side, where the Gen3's wrist (joint 6, ±128°) has room for 60° tilts.
-    # Toward the base or away from it, tilts beyond ~30° / 0° run joint 6 into its limit.
-    food_yaw_rad: float = math.pi / 2
+    # Heading of the data frame about the base's z, tried first: at 180° the demonstrator sits across the
+    # plate from the arm, the heading at which the most motions fit the Gen3's wrist (bench/reach.py). The
+    # plate is round, so where a motion does not fit at this heading the planner turns the frame about the
+    # food's vertical by the offsets below, in turn, and takes the first heading at which the whole motion
+    # (approach included) passes every check.
+    food_yaw_rad: float = math.pi
+    food_yaw_offsets_rad: tuple[float, ...] = tuple(math.radians(d) for d in (
+        0, 30, -30, 60, -60, 90, -90, 120, -120, 150, -150, 180))
     approach_height_m: float = 0.08  # come down onto the start from this far above it
     approach_step_m: float = 0.01  # approach waypoint spacing: travel ...
     approach_step_rad: float = math.radians(3.0)  # ... and rotation
@@ -66,13 +79,16 @@ class PlanReport:
     min_margin_joint: str
     scaled_segments: int  # segments the velocity limit stretched beyond nominal
     n_approach: int  # waypoints before the learned trajectory's first
+    food_yaw_deg: float  # the heading of the demonstrations' frame the plan uses (about the base's z)
+    headings_tried: int  # 1 when the preferred heading fitted
     ik_s: float
     ruckig_s: float
     planning_s: float
 
     def summary(self) -> dict[str, Any]:
         return {"duration_s": self.duration_s, "waypoints": int(len(self.position_error_m)),
-                "n_approach": self.n_approach, "max_position_error_m": float(self.position_error_m.max()),
+                "n_approach": self.n_approach, "food_yaw_deg": self.food_yaw_deg,
+                "headings_tried": self.headings_tried, "max_position_error_m": float(self.position_error_m.max()),
                 "max_rotation_error_rad": float(self.rotation_error_rad.max()),
                 "peak_joint_speed_rad_s": self.peak_joint_speed_rad_s, "peak_joint": self.peak_joint,
                 "min_limit_margin_rad": self.min_limit_margin_rad, "min_margin_joint": self.min_margin_joint,
@@ -101,7 +117,14 @@ class Planner:
         return self.kin.limits
 
     def plan(self, poses: np.ndarray, t_s: np.ndarray, q_now: np.ndarray) -> Plan:
-        """poses (n, 7) fork-tip poses in the data frame at times t_s (n,); q_now (7,) the arm's angles now."""
+        """poses (n, 7) fork-tip poses in the data frame at times t_s (n,); q_now (7,) the arm's angles now.
+
+        Plans at the preferred heading of the demonstrations' frame. Where the arm cannot follow the
+        motion there, the other headings of `food_yaw_offsets_rad` are screened (`_screen`: a few poses
+        of the motion, far cheaper than a plan) and planned in full in order of the joint margin the
+        screen found, and the first plan that passes is returned; a motion that fits at no heading is
+        refused with the preferred heading's reason.
+        """
         t_start = time.perf_counter()
         c = self.config
         q_now = np.asarray(q_now, dtype=np.float64)
@@ -110,8 +133,53 @@ class Planner:
             raise PlanError("bad_trajectory", f"expected (n >= 2, 7) poses with n times, got {poses.shape} "
                                               f"and {len(t_s)} times")
         self._check_inside(q_now[None, :], "the arm's current pose", 0.0)
+        try:
+            plan = self._plan_at(poses, t_s, q_now, c.food_yaw_rad)
+        except PlanError as e:
+            if e.code not in REACH_CODES:
+                raise
+            first = e
+        else:
+            plan.report.planning_s = time.perf_counter() - t_start
+            return plan
+        others = [c.food_yaw_rad + o for o in c.food_yaw_offsets_rad if math.cos(o) < 1.0 - 1e-12]
+        screened = [(m, yaw) for yaw in others if (m := self._screen(poses, q_now, yaw)) is not None]
+        for k, (_, yaw) in enumerate(sorted(screened, key=lambda s: -s[0])):
+            try:
+                plan = self._plan_at(poses, t_s, q_now, yaw)
+            except PlanError as e:
+                if e.code not in REACH_CODES:
+                    raise
+                continue
+            plan.report.headings_tried = k + 2
+            plan.report.planning_s = time.perf_counter() - t_start
+            return plan
+        if others:
+            first.message = (f"{first.message} (and at no other heading of the demonstrations' frame about "
+                             f"the food: {len(others)} screened, {len(screened)} planned)")
+            first.args = (first.message,)
+            first.details["headings_tried"] = 1 + len(screened)
+        raise first
 
-        p_traj, R_traj = place(poses, c.food_xyz_m, c.food_yaw_rad)
+    def _screen(self, poses: np.ndarray, q_now: np.ndarray, food_yaw_rad: float) -> float | None:
+        """A heading's chance: IK of the motion's first, lowest and last poses, chained from the arm's pose.
+
+        Returns the smallest distance of a limited joint to its limit there, or None where one of the
+        three is out of reach or past the margin: a few IK solves instead of a plan's hundreds.
+        """
+        c = self.config
+        p, R = place(poses, c.food_xyz_m, food_yaw_rad)
+        pick = [0, int(np.argmin(p[:, 2])), len(p) - 1]
+        r = solve_path(self.kin, p[pick], R[pick], q_now, c.ik)
+        limited = np.isfinite(self._lo)
+        margin = float(np.minimum(r.q_rad - self._lo, self._hi - r.q_rad)[:, limited].min()) if limited.any() \
+            else math.inf
+        return margin if self._fine(r) and margin >= c.min_limit_margin_rad else None
+
+    def _plan_at(self, poses: np.ndarray, t_s: np.ndarray, q_now: np.ndarray, food_yaw_rad: float) -> Plan:
+        """The plan with the demonstrations' frame at this heading about the food's vertical."""
+        c = self.config
+        p_traj, R_traj = place(poses, c.food_xyz_m, food_yaw_rad)
         t_ik = time.perf_counter()
         # the descent onto the start is solved upward from the learned start's solution, then reversed
         p_down, R_down = descent(p_traj[0], R_traj[0], height_m=c.approach_height_m, step_m=c.approach_step_m)
@@ -157,7 +225,7 @@ class Planner:
                             joint=JOINT_NAMES[j], value=float(speed[i, j]), limit=float(self._v_max[j]))
         report = PlanReport(ik.position_error_m, ik.rotation_error_rad, float(timing.time_to_goal_s[-1]),
                             float(speed[i, j]), JOINT_NAMES[j], margin, margin_joint, int(timing.scaled.sum()), m,
-                            ik_s, timing.ruckig_s, time.perf_counter() - t_start)
+                            _wrap_deg(math.degrees(food_yaw_rad)), 1, ik_s, timing.ruckig_s, 0.0)
         return Plan(ik.q_rad, timing.time_to_goal_s, positions, rotations, report)
 
     # --- steps -------------------------------------------------------------------------------------
@@ -169,31 +237,38 @@ class Planner:
         Which IK branch the learned start lands on decides whether the motion (and the descent onto
         it, solved upward from there) stays inside the joint limits, so candidates - from the arm's
         pose, then seeded random ones - are tried in turn and the first that passes the residual
-        check everywhere wins. If none does, the one with the smallest worst residual is returned
-        and the check refuses it, naming the waypoint.
+        check everywhere wins. A candidate is abandoned at its first waypoint out of reach (the rest
+        could only fail too); if none passes, the one that got furthest is returned and the check
+        refuses it, naming that waypoint.
         """
         c = self.config
         rng = np.random.default_rng(0)  # deterministic: the same request always gets the same plan
         lo = np.where(np.isfinite(self._lo), self._lo, -np.pi)
         hi = np.where(np.isfinite(self._hi), self._hi, np.pi)
         seeds = [q_now] + [rng.uniform(lo, hi) for _ in range(c.start_seeds)]
-        best, best_err = None, math.inf
+        give_up = (c.max_position_error_m, c.max_rotation_error_rad)
+        best, best_reached = None, -1
         for seed in seeds:
             first = solve_path(self.kin, p[:1], R[:1], seed, c.ik)
             if not self._fine(first):
                 continue
             q0 = unwrap(first.q_rad[0], q_now, self._lo)
-            learned = solve_path(self.kin, p, R, q0, c.ik)
-            up = solve_path(self.kin, p_down[::-1], R_down[::-1], q0, c.ik)
+            learned = solve_path(self.kin, p, R, q0, c.ik, give_up=give_up)
+            up = solve_path(self.kin, p_down[::-1], R_down[::-1], q0, c.ik, give_up=give_up)
             if self._fine(learned) and self._fine(up):
                 return learned, up
-            err = max(learned.position_error_m.max(), up.position_error_m.max() if len(p_down) else 0.0)
-            if err < best_err:
-                best, best_err = (learned, up), err
+            reached = self._reached(learned) + self._reached(up)
+            if reached > best_reached:
+                best, best_reached = (learned, up), reached
         if best is None:  # not even the first pose: report it through the residual check
             best = (solve_path(self.kin, p, R, q_now, c.ik), solve_path(self.kin, p_down[::-1], R_down[::-1],
                                                                       q_now, c.ik))
         return best
+
+    def _reached(self, r: IKResult) -> int:
+        """How many waypoints of a path lie within the residual limits."""
+        c = self.config
+        return int(((r.position_error_m <= c.max_position_error_m) & (r.rotation_error_rad <= c.max_rotation_error_rad)).sum())
 
     def _fine(self, r: IKResult) -> bool:
         c = self.config

@@ -43,8 +43,13 @@ class IKResult:
 
 
 def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_start: np.ndarray,
-               config: IKConfig = IKConfig()) -> IKResult:
-    """Joint angles for each (position (3,), rotation (3, 3)) target in turn, from `q_start`."""
+               config: IKConfig = IKConfig(), give_up: tuple[float, float] | None = None) -> IKResult:
+    """Joint angles for each (position (3,), rotation (3, 3)) target in turn, from `q_start`.
+
+    give_up (position m, rotation rad): stop at the first waypoint left further than this from its
+    target; the waypoints after it keep its angles and an infinite residual (the caller refuses such a
+    path anyway, and the rest of it is where a failed path spends most of its iterations).
+    """
     lo, hi = kin.limits.arrays()["position_lo_rad"], kin.limits.arrays()["position_hi_rad"]
     limited = np.isfinite(lo) & np.isfinite(hi)
     lo_m = np.where(limited, lo + config.margin_rad, -np.inf)
@@ -83,4 +88,8 @@ def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_
             q = np.clip(q_new, lo_m, hi_m)
             it += 1
         out.q_rad[i], out.position_error_m[i], out.rotation_error_rad[i], out.iterations[i] = q, ep, er, it
+        if give_up is not None and (ep > give_up[0] or er > give_up[1]):
+            out.q_rad[i + 1:] = q
+            out.position_error_m[i + 1:] = out.rotation_error_rad[i + 1:] = np.inf
+            break
     return out

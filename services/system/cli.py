@@ -2,7 +2,8 @@
 
     curvvae up                      # all four services on this machine, until Ctrl-C
     curvvae send 0 -1.2 0.1 --wait  # what z_put would send, then follow the execution
-    curvvae demo                    # the README's main job: 30/45/60 degree latents end to end
+    curvvae demo                    # the README's main job: the CurvVAE's 30/45/60 degree latents end to end
+    curvvae demo --model banana-authors    # the authors' model of the real demonstrations: its stored tilts
 
 Registered by curvvae/cli.py; nothing here runs at import time.
 """
@@ -40,11 +41,13 @@ def add_system_commands(sub) -> None:
     send.add_argument("--port-offset", type=int, default=0, help="the stack's port offset (see `up`)")
     send.set_defaults(func=run_send)
 
-    demo = sub.add_parser("demo", help="start the system, execute the 30/45/60 degree latents, measure, plot, stop")
+    demo = sub.add_parser("demo", help="start the system, execute a model's stored tilt latents (the CurvVAE's: "
+                                       "30/45/60 degrees), measure, plot, stop")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="table, plots, snapshots and logs")
     demo.add_argument("--model", default="curvvae", help="served model whose stored tilt latents to execute")
     demo.add_argument("--models-dir", type=Path, default=None, help="artifact folder (default: the shipped models)")
-    demo.add_argument("--tilts", type=float, nargs="+", default=[30.0, 45.0, 60.0], help="start tilts (deg)")
+    demo.add_argument("--tilts", type=float, nargs="+", default=None,
+                      help="start tilts (deg) among the model's stored ones (default: all of them)")
     demo.add_argument("--timeout", type=float, default=90.0, help="seconds allowed for start-up and each execution")
     demo.add_argument("--json", action="store_true")
     demo.set_defaults(func=run_demo)

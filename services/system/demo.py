@@ -1,8 +1,9 @@
-"""`curvvae demo`: the whole system, three learned strategies executed one after another, measured.
+"""`curvvae demo`: the whole system, a model's learned strategies executed one after another, measured.
 
 Starts the four services (a private stack: its own ports, nothing else
-needed), reads the latents for 30°, 45° and 60° prong tilt stored with the
-served model (found by `curvvae latent-search`), and for each one: puts it on
+needed), reads the latents for start tilts stored with the served model
+(found by `curvvae latent-search`: 30°, 45° and 60° for the shipped CurvVAE,
+30° and 45° for `banana-authors`), and for each one: puts it on
 fork/latent exactly as z_put would, follows the execution, and measures the
 fork tip against the plan at every learned waypoint's time. Then it prints a
 table, saves plots and sim snapshots as PNG in the output folder, shuts the
@@ -261,7 +262,12 @@ def run_demo(args) -> int:
         print(f"error: cannot read model {args.model!r} in {models_dir}: {e}", file=sys.stderr)
         return 2
     table = stored_tilt_latents(model)
-    missing = [t for t in args.tilts if float(t) not in table]
+    tilts = sorted(table) if args.tilts is None else [float(t) for t in args.tilts]
+    if not tilts:
+        print(f"error: model {args.model!r} stores no tilt latents; run `curvvae latent-search "
+              f"{Path(models_dir) / args.model} --tilt 30 45 --store`", file=sys.stderr)
+        return 2
+    missing = [t for t in tilts if t not in table]
     if missing:
         print(f"error: model {args.model!r} stores no latents for {missing} degrees; run "
               f"`curvvae latent-search {Path(models_dir) / args.model} --tilt {' '.join(map(str, missing))} --store`",
@@ -286,8 +292,8 @@ def run_demo(args) -> int:
                 time.sleep(0.5)  # first robot states reach the planner
                 snap = _snapshot(session, stack.keys, out / "snapshot_start.png")
                 images += [snap] if snap else []
-                print(f"[2/3] executing {len(args.tilts)} learned strategies with model {args.model!r}", flush=True)
-                for tilt in args.tilts:
+                print(f"[2/3] executing {len(tilts)} learned strategies with model {args.model!r}", flush=True)
+                for tilt in tilts:
                     run = Run(float(tilt), table[float(tilt)].tolist())
                     runs.append(run)
                     images += _execute(session, stack.keys, rec, kin, out, run, args.timeout)

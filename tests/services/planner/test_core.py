@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import curvvae
 from curvvae import artifact
 from curvvae.robot import GEN3_LIMITS, HOME_Q_RAD
 from curvvae.robot.kinematics import Kinematics
-from services.planner.core import PlanError, Planner, PlannerConfig
+from services.planner.core import REACH_CODES, PlanError, Planner, PlannerConfig
 from services.planner.placement import descent, place, quat_wxyz_to_matrix, transfer, unwrap
 from services.planner.timing import time_path
 
@@ -118,11 +119,32 @@ def test_time_path_chains_segments_state_to_state_under_the_limits():
     assert t2.scaled[0] and t2.segment_s[0] >= 0.5 / V_MAX[0]
 
 
-def test_an_unreachable_placement_is_refused_naming_the_waypoint(kin, learned):
-    planner = Planner(kin, PlannerConfig(food_xyz_m=(1.6, 0.0, 0.02)))  # beyond the arm's reach
-    with pytest.raises(PlanError, match=r"waypoint \d+ .*: the fork tip stays .* mm .* out of reach") as e:
+def test_an_unreachable_placement_is_refused_naming_the_waypoint_and_the_headings_tried(kin, learned):
+    # beyond the arm's reach, at the preferred heading and the one opposite
+    planner = Planner(kin, PlannerConfig(food_xyz_m=(1.6, 0.0, 0.02), food_yaw_offsets_rad=(0.0, math.pi)))
+    with pytest.raises(PlanError, match=r"waypoint \d+ .*: the fork tip stays .* mm .* out of reach \(and at no "
+                                        r"other heading of the demonstrations' frame about the food: 1 screened") as e:
         planner.plan(learned[(0.0, -1.2, 0.1)], T64, HOME)
     assert e.value.code == "ik_residual" and e.value.details["value_m"] > 1e-3
+    assert e.value.details["headings_tried"] == 1  # the other heading failed its screen: no second full plan
+
+
+def test_a_motion_that_does_not_fit_at_the_preferred_heading_is_planned_at_another_and_says_which(kin):
+    m = artifact.load(MODEL)
+    poses = m.decode(np.array([m.meta["tilt_latents"]["60"]]), 64)[0]
+    at60 = PlannerConfig(food_yaw_rad=math.radians(60.0), food_yaw_offsets_rad=(0.0,))
+    with pytest.raises(PlanError) as e:  # the wrist cannot follow the 60 deg strategy turned this way
+        Planner(kin, at60).plan(poses, T64, HOME)
+    assert e.value.code in REACH_CODES
+    plan = Planner(kin, dataclasses.replace(at60, food_yaw_offsets_rad=(0.0, math.radians(90.0)))).plan(
+        poses, T64, HOME)
+    assert plan.report.food_yaw_deg == pytest.approx(150.0) and plan.report.headings_tried == 2
+    assert plan.report.summary()["food_yaw_deg"] == plan.report.food_yaw_deg
+    # the learned waypoints are the motion turned to that heading about the food
+    p, R = place(poses, at60.food_xyz_m, math.radians(150.0))
+    n = plan.report.n_approach
+    assert np.allclose(plan.tip_position_m[n:], p) and np.allclose(plan.tip_rotation[n:], R)
+    assert plan.report.position_error_m.max() <= 1e-3
 
 
 def test_an_arm_outside_its_limits_is_refused_naming_the_joint(kin, learned):
@@ -157,12 +179,13 @@ def test_plans_are_deterministic(kin, learned):
     assert np.array_equal(a.q_rad, b.q_rad) and np.array_equal(a.time_to_goal_s, b.time_to_goal_s)
 
 
-def test_the_shipped_tilt_latents_of_every_default_model_plan(kin):
-    for name in ("curvvae", "betavae", "pca"):
+def test_the_shipped_tilt_latents_of_every_default_model_plan_at_the_preferred_heading(kin):
+    for name in ("curvvae", "betavae", "pca", "banana-authors"):
         m = artifact.load(MODEL.parent / name)
         for tilt, z in m.meta["tilt_latents"].items():
             plan = Planner(kin).plan(m.decode(np.array([z]), 64)[0], T64, HOME)
             assert plan.report.position_error_m.max() <= 1e-3, (name, tilt)
+            assert plan.report.headings_tried == 1, (name, tilt)
 
 
 def test_a_plan_from_where_the_last_one_ended_lifts_off_the_plate_first(kin, learned):

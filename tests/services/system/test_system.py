@@ -8,7 +8,8 @@ fork/latent, exactly what `z_put -k fork/latent -p '...'` sends, and watches
 events, controller state and robot state.
 
 Bad latents - NaN, the wrong length, text that is not numbers, a latent far
-outside the training distribution, one whose motion the arm cannot reach -
+outside the training distribution, an in-distribution one whose motion the arm
+cannot reach (of a test model whose motions are 30 times too large) -
 must each produce a planner event and leave the arm where it is (joint angles
 unchanged within 1e-4 rad). A good one, sent with `curvvae send --wait`,
 executes. The fork-tip figures of free-running execution are checked by the
@@ -18,10 +19,12 @@ executes. The fork-tip figures of free-running execution are checked by the
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,6 +33,8 @@ import zenoh
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import Event, RobotState
 from services.system.stack import Stack, free_offset
+
+DEFAULTS = Path(__file__).resolve().parents[3] / "curvvae" / "default_models"
 
 
 
@@ -66,7 +71,12 @@ class Watcher:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    st = Stack(port_offset=free_offset(), metrics_base_port=0, log_dir=tmp_path_factory.mktemp("logs"))
+    models = tmp_path_factory.mktemp("models")
+    for name in ("curvvae", "betavae", "pca", "banana-authors"):
+        shutil.copytree(DEFAULTS / name, models / name)
+    _oversized_model(models)
+    st = Stack(port_offset=free_offset(), metrics_base_port=0, log_dir=tmp_path_factory.mktemp("logs"),
+               args={"model_server": ["--models-dir", str(models)]})
     st.start()
     try:
         with st.session("test_operator") as session:
@@ -98,7 +108,8 @@ def _put_zput(session, text: str) -> None:
 def test_bad_latents_produce_events_and_no_motion(stack, text, code, words):
     st, session, watcher = stack
     if text == "UNREACHABLE":
-        text = json.dumps(_unreachable_latent(watcher.q).tolist())
+        mean = json.loads((DEFAULTS / "curvvae" / "model.json").read_text())["latent_stats"]["mean"]
+        text = json.dumps({"latent": mean, "model": "oversized"})
     q_before = watcher.q.copy()
     n = len(watcher.events)
     _put_zput(session, text)
@@ -114,35 +125,21 @@ def test_bad_latents_produce_events_and_no_motion(stack, text, code, words):
     assert np.abs(watcher.q - q_before).max() <= 1e-4
 
 
-def _unreachable_latent(q_now: np.ndarray) -> np.ndarray:
-    """An in-distribution latent of the shipped model whose motion the arm cannot follow from q_now.
+def _oversized_model(models_dir: Path) -> None:
+    """`oversized`: the shipped CurvVAE with its positions de-normalised 30 times larger.
 
-    Found with the planner's own core and settings, so the test knows it is refused for reach, not
-    for being far from the training data.
+    The same latents, the same in-distribution statistics, but every motion some 0.8 m across: an
+    in-distribution latent whose motion the arm cannot follow at any heading about the food.
     """
-    from pathlib import Path
-
-    import curvvae
-    from curvvae import artifact
-    from curvvae.robot.kinematics import Kinematics
-    from services.planner.config import PlannerSettings
-    from services.planner.core import PlanError, Planner
-
-    m = artifact.load(Path(curvvae.__file__).parent / "default_models" / "curvvae")
-    stats = m.meta["latent_stats"]
-    prec = np.linalg.pinv(np.asarray(stats["cov"]))
-    planner = Planner(Kinematics(), PlannerSettings().planner_config())
-    rng = np.random.default_rng(5)
-    for z in rng.multivariate_normal(stats["mean"], np.asarray(stats["cov"]), size=200):
-        d = z - np.asarray(stats["mean"])
-        if d @ prec @ d > 2.0 ** 2:
-            continue
-        try:
-            planner.plan(m.decode(z[None], 64)[0], np.linspace(0, 6.4, 64), q_now)
-        except PlanError as e:
-            if e.code == "ik_residual":
-                return z
-    raise AssertionError("every sampled latent is reachable: pick another way to make one that is not")
+    art = shutil.copytree(DEFAULTS / "curvvae", models_dir / "oversized")
+    meta = json.loads((art / "model.json").read_text())
+    norm = meta["normalisation"]
+    for i, kind in enumerate(meta["pose_kinds"]):
+        if kind == "position":
+            norm["scale"][i] /= 30.0
+            norm["mean"][i] *= 30.0
+    meta.pop("tilt_latents"), meta.pop("tilt_latent_search")
+    (art / "model.json").write_text(json.dumps(meta))
 
 
 def test_a_good_latent_sent_with_curvvae_send_executes(stack):
