@@ -6,7 +6,7 @@
   curvvae evaluate ARTIFACT --data clean.npz
   curvvae pipeline [--out runs/pipeline]        synthesise -> clean -> train -> evaluate
   curvvae plot latents ARTIFACT [--out PNG]      Fig. 5: the fork's start pose as each latent is swept
-  curvvae plot tilts ARTIFACT... [--out PNG]     start tilts reachable against the latent box; tilt maps
+  curvvae plot tilts ARTIFACT... [--out PNG]     how far out of its distribution each start tilt lies; tilt maps
   curvvae analyse latents ARTIFACT... [--data clean.npz [--truth truth.json]]
                                                  rotation axis/angle per latent; latent/style correlations
   curvvae analyse motions ARTIFACT...            spans, heights, path, tilt, rotation of typical motions
@@ -142,12 +142,13 @@ def _add_latent_commands(sub) -> None:
     pl.add_argument("--delta", type=float, default=1.0, help="half-width for the rotation in the titles")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=run_plot_latents)
-    pt = plot.add_parser("tilts", help="the start tilts models cover: highest reachable tilt against the latent "
-                                       "box, and tilt maps of the first model (PNG)")
+    pt = plot.add_parser("tilts", help="the start tilts models cover: how far out of each model's distribution "
+                                       "each tilt lies, and tilt maps of the first model (PNG)")
     pt.add_argument("artifacts", type=Path, nargs="+", help="one or more artifacts (the maps show the first)")
     pt.add_argument("--out", type=Path, default=None, help="PNG to write (default tilts_<first folder>.png)")
-    pt.add_argument("--bounds", type=float, nargs="+", default=[2.0, 2.5, 3.0, 3.5, 4.0, 5.0],
-                    help="box bounds |z_i| <= b to search in (default 2 2.5 3 3.5 4 5)")
+    pt.add_argument("--tilts", type=float, nargs="+", default=list(range(20, 71, 5)), metavar="DEG",
+                    help="target start tilts (default 20 25 ... 70)")
+    pt.add_argument("--bound", type=float, default=6.0, help="search |z_i| <= bound (default 6)")
     pt.add_argument("--json", action="store_true")
     pt.set_defaults(func=run_plot_tilts)
 
@@ -394,24 +395,27 @@ def run_plot_latents(args) -> int:
 
 
 def run_plot_tilts(args) -> int:
-    from curvvae.interpret import reachable_tilts
+    from curvvae.interpret import tilt_reach
     from curvvae.plots import tilt_coverage
 
     try:
         models = {p.name: artifact.load(p) for p in args.artifacts}
-        reach = {name: reachable_tilts(m, tuple(args.bounds)) for name, m in models.items()}
+        reach = {name: tilt_reach(m, args.tilts, args.bound) for name, m in models.items()}
         out = args.out or Path(f"tilts_{args.artifacts[0].name}.png")
         path = tilt_coverage(models, reach, out)
     except USER_ERRORS as e:
         return _error(e)
-    print("highest start tilt reached with the paper's criteria, by box bound |z_i| <= b:")
-    print(f"  {'model':<16}" + "".join(f"{'b = ' + format(b, 'g'):>10}" for b in args.bounds))
-    for name, by_bound in reach.items():
-        print(f"  {name:<16}" + "".join(f"{by_bound[float(b)]:>9.0f}°" for b in args.bounds))
+    print(f"Mahalanobis distance of the latent found for each start tilt with the paper's criteria, |z_i| <= "
+          f"{args.bound:g} (*: outside |z_i| <= 3; -: not reached):")
+    print(f"  {'model':<16}" + "".join(f"{format(t, 'g') + '°':>8}" for t in args.tilts))
+    for name, results in reach.items():
+        cells = [("-" if not r.reached else f"{r.mahalanobis:.2f}" + ("*" if max(map(abs, r.latent)) > 3 else ""))
+                 for r in results]
+        print(f"  {name:<16}" + "".join(f"{c:>8}" for c in cells))
     print(f"wrote {path}")
     if args.json:
-        print(json.dumps({"figure": str(path), "reachable_tilt_deg": {n: {format(b, "g"): v for b, v in r.items()}
-                                                                      for n, r in reach.items()}}))
+        print(json.dumps({"figure": str(path), "bound": args.bound,
+                          "tilts": {n: [r.to_dict() for r in rs] for n, rs in reach.items()}}))
     return 0
 
 

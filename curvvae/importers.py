@@ -261,9 +261,9 @@ def import_authors(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, *,
     licence_record, licence_bytes = read_licence(licence_path)
     tensors, digest = read_checkpoint(checkpoint)
     published = source.published
-    warnings = []
+    notes = []
     if published is not None and digest != published["sha256"]:
-        warnings.append(f"{checkpoint}: sha256 {digest} differs from the published {published['sha256']} of "
+        notes.append(f"{checkpoint}: sha256 {digest} differs from the published {published['sha256']} of "
                         f"{source.repository}@{source.commit[:12]}:{source.path}; imported with its own sha256")
     model = LatentModel(family="curvvae", net=to_vae(tensors), normaliser=authors_normaliser(),
                         names=FORK_POSE_NAMES, kinds=FORK_POSE_KINDS)
@@ -299,4 +299,4 @@ def import_authors(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, *,
     }
     path = artifact.save(model, out_dir, meta, extra_files={"LICENSE.txt": licence_bytes})
     return ImportResult(path=path, sha256=digest, published_sha256=None if published is None else published["sha256"],
-                        warnings=warnings)
+                        warnings=notes)

@@ -29,9 +29,9 @@ from curvvae.model import LatentModel
 
 # The synthetic generator's style vector (synth.py): what each component does to the start pose.
 STYLE_FACTORS = ("s0", "s1", "s2")
-STYLE_MEANINGS = {"s0": "rotation about the vertical (yaw = 40 deg * s0)",
-                  "s1": "tilt toward/away (42 + 25 * s1 deg, about y)",
-                  "s2": "tilt left/right (25 deg * s2, about x)"}
+STYLE_MEANINGS = {"s0": "rotation about the vertical (50 deg * s0)",
+                  "s1": "handle toward/away (13 * s1 + 21 * max(s1, 0)^2 deg, about the horizontal across the tines)",
+                  "s2": "handle left/right (12 deg * s2, about the tines' heading)"}
 
 
 @dataclass(frozen=True)
@@ -226,30 +226,21 @@ def motion_stats(model: LatentModel, samples: int = 300, seed: int = 0, n: int =
             for k, v in values.items()}
 
 
-def reachable_tilts(model: LatentModel, bounds=(2.0, 2.5, 3.0, 3.5, 4.0, 5.0), targets=None,
-                    config=None) -> dict[float, float]:
-    """Per box bound b: the highest target start tilt that `curvvae.latent_search` reaches with |z_i| <= b.
+def tilt_reach(model: LatentModel, targets=tuple(range(20, 71, 5)), bound: float = 6.0, config=None) -> list:
+    """Per target start tilt, the latent search's answer inside |z_i| <= bound (`latent_search.TiltLatent`).
 
-    Targets are tried upward on a 1-degree grid (default 10..80), MAX_TARGETS at a time, until a whole
-    batch is missed; the answer is the highest one reached (nan: none).
+    The search takes, among the latents that meet the paper's criteria, the one nearest the model's
+    latent Gaussian, so each answer's `mahalanobis` is how far out of the model's distribution that tilt
+    lies; `reached` False means no latent in the box meets them. Targets are searched MAX_TARGETS at a time.
     """
     from dataclasses import replace
 
     from curvvae.latent_search import MAX_TARGETS, SearchConfig, search_tilts
 
-    grid = [float(t) for t in (np.arange(10.0, 81.0, 1.0) if targets is None else targets)]
-    base = config or SearchConfig()
-    out = {}
-    for b in bounds:
-        best = float("nan")
-        for lo in range(0, len(grid), MAX_TARGETS):
-            result = search_tilts(model, grid[lo:lo + MAX_TARGETS], replace(base, bound=float(b)))
-            reached = [r.target_tilt_deg for r in result.results if r.reached]
-            if not reached and best == best:  # above the highest reachable tilt
-                break
-            best = max(reached, default=best)
-        out[float(b)] = best
-    return out
+    grid = [float(t) for t in targets]
+    cfg = replace(config or SearchConfig(), bound=float(bound))
+    return [r for lo in range(0, len(grid), MAX_TARGETS)
+            for r in search_tilts(model, grid[lo:lo + MAX_TARGETS], cfg).results]
 
 
 def fork_frame_evidence(model: LatentModel, samples: int = 300, seed: int = 0) -> dict:

@@ -213,15 +213,17 @@ def fig4_sweep(rows: list[dict], summary: dict, path: Path) -> Path:
     return path
 
 
-def tilt_coverage(models: dict[str, LatentModel], reach: dict[str, dict[float, float]], path: Path,
+def tilt_coverage(models: dict[str, LatentModel], reach: dict[str, list], path: Path, limit: float = 5.0,
                   extent: float = 5.0, grid: int = 81) -> Path:
-    """Which start tilts a model covers: the highest reachable tilt against the latent box, and tilt maps.
+    """Which start tilts a model covers: how far out of its distribution each tilt lies, and tilt maps.
 
-    Left: per model, the highest start tilt `curvvae.latent_search` reaches with the paper's criteria
-    (tilt, approach direction, level prong line) inside |z_i| <= b, against b (`reach`, from
-    `interpret.reachable_tilts`); the paper's 30/45/60 deg and its box b = 3 marked. Right: for the first
-    model, the start tilt over each plane of two latents through its latent mean (the third held there),
-    out to +-extent, with the +-3 box, contours at 30/45/60 deg and its stored tilt latents.
+    Left: per model, the Mahalanobis distance (from the model's latent Gaussian) of the latent the
+    search finds for each target tilt with the paper's criteria (tilt, approach direction, level prong
+    line); `reach` from `interpret.tilt_reach`. Filled markers lie inside the paper's box |z_i| <= 3,
+    hollow ones outside it; targets not reached are left out. Dashed: the out-of-distribution limit.
+    Right: for the first model, the start tilt over each plane of two latents through its latent mean
+    (the third held there), out to +-extent, with the +-3 box, contours at 30/45/60 deg and its stored
+    tilt latents.
     """
     from curvvae import fork
     from curvvae.latent_search import stored_tilt_latents
@@ -232,15 +234,20 @@ def tilt_coverage(models: dict[str, LatentModel], reach: dict[str, dict[float, f
     pairs = [(i, j) for i in range(L) for j in range(i + 1, L)][:3]
     fig, axes = plt.subplots(1, 1 + len(pairs), figsize=(4.6 * (1 + len(pairs)), 4.2))
     ax = axes[0]
-    for name, by_bound in reach.items():
-        b = sorted(by_bound)
-        ax.plot(b, [by_bound[k] for k in b], "o-", lw=1.5, ms=4, label=name)
+    for k, (name, results) in enumerate(reach.items()):
+        ok = [r for r in results if r.reached]
+        colour = f"C{k}"
+        ax.plot([r.target_tilt_deg for r in ok], [r.mahalanobis for r in ok], "-", color=colour, lw=1.2,
+                label=name)
+        for r in ok:
+            inside = max(abs(v) for v in r.latent) <= 3.0
+            ax.plot(r.target_tilt_deg, r.mahalanobis, "o", color=colour, ms=5, mfc=colour if inside else "none")
+    ax.axhline(limit, color="0.3", lw=0.9, ls="--", label=f"out-of-distribution limit {limit:g}")
     for t in (30, 45, 60):
-        ax.axhline(t, color="0.6", lw=0.8, ls=":")
-    ax.axvline(3.0, color="0.3", lw=0.8, ls="--", label="the paper's box |z_i| <= 3")
-    ax.set_xlabel("box bound b (latent units)")
-    ax.set_ylabel("highest start tilt reached (deg)")
-    ax.set_title("tilts reachable with the paper's criteria", fontsize=9)
+        ax.axvline(t, color="0.6", lw=0.8, ls=":")
+    ax.set_xlabel("target start tilt (deg off vertical)")
+    ax.set_ylabel("Mahalanobis distance of its latent")
+    ax.set_title("how far out of each model's distribution a tilt lies\n(filled: inside |z_i| <= 3)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     mean, _ = fork.latent_gaussian(first)

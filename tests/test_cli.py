@@ -173,19 +173,20 @@ def test_plot_latents_refuses_bad_settings_and_writes_nothing(tmp_path, capsys, 
     assert _listing(tmp_path) == []
 
 
-def test_plot_tilts_writes_the_coverage_figure_and_the_highest_tilt_per_box(tmp_path, capsys):
+def test_plot_tilts_writes_the_coverage_figure_and_each_tilts_distance(tmp_path, capsys):
     png = tmp_path / "tilts.png"
-    code, out, err = _run(capsys, "plot", "tilts", DEFAULT_MODELS / "pca", "--out", png, "--bounds", "2", "3",
-                          "--json")
+    code, out, err = _run(capsys, "plot", "tilts", DEFAULT_MODELS / "pca", "--out", png, "--tilts", "30", "45",
+                          "--bound", "3", "--json")
     assert code == 0, err
-    reach = _last_json(out)["reachable_tilt_deg"]["pca"]
-    assert set(reach) == {"2", "3"} and 45.0 <= reach["3"] and reach["2"] <= reach["3"]
-    assert "highest start tilt reached" in out and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    found = _last_json(out)["tilts"]["pca"]
+    assert [r["target_tilt_deg"] for r in found] == [30.0, 45.0] and all(r["reached"] for r in found)
+    assert found[0]["mahalanobis"] < found[1]["mahalanobis"]
+    assert f"{found[1]['mahalanobis']:.2f}" in out and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_plot_tilts_refuses_a_bad_box_and_writes_nothing(tmp_path, capsys):
     _assert_user_error(*_run(capsys, "plot", "tilts", DEFAULT_MODELS / "pca", "--out", tmp_path / "t.png",
-                             "--bounds", "0"), "bound")
+                             "--bound", "0"), "bound")
     assert _listing(tmp_path) == []
 
 

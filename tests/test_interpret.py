@@ -145,11 +145,14 @@ def test_motion_quantities_of_a_known_trajectory():
     assert q["centre_line_deg"][0] == pytest.approx(math.degrees(fork.PRONG_BEND_RAD))
 
 
-def test_the_highest_reachable_tilt_grows_with_the_box(models_pca):
-    reach = interpret.reachable_tilts(models_pca, bounds=(1.0, 3.0), targets=range(20, 60, 2))
-    assert 30.0 <= reach[3.0] and reach[1.0] <= reach[3.0]
-    above = search_tilts(models_pca, [reach[3.0] + 2.0], SearchConfig(bound=3.0)).results[0]
-    assert not above.reached  # the next target up is missed
+def test_tilt_reach_answers_every_target_as_the_search_does_even_beyond_its_batch_size(models_pca):
+    targets = list(range(20, 58, 2))  # 19 targets: more than one search's MAX_TARGETS
+    reach = interpret.tilt_reach(models_pca, targets, bound=3.0)
+    assert [r.target_tilt_deg for r in reach] == [float(t) for t in targets]
+    alone = search_tilts(models_pca, [targets[-1]], SearchConfig(bound=3.0)).results[0]
+    assert reach[-1] == alone  # each target is searched on its own
+    near, far = reach[targets.index(30)], reach[targets.index(44)]
+    assert near.reached and far.reached and near.mahalanobis < far.mahalanobis  # steeper lies further out
 
 
 def test_fork_frame_evidence_reads_the_start_poses(models_pca):

@@ -17,10 +17,11 @@ The fork is the dataset's (`raw`: centre line +z, tines bent 0.4 rad toward
 +y). Style: a 3-vector s in [-1, 1]^3 (subject habit + per-trial variation)
 turning the real data's mean start orientation (REFERENCE_FORK_QUAT: centre
 line 6 deg off vertical, tines 24 deg off it):
-  s[0] rotation of the fork about the vertical              (25 deg * s0)
-  s[1] handle toward/away: about the horizontal axis across (10 deg * s1)
-       the tines' heading, so the tines tilt 14..34 deg
-  s[2] handle left/right: about the tines' heading          (9 deg * s2)
+  s[0] rotation of the fork about the vertical              (50 deg * s0)
+  s[1] handle toward/away: about the horizontal axis across (13 deg * s1 + 21 deg * max(s1, 0)^2)
+       the tines' heading, so the tines start 13..56 deg off vertical (median 24), a long tail of
+       steep starts as the paper's 60 deg strategy needs
+  s[2] handle left/right: about the tines' heading          (12 deg * s2)
 The approach direction, skewer, scoop angle and drag depend nonlinearly on the
 tilt (see `_style_pose`). Sizes and timing follow the authors' CurvVAE of the
 real data (docs/reproduction.md compares the two).

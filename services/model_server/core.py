@@ -349,5 +349,5 @@ def _times(n: int, duration_s: float) -> np.ndarray:
 
 
 def start_tilt_deg(poses: np.ndarray, quat: slice = slice(3, 7)) -> float:
-    """Angle between the fork's prongs (+z of the fork frame) and straight down at the first waypoint."""
+    """Angle between the tines (curvvae.fork) and straight down at the first waypoint."""
     return float(fork.tilt_deg(poses[0, quat]))

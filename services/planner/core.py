@@ -26,11 +26,6 @@ from .placement import descent, place, transfer, unwrap
 from .timing import TimingConfig, TimingError, time_path
 
 
-def _wrap_deg(a: float) -> float:
-    """An angle in degrees into (-180, 180]."""
-    return 180.0 - (180.0 - a) % 360.0
-
-
 class PlanError(ValueError):
     """A plan the planner refuses: `code` is machine-readable, `details` names waypoint/joint/value/limit."""
 
@@ -49,8 +44,9 @@ class PlannerConfig:
     # Heading of the data frame about the base's z, tried first: at 180° the demonstrator sits across the
     # plate from the arm, the heading at which the most motions fit the Gen3's wrist (bench/reach.py). The
     # plate is round, so where a motion does not fit at this heading the planner turns the frame about the
-    # food's vertical by the offsets below, in turn, and takes the first heading at which the whole motion
-    # (approach included) passes every check.
+    # food's vertical by the offsets below: each heading is screened (`Planner._screen`), those that pass
+    # are planned in full, the largest joint margin first, and the first whole plan (approach included)
+    # that passes every check is taken.
     food_yaw_rad: float = math.pi
     food_yaw_offsets_rad: tuple[float, ...] = tuple(math.radians(d) for d in (
         0, 30, -30, 60, -60, 90, -90, 120, -120, 150, -150, 180))
@@ -80,7 +76,7 @@ class PlanReport:
     scaled_segments: int  # segments the velocity limit stretched beyond nominal
     n_approach: int  # waypoints before the learned trajectory's first
     food_yaw_deg: float  # the heading of the demonstrations' frame the plan uses (about the base's z)
-    headings_tried: int  # 1 when the preferred heading fitted
+    headings_tried: int  # headings planned in full: 1 when the preferred one fitted
     ik_s: float
     ruckig_s: float
     planning_s: float
@@ -225,7 +221,8 @@ class Planner:
                             joint=JOINT_NAMES[j], value=float(speed[i, j]), limit=float(self._v_max[j]))
         report = PlanReport(ik.position_error_m, ik.rotation_error_rad, float(timing.time_to_goal_s[-1]),
                             float(speed[i, j]), JOINT_NAMES[j], margin, margin_joint, int(timing.scaled.sum()), m,
-                            _wrap_deg(math.degrees(food_yaw_rad)), 1, ik_s, timing.ruckig_s, 0.0)
+                            math.degrees(math.atan2(math.sin(food_yaw_rad), math.cos(food_yaw_rad))), 1, ik_s,
+                            timing.ruckig_s, 0.0)
         return Plan(ik.q_rad, timing.time_to_goal_s, positions, rotations, report)
 
     # --- steps -------------------------------------------------------------------------------------
