@@ -1,6 +1,6 @@
 """Reach: how many of a model's motions the arm can execute, planned from the home pose.
 
-    python bench/reach.py [--latents 200] [--within 2] [--models curvvae banana-authors ...]
+    python bench/reach.py [--latents 200] [--within 2 [--shell]] [--models curvvae banana-authors ...]
 
 For each shipped model: latents drawn from its latent Gaussian (the training
 latents', or the prior N(0, I) where those are not published) and kept within
@@ -34,10 +34,15 @@ from services.planner.core import PlanError, Planner, PlannerConfig
 GOALS = {"banana-authors": 0.95, "curvvae": 0.81, "betavae": 0.81, "pca": 0.81}  # at 2 sigma
 
 
-def latents_within(model, n: int, sigma: float, seed: int = 0) -> np.ndarray:
-    """n seeded draws from the model's latent Gaussian with Mahalanobis distance <= sigma (rejection)."""
+def latents_within(model, n: int, sigma: float, seed: int = 0, shell: bool = False) -> np.ndarray:
+    """n seeded draws from the model's latent Gaussian with Mahalanobis distance <= sigma (rejection),
+    or, with shell, each moved along its direction from the mean to exactly sigma."""
     mean, cov = fork.latent_gaussian(model)
     prec = np.linalg.pinv(cov)
+    if shell:
+        z = fork.latent_draws(model, n, seed) - mean
+        d = np.sqrt(np.einsum("ki,ij,kj->k", z, prec, z))
+        return mean + z * (sigma / d)[:, None]
     out, k = [], 0
     while len(out) < n:
         z = fork.latent_draws(model, 4 * n, seed + k)
@@ -51,6 +56,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--latents", type=int, default=200)
     ap.add_argument("--within", type=float, default=2.0, help="keep latents this many sigma from the mean")
+    ap.add_argument("--shell", action="store_true", help="every latent exactly --within sigma from the mean")
     ap.add_argument("--models", nargs="+", default=list(GOALS))
     ap.add_argument("--fixed-heading", action="store_true",
                     help="only the preferred heading of the demonstrations' frame (the comparison)")
@@ -62,7 +68,7 @@ def main() -> int:
     rows = {}
     for name in args.models:
         model = artifact.load(Path(DEFAULT_MODELS_DIR) / name)
-        z = latents_within(model, args.latents, args.within)
+        z = latents_within(model, args.latents, args.within, shell=args.shell)
         tilts = stored_tilt_latents(model)
         poses = model.decode(np.concatenate([z, np.array(list(tilts.values())).reshape(-1, model.latent_dim)]), 64)
         why, yaws, ok, secs = collections.Counter(), collections.Counter(), [], []
@@ -80,17 +86,18 @@ def main() -> int:
             yaws[round(plan.report.food_yaw_deg)] += 1
         share = float(np.mean(ok[:len(z)]))
         tilt_ok = {f"{t_:g}": bool(v) for t_, v in zip(tilts, ok[len(z):])}
-        goal = GOALS.get(name) if args.within == 2.0 else None
+        goal = GOALS.get(name) if args.within == 2.0 and not args.shell else None
         met = (goal is None or share >= goal) and all(tilt_ok.values())
         plan_s = {"p50": float(np.median(secs)), "max": float(np.max(secs))}
         rows[name] = {"latents": len(z), "plan_share": share, "refused": dict(why), "tilt_latents_plan": tilt_ok,
                       "food_yaw_deg": dict(sorted(yaws.items())), "plan_s": plan_s, "goal": goal, "met": met}
-        print(f"{name:15} {share * 100:5.1f} % of {len(z)} latents within {args.within:g} σ plan "
+        print(f"{name:15} {share * 100:5.1f} % of {len(z)} latents {'at' if args.shell else 'within'} {args.within:g} σ plan "
               f"(goal {'-' if goal is None else f'{goal * 100:.0f} %'}); refused: {dict(why) or 'none'}; "
               f"stored tilts plan: {tilt_ok}; food yaw chosen (deg: plans): {dict(sorted(yaws.items()))}; "
               f"planning {plan_s['p50'] * 1e3:.0f} ms median, {plan_s['max']:.2f} s at most"
               f" -> {'met' if met else 'NOT met'}")
-    print(json.dumps({"bench": "reach", "within_sigma": args.within, "fixed_heading": args.fixed_heading,
+    print(json.dumps({"bench": "reach", "within_sigma": args.within, "shell": args.shell,
+                      "fixed_heading": args.fixed_heading,
                       "models": rows,
                       "met": all(r["met"] for r in rows.values())}))
     return 0
