@@ -104,6 +104,17 @@ class Recorder:
             time.sleep(0.02)
         return False
 
+    def wait_states_until(self, stamp_s: float, timeout_s: float) -> bool:
+        """Until a robot state stamped at or after stamp_s has arrived (the sim's clock is this machine's
+        monotonic clock), so a measurement never reads a state older than the instant it asks about."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                if self.states and self.states[-1][0] >= stamp_s:
+                    return True
+            time.sleep(0.02)
+        return False
+
     def states_array(self):
         with self.lock:
             rows = list(self.states)
@@ -235,7 +246,11 @@ def _execute(session, keys, rec: Recorder, kin, out: Path, run: Run, timeout_s: 
     if not run.ok:
         print(f"      {run.tilt_deg:>4g}°: FAILED: {run.message}", flush=True)
         return images
-    time.sleep(SETTLE_S + 0.1)
+    t0, traj = rec.trajectories[run.trajectory_id]
+    if not rec.wait_states_until(t0 + float(traj.time_to_goal_s[-1]) + SETTLE_S, timeout_s):
+        run.ok, run.message = False, "no robot state arrived after the settling time"
+        print(f"      {run.tilt_deg:>4g}°: FAILED: {run.message}", flush=True)
+        return images
     m = measure(run, rec, kin, int(result.plan.get("n_approach", 0)))
     print(f"      {run.tilt_deg:>4g}°: done in {run.planned_s:.2f} s, tip RMS {run.rms_mm:.2f} mm, "
           f"max {run.max_mm:.2f} mm, {run.rms_deg:.2f}° RMS", flush=True)
