@@ -9,20 +9,16 @@ metrics and flag events; bad ones still get the Python path's errors.
 
 from __future__ import annotations
 
-import shutil
-from pathlib import Path
 
 import pytest
 from prometheus_client import CollectorRegistry
 
-import curvvae
 from curvvae_proto.keys import Keys
 from curvvae_proto.messages import ErrorReply, LatentSearchReply, LatentSearchRequest, TrajectoryReply, TrajectoryRequest
 from services.model_server.adapter import ModelServerAdapter
-from services.model_server.core import ModelService, ModelStore, ServiceConfig
 from services.model_server.metrics import ModelServerMetrics
 
-DEFAULTS = Path(curvvae.__file__).parent / "default_models"
+from tests.services.model_server import service_over
 KEYS = Keys(prefix="test")
 
 
@@ -67,12 +63,7 @@ class Events:
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
-    root = tmp_path_factory.mktemp("models")
-    for name in ("curvvae", "pca"):
-        shutil.copytree(DEFAULTS / name, root / name)
-    store = ModelStore(root)
-    store.reload()
-    return ModelService(store, ServiceConfig(default_model="curvvae"))
+    return service_over(tmp_path_factory.mktemp("models"), ("curvvae", "pca"))
 
 
 @pytest.fixture

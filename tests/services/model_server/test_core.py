@@ -3,28 +3,21 @@
 from __future__ import annotations
 
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-import curvvae
 from curvvae import fork
 from curvvae_proto.messages import LatentSearchReply, LatentSearchRequest, TrajectoryReply, TrajectoryRequest
 from services.model_server.core import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
                                         ModelService, ModelStore, RequestError, ServiceConfig, start_tilt_deg)
 
-DEFAULTS = Path(curvvae.__file__).parent / "default_models"
+from tests.services.model_server import DEFAULTS, service_over
 
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    root = tmp_path_factory.mktemp("models")
-    for name in ("curvvae", "pca"):
-        shutil.copytree(DEFAULTS / name, root / name)
-    store = ModelStore(root)
-    assert store.reload().loaded == ["curvvae", "pca"]
-    return ModelService(store, ServiceConfig(default_model="curvvae"))
+    return service_over(tmp_path_factory.mktemp("models"), ("curvvae", "pca"))
 
 
 def test_replies_are_valid_messages_that_survive_the_strict_decoder(service):
@@ -148,12 +141,7 @@ def test_one_latent_takes_the_scalar_path_with_the_same_answer_as_a_batch(servic
 @pytest.fixture(scope="module")
 def mixed(tmp_path_factory):
     """A synthetic-trained model (training statistics) beside the authors' imported one (the prior)."""
-    root = tmp_path_factory.mktemp("mixed")
-    for name in ("curvvae", "banana-authors"):
-        shutil.copytree(DEFAULTS / name, root / name)
-    store = ModelStore(root)
-    store.reload()
-    return ModelService(store, ServiceConfig(default_model="curvvae"))
+    return service_over(tmp_path_factory.mktemp("mixed"), ("curvvae", "banana-authors"))
 
 
 PAPER_LATENTS = [(0.0, -1.2, 0.1), (0.0, -2.3, -1.5), (0.0, -3.4, -3.1)]

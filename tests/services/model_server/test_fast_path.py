@@ -9,9 +9,7 @@ and bad requests keep their error messages.
 
 from __future__ import annotations
 
-import shutil
 import struct
-from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -19,27 +17,23 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import curvvae
 from curvvae_proto.messages import TrajectoryRequest, _fast_trajectory_request
 from services.model_server.core import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
-                                        ModelService, ModelStore, ServiceConfig)
+                                        ModelService, ServiceConfig)
 from services.model_server.fast_path import FastTrajectory
 from tests.proto.msgpack_forms import pack_any
 
-DEFAULTS = Path(curvvae.__file__).parent / "default_models"
+from tests.services.model_server import service_over
 SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    root = tmp_path_factory.mktemp("models")
-    for name in ("curvvae", "betavae", "pca", "banana-authors"):  # banana-authors: prior latent statistics
-        shutil.copytree(DEFAULTS / name, root / name)
-    store = ModelStore(root)
-    store.reload()
-    if store.models["curvvae"].fast is None:
+    # banana-authors: prior latent statistics
+    service = service_over(tmp_path_factory.mktemp("models"), ("curvvae", "betavae", "pca", "banana-authors"))
+    if service.store.models["curvvae"].fast is None:
         pytest.skip("the C fast path cannot be built here (no C compiler?)")
-    return ModelService(store, ServiceConfig(default_model="curvvae"))
+    return service
 
 
 def check_agrees(service: ModelService, data: bytes, model: str = "curvvae") -> bool:
