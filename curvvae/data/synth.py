@@ -192,8 +192,8 @@ def _style_pose(style: np.ndarray, side: float) -> dict:
     # tipped the fork sideways.
     toward = heading + np.array([0.0, side, 0.0])
     drag_dir = rotate(quat_from_axis_angle(_EZ, 1.2 * tip_side), toward / np.linalg.norm(toward))
-    return {"q": q, "tines": tines, "tilt_rad": tilt, "approach": approach, "drag_dir": drag_dir,
-            "q_bottom": q_bottom, "q_scoop": q_scoop, "q_lift": q_lift, "drag_m": drag_m}
+    return {"q": q, "approach": approach, "drag_dir": drag_dir, "q_bottom": q_bottom, "q_scoop": q_scoop,
+            "q_lift": q_lift, "drag_m": drag_m}
 
 
 def _attempt(plan: _Plan, rng: np.random.Generator, subj: _Subject, style: np.ndarray, food_xy: np.ndarray,
@@ -310,11 +310,12 @@ def _recording_plan(rng: np.random.Generator, subj: _Subject, style: np.ndarray,
     return plan
 
 
-def _axial_force(plan: _Plan, t: np.ndarray, prong_z: np.ndarray, rng: np.random.Generator,
+def _axial_force(plan: _Plan, t: np.ndarray, axis_z: np.ndarray, rng: np.random.Generator,
                  cfg: SynthConfig) -> np.ndarray:
-    """(n, 6) wrench: gravity of the fork head, contact forces, carried food, noise."""
+    """(n, 6) wrench: gravity of the fork head along the sensor axis (the centre line, its world z is axis_z),
+    contact forces, carried food, noise."""
     n = t.size
-    fz = rng.uniform(-0.5, 0.5) + 0.25 * -prong_z + 0.02 * np.sin(2 * np.pi * t / rng.uniform(8, 15))
+    fz = rng.uniform(-0.5, 0.5) + 0.25 * -axis_z + 0.02 * np.sin(2 * np.pi * t / rng.uniform(8, 15))
     lateral = np.zeros(n)
     for c in plan.contacts:
         if c.kind == "dropout":
