@@ -95,7 +95,9 @@ def test_keep_awake_spins_one_idle_priority_thread_per_cpu_and_stops_them():
 
     warnings, looks, busy = _in_a_thread(start_and_look)
     assert warnings == []
-    assert sorted(a for _, a in looks.values()) == [{c} for c in cpus]
+    # sets do not order (neither {0} < {1} nor {1} < {0}), so sorted() of them follows the thread ids:
+    # compare the pinned CPUs as sorted tuples
+    assert sorted(tuple(sorted(a)) for _, a in looks.values()) == [(c,) for c in cpus]
     assert all(policy == SCHED_IDLE for policy, _ in looks.values())
     assert busy > 0.05  # they spin
     assert not set(looks) & _threads()  # and are gone after the block
