@@ -420,7 +420,7 @@ def run_plot_tilts(args) -> int:
 
 
 def run_analyse_motions(args) -> int:
-    from curvvae.interpret import MOTION_QUANTITIES, motion_stats
+    from curvvae.interpret import motion_stats
 
     try:
         stats = {str(p): motion_stats(artifact.load(p), args.samples) for p in args.artifacts}
@@ -430,7 +430,7 @@ def run_analyse_motions(args) -> int:
     print(f"median [5th, 95th percentile] over {args.samples} latents drawn from each model's latent Gaussian; "
           f"ratio: median over {names[0]}'s")
     print(f"  {'':<16}" + "".join(f"{Path(n).name[:24]:>26}{'ratio' if k else '':>7}" for k, n in enumerate(names)))
-    for key, _, what in MOTION_QUANTITIES:
+    for key in stats[names[0]]:
         ref = stats[names[0]][key]["p50"]
         cells = []
         for k, n in enumerate(names):

@@ -23,7 +23,7 @@ import numpy as np
 
 from curvvae import fork
 from curvvae.data.demos import DataError, DemoSet
-from curvvae.data.geometry import quat_conjugate, quat_multiply, quat_to_matrix
+from curvvae.data.geometry import quat_conjugate, quat_multiply
 from curvvae.evaluate import Split
 from curvvae.model import LatentModel
 
@@ -183,23 +183,16 @@ def style_correlation(model: LatentModel, demos: DemoSet, styles: np.ndarray) ->
 
 # --- what the decoded motions look like --------------------------------------------------------
 
-# (name, unit, what it measures) of `motion_stats`, in table order
-MOTION_QUANTITIES = (
-    ("span_x_mm", "mm", "extent of the tip's path along x (forward)"),
-    ("span_y_mm", "mm", "extent along y (left)"),
-    ("span_z_mm", "mm", "extent along z (up)"),
-    ("start_z_mm", "mm", "height of the start"),
-    ("lowest_z_mm", "mm", "height of the lowest point"),
-    ("end_z_mm", "mm", "height of the end"),
-    ("path_mm", "mm", "length of the tip's path"),
-    ("start_tilt_deg", "deg", "start tilt of the tines off vertical (curvvae.fork)"),
-    ("centre_line_deg", "deg", "start angle of the fork's centre line off vertical"),
-    ("rotation_deg", "deg", "rotation of the fork from start to end"),
-)
-
-
 def motion_quantities(poses: np.ndarray, quat: slice = slice(3, 7)) -> dict[str, np.ndarray]:
-    """(K, n, 7) metric trajectories -> {quantity: (K,)} for every name in MOTION_QUANTITIES."""
+    """(K, n, 7) metric trajectories -> {quantity: (K,)}, in this order:
+
+      span_x_mm, span_y_mm, span_z_mm   extent of the tip's path along x (forward), y (left), z (up)
+      start_z_mm, lowest_z_mm, end_z_mm heights of the start, the lowest point and the end
+      path_mm                           length of the tip's path
+      start_tilt_deg                    start tilt of the tines off vertical (curvvae.fork)
+      centre_line_deg                   start angle of the fork's centre line off vertical
+      rotation_deg                      rotation of the fork from start to end
+    """
     p_mm = np.asarray(poses[..., :3], dtype=np.float64) * 1e3
     q0, q1 = poses[:, 0, quat], poses[:, -1, quat]
     span = p_mm.max(axis=1) - p_mm.min(axis=1)
@@ -212,7 +205,7 @@ def motion_quantities(poses: np.ndarray, quat: slice = slice(3, 7)) -> dict[str,
 
 
 def motion_stats(model: LatentModel, samples: int = 300, seed: int = 0, n: int = 64) -> dict[str, dict[str, float]]:
-    """Median and 5th / 95th percentiles of each MOTION_QUANTITIES entry over `samples` decoded motions.
+    """Median and 5th / 95th percentiles of each `motion_quantities` entry over `samples` decoded motions.
 
     The latents are seeded draws from the model's latent Gaussian (`fork.latent_draws`: its training
     latents, or the prior where those are unknown), so two models are compared on what each calls typical.
@@ -253,12 +246,11 @@ def fork_frame_evidence(model: LatentModel, samples: int = 300, seed: int = 0) -
     these start poses hold most level, as its angle from x about the tines.
     """
     q = fork.start_quats(model, fork.latent_draws(model, samples, seed))
-    r = quat_to_matrix(q)
     tilt, authors = fork.tilt_deg(q), fork.authors_start_angle_deg(q)
     level = fork.level_axis(q)
     across = np.cross(fork.PRONGS_FORK, fork.PRONG_LINE_FORK)
     pct = lambda v: [float(x) for x in np.percentile(v, (5, 50, 95))]  # noqa: E731
-    return {"samples": samples, "centre_line_deg": pct(fork.off_down_deg(r[..., :, 2])),
+    return {"samples": samples, "centre_line_deg": pct(fork.off_down_deg(fork.centre_line(q))),
             "tine_tilt_deg": pct(tilt), "authors_angle_deg": pct(authors),
             "authors_minus_tilt_deg": pct(authors - tilt),
             "x_elevation_deg": pct(np.abs(fork.prong_line_deg(q))),
