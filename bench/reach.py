@@ -72,7 +72,7 @@ def main() -> int:
         tilts = stored_tilt_latents(model)
         poses = model.decode(np.concatenate([z, np.array(list(tilts.values())).reshape(-1, model.latent_dim)]), 64)
         why, yaws, ok, secs = collections.Counter(), collections.Counter(), [], []
-        for k, p in enumerate(poses):
+        for p in poses:
             t0 = time.perf_counter()
             try:
                 plan = planner.plan(p, t, home)
