@@ -61,12 +61,12 @@ def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_
     out = IKResult(np.zeros((n, 7)), np.zeros(n), np.zeros(n), np.zeros(n, dtype=int))
     q = np.clip(np.asarray(q_start, dtype=np.float64).copy(), lo_m, hi_m)
     e = np.zeros(6)
+    M, J = kin.tip_jacobian(q)  # each waypoint starts where the last one ended, with its pose and Jacobian
     for i in range(n):
         p_t, R_t = positions[i], rotations[i]
         it = 0
         free = np.ones(7)  # joints pinned at a limit while the task pushes them outward drop out (column -> 0)
         while True:
-            M, J = kin.tip_jacobian(q)
             e[:3] = p_t - M.translation
             e[3:] = pin.log3(R_t @ M.rotation.T)
             ep, er = math.sqrt(e[:3] @ e[:3]), math.sqrt(e[3:] @ e[3:])
@@ -86,6 +86,7 @@ def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_
             if pinned.any():
                 free[pinned] = 0.0
             q = np.clip(q_new, lo_m, hi_m)
+            M, J = kin.tip_jacobian(q)
             it += 1
         out.q_rad[i], out.position_error_m[i], out.rotation_error_rad[i], out.iterations[i] = q, ep, er, it
         if give_up is not None and (ep > give_up[0] or er > give_up[1]):
