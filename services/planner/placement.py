@@ -56,14 +56,13 @@ def descent(p_start: np.ndarray, R_start: np.ndarray, *, height_m: float, step_m
 
 
 def transfer(q_from: np.ndarray, q_to: np.ndarray, step_rad: float) -> np.ndarray:
-    """Joint waypoints from q_from to q_to (both excluded from ... q_to included), linear in joint space.
+    """Joint waypoints strictly between q_from and q_to, linear in joint space, at most `step_rad` apart.
 
-    At most `step_rad` of change per joint per waypoint; (0, 7) when already there.
+    Neither end is included: q_from is where the arm already is, q_to the first waypoint of what
+    follows. (0, 7) when one step covers the move.
     """
     n = int(math.ceil(np.abs(q_to - q_from).max() / step_rad))
-    if n == 0:
-        return np.zeros((0, len(q_from)))
-    a = (np.arange(1, n + 1) / n)[:, None]
+    a = (np.arange(1, max(n, 1)) / max(n, 1))[:, None]
     return q_from[None, :] + a * (q_to - q_from)[None, :]
 
 

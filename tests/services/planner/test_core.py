@@ -1,4 +1,4 @@
-"""The planner without Zenoh: placement, approach, IK residuals, speed limits, Ruckig timing, refusals."""
+"""The planner without Zenoh: placement, approach, IK residuals, speed limits, timing, refusals."""
 
 from __future__ import annotations
 
@@ -16,11 +16,9 @@ from curvvae.robot import GEN3_LIMITS, HOME_Q_RAD
 from curvvae.robot.kinematics import Kinematics
 from services.planner.core import REACH_CODES, PlanError, Planner, PlannerConfig
 from services.planner.placement import descent, place, quat_wxyz_to_matrix, transfer, unwrap
-from services.planner.timing import time_path
 
 MODEL = Path(curvvae.__file__).parent / "default_models" / "curvvae"
 V_MAX = np.array(GEN3_LIMITS.velocity_rad_s)
-A_MAX = np.array(GEN3_LIMITS.acceleration_rad_s2)
 
 
 @pytest.fixture(scope="module")
@@ -52,10 +50,14 @@ def test_learned_trajectories_plan_within_residual_speed_and_limit_checks(kin, l
     assert (np.abs(plan.q_rad - prev) / seg[:, None] <= V_MAX).all()
     assert r.peak_joint_speed_rad_s <= V_MAX.max() and r.min_limit_margin_rad >= 0.02
     assert r.duration_s == pytest.approx(plan.time_to_goal_s[-1])
-    # the learned part keeps its nominal pace; Ruckig may only stretch where the arm must speed up or stop
-    learned_seg = seg[r.n_approach + 1:]
-    assert (learned_seg >= np.diff(T64) - 1e-12).all()
-    assert np.isclose(learned_seg, np.diff(T64), rtol=1e-6).mean() >= 0.9
+    # the learned part lasts as requested (the limits allow it at 6.4 s); the approach is as fast as allowed
+    assert r.requested_met and r.requested_duration_s == pytest.approx(6.4)
+    assert r.learned_duration_s == pytest.approx(6.4, rel=0.02)
+    assert r.learned_duration_s == pytest.approx(plan.time_to_goal_s[-1] - plan.time_to_goal_s[r.n_approach])
+    assert r.approach_duration_s + r.learned_duration_s == pytest.approx(r.duration_s)
+    # the timed trajectory passes every waypoint at its time
+    q = plan.trajectory.sample(np.r_[0.0, plan.time_to_goal_s])[0]
+    assert np.abs(q - np.vstack([HOME, plan.q_rad])).max() <= 1e-6
 
 
 def test_the_learned_motion_is_placed_at_the_food_in_the_base_frame(learned):
@@ -88,35 +90,31 @@ def test_descent_transfer_and_unwrap_building_blocks():
     assert p.shape == (8, 3) and p[0, 2] == pytest.approx(0.10) and p[-1, 2] == pytest.approx(0.03)
     assert descent(np.zeros(3), R, height_m=0.0, step_m=0.01)[0].shape == (0, 3)
     q = transfer(np.zeros(7), np.full(7, 0.23), 0.05)
-    assert q.shape == (5, 7) and np.allclose(q[-1], 0.23) and np.abs(np.diff(q, axis=0)).max() <= 0.05
+    assert q.shape == (4, 7) and np.allclose(q[-1], 0.23 * 4 / 5)  # q_to belongs to what follows
+    assert np.abs(np.diff(np.vstack([np.zeros(7), q, np.full(7, 0.23)]), axis=0)).max() <= 0.05
+    assert transfer(np.zeros(7), np.full(7, 0.01), 0.05).shape == (0, 7)
     lo = np.array(GEN3_LIMITS.position_lo_rad)
     w = unwrap(np.array([6.0, 1.0, -6.0, 0.0, 3.5, 0.0, 0.0]), np.zeros(7), lo)
     assert np.allclose(w[[0, 2, 4]], [6.0 - 2 * math.pi, -6.0 + 2 * math.pi, 3.5 - 2 * math.pi])
     assert w[1] == 1.0  # limited joints never move by turns
 
 
-def test_ruckig_never_shortens_the_nominal_spacing_and_stretches_what_is_too_fast(kin, learned):
+def test_a_request_the_limits_cannot_meet_gets_the_fastest_plan_and_fastest_ignores_the_request(kin, learned):
     planner = Planner(kin)
-    fast = planner.plan(learned[(0.0, -3.4, -3.1)], T64 / 10, HOME)  # 0.64 s: ten times too fast for the arm
-    seg = np.diff(np.r_[0.0, fast.time_to_goal_s])
-    n = fast.report.n_approach
-    assert (seg[n + 1:] >= np.diff(T64 / 10) - 1e-12).all()
-    assert fast.report.duration_s > fast.report.n_approach * 0.1 + 0.64
-    prev = np.vstack([HOME, fast.q_rad[:-1]])
-    assert (np.abs(fast.q_rad - prev) / seg[:, None] <= V_MAX + 1e-9).all()
-
-
-def test_time_path_chains_segments_state_to_state_under_the_limits():
-    rng = np.random.default_rng(3)
-    q0 = HOME.copy()
-    q = q0 + np.cumsum(rng.uniform(-0.03, 0.03, size=(40, 7)), axis=0)
-    nominal = np.full(40, 0.1)
-    t = time_path(q0, q, nominal, V_MAX, A_MAX)
-    assert (t.segment_s >= nominal - 1e-12).all() and (np.diff(t.time_to_goal_s) > 0).all()
-    assert t.time_to_goal_s[-1] == pytest.approx(t.segment_s.sum())
-    big = q0 + np.array([0.5, 0, 0, 0, 0, 0, 0.0])  # one joint, 0.5 rad in a nominal 0.1 s
-    t2 = time_path(q0, big[None, :], np.array([0.1]), V_MAX, A_MAX)
-    assert t2.scaled[0] and t2.segment_s[0] >= 0.5 / V_MAX[0]
+    poses = learned[(0.0, -3.4, -3.1)]
+    fastest = planner.plan(poses, T64, HOME, fastest=True)
+    assert fastest.report.requested_duration_s is None and not fastest.report.requested_met
+    assert fastest.report.summary()["timing"] == "fastest"
+    assert planner.plan(poses, T64 * 5, HOME, fastest=True).report.duration_s == fastest.report.duration_s
+    rushed = planner.plan(poses, T64 / 10, HOME)  # 0.64 s: ten times too fast for the arm
+    assert not rushed.report.requested_met and rushed.report.learned_duration_s > 0.64 * 1.02
+    assert fastest.report.duration_s <= rushed.report.duration_s <= fastest.report.duration_s * 1.01
+    slow = planner.plan(poses, T64, HOME)
+    assert slow.report.duration_s > rushed.report.duration_s
+    for plan in (fastest, rushed, slow):  # the controller's linear moves stay under the velocity limits
+        prev = np.vstack([HOME, plan.q_rad[:-1]])
+        seg = np.diff(np.r_[0.0, plan.time_to_goal_s])
+        assert (np.abs(plan.q_rad - prev) / seg[:, None] <= V_MAX * 0.9 * (1 + 1e-9)).all()
 
 
 def test_an_unreachable_placement_is_refused_naming_the_waypoint_and_the_headings_tried(kin, learned):
