@@ -1,11 +1,21 @@
-"""Planning time for 64 learned waypoints: placement, approach, IK, speed limits, Ruckig, checks.
+"""Planning time and timing quality: 64 learned waypoints -> placement, approach, IK, checks, time law.
 
     python bench/planning_speed.py [--plans 200]
 
-Plans the shipped CurvVAE's trajectories for latents drawn from its training
-latents' distribution, from the home pose (the approach adds ~30-50 waypoints
-to the 64 learned ones), in-process (the planner core, what `planner/plan`
-runs after the model server answers). Goal (issue #5): p50 <= 20 ms.
+Plans the shipped CurvVAE's trajectories for latents drawn from its training latents' distribution,
+from the home pose (the approach adds ~30 waypoints to the 64 learned ones), in-process (the planner
+core: what `planner/plan` runs after the model server answers), at the default request (the learned
+motion in 6.4 s) and as fast as allowed. It reports:
+
+- planning time at the default request (goal, issue #5: p50 <= 20 ms);
+- the fastest plan's duration over the time-optimal one of the same joint path and limits (TOPP-RA,
+  the `toppra` package: velocity speed_fraction x the limit, the acceleration limits, no jerk limit),
+  p50 <= 1.25 and max <= 1.5 (issue #13);
+- at the default request, the learned part's duration error (<= 2 %) and the approach's duration over
+  its own optimum, from rest to the speed at which the plan enters the learned motion (<= 1.25);
+- whether, for the stored tilt latents of every default model, the total duration never decreases
+  over requests of 0.5, 1, 2, 4, 6.4, 10 and 20 s.
+
 Last line JSON.
 """
 
@@ -25,14 +35,21 @@ from curvvae.robot import HOME_Q_RAD
 from curvvae.robot.kinematics import Kinematics
 from services.planner.core import PlanError, Planner
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.services.planner.timing_reference import toppra_duration  # noqa: E402
+
 GOAL_P50_MS = 20.0
+GOAL_RATIO_P50, GOAL_RATIO_MAX = 1.25, 1.5
+GOAL_LEARNED_ERROR, GOAL_APPROACH_RATIO = 0.02, 1.25
+REQUESTS_S = (0.5, 1.0, 2.0, 4.0, 6.4, 10.0, 20.0)
+MODELS = Path(curvvae.__file__).parent / "default_models"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--plans", type=int, default=200)
     args = ap.parse_args()
-    model = artifact.load(Path(curvvae.__file__).parent / "default_models" / "curvvae")
+    model = artifact.load(MODELS / "curvvae")
     stats = model.meta["latent_stats"]
     rng = np.random.default_rng(0)
     z = rng.multivariate_normal(stats["mean"], np.asarray(stats["cov"]), size=args.plans)
@@ -40,8 +57,12 @@ def main() -> int:
     t = np.linspace(0.0, 6.4, 64)
     planner = Planner(Kinematics())
     home = np.array(HOME_Q_RAD)
+    limits = planner.limits.arrays()
+    v_lim = planner.config.timing.speed_fraction * limits["velocity_rad_s"]
+    a_lim = limits["acceleration_rad_s2"]
     planner.plan(poses[0], t, home)  # warm up
-    total, ik, ruckig, sizes, refused = [], [], [], [], 0
+    total, ik, timing, sizes, refused = [], [], [], [], 0
+    ratio, learned_error, approach_ratio = [], [], []
     for k in range(args.plans):
         t0 = time.perf_counter()
         try:
@@ -50,19 +71,49 @@ def main() -> int:
             refused += 1
             continue
         total.append(time.perf_counter() - t0)
-        ik.append(plan.report.ik_s)
-        ruckig.append(plan.report.ruckig_s)
+        r = plan.report
+        ik.append(r.ik_s)
+        timing.append(r.timing_s)
         sizes.append(len(plan.q_rad))
+        learned_error.append(abs(r.learned_duration_s / 6.4 - 1.0))
+        path, law = plan.trajectory.path, plan.trajectory.law
+        s_entry = float(path.waypoint_s[r.n_approach + 1])  # the learned motion's first waypoint
+        entry_speed = float(law.derivatives(np.array([r.approach_duration_s]))[1][0])
+        approach_ratio.append(r.approach_duration_s / toppra_duration(path, v_lim, a_lim, 0.0, s_entry, entry_speed))
+        fastest = planner.plan(poses[k], t, home, fastest=True)
+        ratio.append(fastest.report.duration_s / toppra_duration(fastest.trajectory.path, v_lim, a_lim))
+    monotone, worst = True, ""
+    for name in sorted(p.name for p in MODELS.iterdir() if (p / "model.json").exists()):
+        m = artifact.load(MODELS / name)
+        for tilt, latent in m.meta.get("tilt_latents", {}).items():
+            p64 = m.decode(np.array([latent]), 64)[0]
+            durations = [planner.plan(p64, np.linspace(0.0, T, 64), home).report.duration_s for T in REQUESTS_S]
+            if any(b < a for a, b in zip(durations, durations[1:])):
+                monotone, worst = False, f"{name} {tilt} deg: {np.round(durations, 3).tolist()}"
     ms = lambda a, q: float(np.percentile(np.asarray(a) * 1e3, q))  # noqa: E731
     p50 = ms(total, 50)
+    r50, rmax = float(np.median(ratio)), float(np.max(ratio))
+    err, a50, amax = float(np.max(learned_error)), float(np.median(approach_ratio)), float(np.max(approach_ratio))
+    met = (p50 <= GOAL_P50_MS and r50 <= GOAL_RATIO_P50 and rmax <= GOAL_RATIO_MAX and err <= GOAL_LEARNED_ERROR
+           and amax <= GOAL_APPROACH_RATIO and monotone)
+    ok = lambda c: "met" if c else "NOT met"  # noqa: E731
     print(f"{len(total)} plans of 64 learned waypoints (+ approach: {int(np.median(sizes))} waypoints in all, "
           f"median), {refused} refused")
-    print(f"planning p50 {p50:.2f} ms, p99 {ms(total, 99):.2f} ms (IK p50 {ms(ik, 50):.2f} ms, "
-          f"Ruckig p50 {ms(ruckig, 50):.2f} ms); goal p50 <= {GOAL_P50_MS} ms: {'met' if p50 <= GOAL_P50_MS else 'NOT met'}")
+    print(f"planning p50 {p50:.2f} ms, p99 {ms(total, 99):.2f} ms (IK p50 {ms(ik, 50):.2f} ms, timing p50 "
+          f"{ms(timing, 50):.2f} ms); goal p50 <= {GOAL_P50_MS} ms: {ok(p50 <= GOAL_P50_MS)}")
+    print(f"fastest plan / TOPP-RA optimum of the same path: p50 {r50:.3f}, max {rmax:.3f}; goal <= "
+          f"{GOAL_RATIO_P50} / {GOAL_RATIO_MAX}: {ok(r50 <= GOAL_RATIO_P50 and rmax <= GOAL_RATIO_MAX)}")
+    print(f"at the default 6.4 s: learned part's duration error max {err:.2%} (p50 {np.median(learned_error):.2%}), "
+          f"goal <= {GOAL_LEARNED_ERROR:.0%}: {ok(err <= GOAL_LEARNED_ERROR)}; approach / its optimum p50 {a50:.3f}, "
+          f"max {amax:.3f}, goal <= {GOAL_APPROACH_RATIO}: {ok(amax <= GOAL_APPROACH_RATIO)}")
+    print(f"total duration never decreases with the request ({', '.join(f'{T:g}' for T in REQUESTS_S)} s) for every "
+          f"default model's stored tilt latents: {ok(monotone)}{'' if monotone else ' (' + worst + ')'}")
     print(json.dumps({"bench": "planning_speed", "plans": len(total), "refused": refused,
                       "waypoints_median": int(np.median(sizes)), "p50_ms": p50, "p99_ms": ms(total, 99),
-                      "ik_p50_ms": ms(ik, 50), "ruckig_p50_ms": ms(ruckig, 50), "goal_p50_ms": GOAL_P50_MS,
-                      "met": p50 <= GOAL_P50_MS}))
+                      "ik_p50_ms": ms(ik, 50), "timing_p50_ms": ms(timing, 50), "goal_p50_ms": GOAL_P50_MS,
+                      "time_optimal_ratio_p50": r50, "time_optimal_ratio_max": rmax,
+                      "default_learned_duration_error": err, "approach_time_optimal_ratio_p50": a50,
+                      "approach_time_optimal_ratio_max": amax, "duration_monotone": monotone, "met": met}))
     return 0
 
 

@@ -26,8 +26,9 @@ class PlannerSettings(ServiceSettings):
     robot: RobotSettings = setting(default_factory=RobotSettings, help="the arm's description (fork mounting)")
     model: str = setting("curvvae", help="model used when a command names none")
     n_waypoints: int = setting(64, help="fork-tip waypoints asked of the model server", min=2, max=4096)
-    duration_s: float = setting(6.4, help="duration of the learned motion when a command gives none",
-                                min=0.1, max=600.0)
+    duration_s: float = setting(6.4, help="duration of the learned motion when a command gives none (it lasts "
+                                "that long where the joint limits allow, else as short as they allow; a command "
+                                "may ask for the fastest outright)", min=0.1, max=600.0)
     food_xyz_m: tuple[float, ...] = setting((0.5, 0.0, 0.015), help="where the trajectories' origin (impact "
                                             "point, lowest Z) goes in the robot base frame (m): the plate's top "
                                             "under the food", check=_n(3))
@@ -37,7 +38,6 @@ class PlannerSettings(ServiceSettings):
                                   "plate is round); the plan report says which one it uses", min=-180.0, max=180.0)
     approach_height_m: float = setting(0.08, help="come down onto the trajectory's start from this far above it",
                                        min=0.0, max=0.5)
-    approach_speed_m_s: float = setting(0.1, help="nominal fork-tip speed of the approach", min=0.005, max=1.0)
     max_position_error_mm: float = setting(1.0, help="IK residual a waypoint may keep (mm)", min=0.01, max=50.0)
     max_rotation_error_deg: float = setting(1.0, help="IK rotation residual a waypoint may keep (deg)",
                                             min=0.01, max=30.0)
@@ -45,7 +45,9 @@ class PlannerSettings(ServiceSettings):
                                           min=0.0, max=1.0)
     speed_fraction: float = setting(0.9, help="fraction of each joint's velocity limit the plan may use",
                                     min=0.05, max=1.0)
-    jerk_rad_s3: float = setting(50.0, help="Ruckig's jerk limit for every joint", min=0.1, max=10000.0)
+    jerk_rad_s3: float = setting(300.0, help="every joint's jerk limit for the timed trajectory (rad/s³); the "
+                                 "Gen3's documentation gives none: MoveIt's reference limit for a 7-DoF arm of its "
+                                 "size (moveit_resources, panda_moveit_config)", min=1.0, max=100000.0)
     busy_policy: Literal["refuse", "preempt"] = setting("refuse", help="a latent that arrives while a trajectory "
                                                         "executes: refuse it (event) or replace the motion")
     allow_out_of_distribution: bool = setting(False, help="execute latents the model server flags as outside "
@@ -58,7 +60,7 @@ class PlannerSettings(ServiceSettings):
     def planner_config(self) -> PlannerConfig:
         return PlannerConfig(
             food_xyz_m=tuple(self.food_xyz_m), food_yaw_rad=math.radians(self.food_yaw_deg),
-            approach_height_m=self.approach_height_m, approach_speed_m_s=self.approach_speed_m_s,
+            approach_height_m=self.approach_height_m,
             max_position_error_m=self.max_position_error_mm * 1e-3,
             max_rotation_error_rad=math.radians(self.max_rotation_error_deg),
             min_limit_margin_rad=self.min_limit_margin_rad, ik=IKConfig(),

@@ -3,6 +3,10 @@
     poses (data frame) --place--> base frame --approach--> + path from the arm's pose
         --ik.solve_path--> joint waypoints --checks--> --timing.time_path--> Plan (+ report)
 
+The learned motion lasts as long as requested (its waypoints' times t_s) where the joint limits allow
+it, else as short as they allow; `fastest` asks for the latter outright. The approach is always as
+fast as the limits allow (timing.py).
+
 Every check that fails raises `PlanError` whose message names the waypoint,
 the joint (where there is one), the value and the limit; nothing is sent to
 the controller then. Never imports zenoh; never holds robot state of its own
@@ -23,7 +27,7 @@ from curvvae.robot.kinematics import Kinematics
 
 from .ik import IKConfig, IKResult, solve_path
 from .placement import descent, place, transfer, unwrap
-from .timing import TimingConfig, TimingError, time_path
+from .timing import RequestedTiming, TimedTrajectory, TimingConfig, TimingError, time_path
 
 
 class PlanError(ValueError):
@@ -53,7 +57,6 @@ class PlannerConfig:
     approach_height_m: float = 0.08  # come down onto the start from this far above it
     approach_step_m: float = 0.01  # approach waypoint spacing: travel ...
     approach_step_rad: float = math.radians(3.0)  # ... and rotation
-    approach_speed_m_s: float = 0.1  # nominal approach speed (sets the approach waypoints' nominal spacing)
     transfer_step_rad: float = 0.05  # joint-space transfer: largest joint change per waypoint
     clearance_m: float = 0.03  # the transfer keeps the fork tip this far above the learned motion's lowest point
     start_seeds: int = 12  # IK starts tried for the learned trajectory's first pose
@@ -73,23 +76,29 @@ class PlanReport:
     peak_joint: str
     min_limit_margin_rad: float  # smallest distance of a limited joint to its limit (inf: none limited)
     min_margin_joint: str
-    scaled_segments: int  # segments the velocity limit stretched beyond nominal
     n_approach: int  # waypoints before the learned trajectory's first
+    approach_duration_s: float  # from the start to the learned trajectory's first waypoint
+    learned_duration_s: float  # from the learned trajectory's first waypoint to its last
+    requested_duration_s: float | None  # what was asked of the learned part; None: as fast as the limits allow
+    requested_met: bool  # the learned part lasts as requested (within 2 %); False when the limits forbid it
     food_yaw_deg: float  # the heading of the demonstrations' frame the plan uses (about the base's z)
     headings_tried: int  # headings planned in full: 1 when the preferred one fitted
     ik_s: float
-    ruckig_s: float
+    timing_s: float
     planning_s: float
 
     def summary(self) -> dict[str, Any]:
         return {"duration_s": self.duration_s, "waypoints": int(len(self.position_error_m)),
-                "n_approach": self.n_approach, "food_yaw_deg": self.food_yaw_deg,
+                "n_approach": self.n_approach, "approach_duration_s": self.approach_duration_s,
+                "learned_duration_s": self.learned_duration_s,
+                **({} if self.requested_duration_s is None else {"requested_duration_s": self.requested_duration_s}),
+                "timing": "fastest" if self.requested_duration_s is None else "requested",
+                "requested_met": self.requested_met, "food_yaw_deg": self.food_yaw_deg,
                 "headings_tried": self.headings_tried, "max_position_error_m": float(self.position_error_m.max()),
                 "max_rotation_error_rad": float(self.rotation_error_rad.max()),
                 "peak_joint_speed_rad_s": self.peak_joint_speed_rad_s, "peak_joint": self.peak_joint,
                 "min_limit_margin_rad": self.min_limit_margin_rad, "min_margin_joint": self.min_margin_joint,
-                "scaled_segments": self.scaled_segments, "planning_s": self.planning_s, "ik_s": self.ik_s,
-                "ruckig_s": self.ruckig_s}
+                "planning_s": self.planning_s, "ik_s": self.ik_s, "timing_s": self.timing_s}
 
 
 @dataclasses.dataclass
@@ -99,6 +108,7 @@ class Plan:
     tip_position_m: np.ndarray  # (N, 3) the fork-tip targets in the base frame
     tip_rotation: np.ndarray  # (N, 3, 3)
     report: PlanReport
+    trajectory: TimedTrajectory  # the timed motion the waypoints' times come from (from the arm's pose)
 
 
 class Planner:
@@ -112,8 +122,11 @@ class Planner:
     def limits(self) -> JointLimits:
         return self.kin.limits
 
-    def plan(self, poses: np.ndarray, t_s: np.ndarray, q_now: np.ndarray) -> Plan:
+    def plan(self, poses: np.ndarray, t_s: np.ndarray, q_now: np.ndarray, *, fastest: bool = False) -> Plan:
         """poses (n, 7) fork-tip poses in the data frame at times t_s (n,); q_now (7,) the arm's angles now.
+
+        The learned part follows t_s where the joint limits allow it (else it is as fast as they allow);
+        `fastest`: as fast as they allow, whatever t_s says.
 
         Plans at the preferred heading of the demonstrations' frame. Where the arm cannot follow the
         motion there, the other headings of `food_yaw_offsets_rad` are screened (`_screen`: a few poses
@@ -125,12 +138,16 @@ class Planner:
         c = self.config
         q_now = np.asarray(q_now, dtype=np.float64)
         poses = np.asarray(poses, dtype=np.float64)
-        if poses.ndim != 2 or poses.shape[1] != 7 or len(poses) < 2 or len(t_s) != len(poses):
+        t_s = np.asarray(t_s, dtype=np.float64)
+        if poses.ndim != 2 or poses.shape[1] != 7 or len(poses) < 2 or t_s.shape != (len(poses),):
             raise PlanError("bad_trajectory", f"expected (n >= 2, 7) poses with n times, got {poses.shape} "
-                                              f"and {len(t_s)} times")
+                                              f"and {t_s.shape} times")
+        if not (np.isfinite(t_s).all() and (np.diff(t_s) > 0).all()):
+            raise PlanError("bad_trajectory", "the trajectory's times must be finite and strictly increasing")
+        requested = None if fastest else np.diff(t_s)
         self._check_inside(q_now[None, :], "the arm's current pose", 0.0)
         try:
-            plan = self._plan_at(poses, t_s, q_now, c.food_yaw_rad)
+            plan = self._plan_at(poses, requested, q_now, c.food_yaw_rad)
         except PlanError as e:
             if e.code not in REACH_CODES:
                 raise
@@ -142,7 +159,7 @@ class Planner:
         screened = [(m, yaw) for yaw in others if (m := self._screen(poses, q_now, yaw)) is not None]
         for k, (_, yaw) in enumerate(sorted(screened, key=lambda s: -s[0])):
             try:
-                plan = self._plan_at(poses, t_s, q_now, yaw)
+                plan = self._plan_at(poses, requested, q_now, yaw)
             except PlanError as e:
                 if e.code not in REACH_CODES:
                     raise
@@ -172,8 +189,12 @@ class Planner:
             else math.inf
         return margin if self._fine(r) and margin >= c.min_limit_margin_rad else None
 
-    def _plan_at(self, poses: np.ndarray, t_s: np.ndarray, q_now: np.ndarray, food_yaw_rad: float) -> Plan:
-        """The plan with the demonstrations' frame at this heading about the food's vertical."""
+    def _plan_at(self, poses: np.ndarray, requested_dt_s: np.ndarray | None, q_now: np.ndarray,
+                 food_yaw_rad: float) -> Plan:
+        """The plan with the demonstrations' frame at this heading about the food's vertical.
+
+        requested_dt_s (n - 1,): the requested time between consecutive learned waypoints; None: fastest.
+        """
         c = self.config
         p_traj, R_traj = place(poses, c.food_xyz_m, food_yaw_rad)
         t_ik = time.perf_counter()
@@ -204,12 +225,10 @@ class Planner:
         self._check_residuals(ep, er, m)
         margin, margin_joint = self._check_inside(q_all, "waypoint", c.min_limit_margin_rad, m)
         self._check_clearance(positions[n_lift:n_lift + k], float(p_traj[:, 2].min()), n_lift)
-        step_s = c.approach_step_m / c.approach_speed_m_s
-        nominal = np.concatenate([np.full(m + 1, step_s), np.diff(np.asarray(t_s, dtype=np.float64))])
         ik = IKResult(q_all, ep, er, np.zeros(len(q_all), dtype=int))
-
+        requested = None if requested_dt_s is None else RequestedTiming(m, requested_dt_s)
         try:
-            timing = time_path(q_now, ik.q_rad, nominal, self._v_max, self._a_max, c.timing)
+            timing = time_path(q_now, ik.q_rad, self._v_max, self._a_max, c.timing, requested)
         except TimingError as e:
             raise PlanError("timing_failed", str(e)) from None
         prev = np.vstack([q_now[None, :], ik.q_rad[:-1]])
@@ -219,11 +238,14 @@ class Planner:
             raise PlanError("joint_speed", f"{self._where(i, m)}, {JOINT_NAMES[j]}: {speed[i, j]:.4f} rad/s exceeds "
                                            f"its limit {self._v_max[j]:.4f} rad/s", waypoint=int(i),
                             joint=JOINT_NAMES[j], value=float(speed[i, j]), limit=float(self._v_max[j]))
+        t_learned = float(timing.time_to_goal_s[m])
         report = PlanReport(ik.position_error_m, ik.rotation_error_rad, float(timing.time_to_goal_s[-1]),
-                            float(speed[i, j]), JOINT_NAMES[j], margin, margin_joint, int(timing.scaled.sum()), m,
+                            float(speed[i, j]), JOINT_NAMES[j], margin, margin_joint, m, t_learned,
+                            float(timing.time_to_goal_s[-1]) - t_learned,
+                            None if requested is None else requested.duration_s, timing.requested_met,
                             math.degrees(math.atan2(math.sin(food_yaw_rad), math.cos(food_yaw_rad))), 1, ik_s,
-                            timing.ruckig_s, 0.0)
-        return Plan(ik.q_rad, timing.time_to_goal_s, positions, rotations, report)
+                            timing.timing_s, 0.0)
+        return Plan(ik.q_rad, timing.time_to_goal_s, positions, rotations, report, timing.trajectory)
 
     # --- steps -------------------------------------------------------------------------------------
 

@@ -18,7 +18,8 @@ class PlannerMetrics:
                              ["source", "outcome"], registry=r)
         self.planning = Histogram("curvvae_planner_planning_seconds", "Planner core time per plan (IK + timing)",
                                   buckets=PLAN_BUCKETS_S, registry=r)
-        self.ruckig = Histogram("curvvae_planner_ruckig_seconds", "Ruckig time per plan", buckets=PLAN_BUCKETS_S,
+        self.timing = Histogram("curvvae_planner_timing_seconds", "time law (timing.py) time per plan",
+                                buckets=PLAN_BUCKETS_S,
                                 registry=r)
         self.model_query = Histogram("curvvae_planner_model_query_seconds", "Round trip to the model server",
                                      buckets=LATENCY_BUCKETS_S, registry=r)
