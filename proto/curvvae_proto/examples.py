@@ -75,6 +75,7 @@ def message_examples() -> dict[str, Message]:
         "latent_command": LatentCommand(latent=[0.0, -1.25, 0.5], model="curvvae", duration_s=6.4,
                                         command_id="demo-1"),
         "latent_command_defaults": LatentCommand(latent=[0.25]),
+        "latent_command_fastest": LatentCommand(latent=[0.0, -1.25, 0.5], command_id="fast-1", fastest=True),
         "joint_trajectory": JointTrajectory(trajectory_id="traj-1", q_rad=q_rad, time_to_goal_s=[0.5, 1.25],
                                             stamp_s=100.0, seq=0),
         "controller_state": ControllerState(
@@ -107,6 +108,9 @@ LATENT_TEXT_EXAMPLES: dict[str, tuple[str, str | None, dict | None]] = {
     "json": ('{"latent": [0, -1.2, 0.1], "model": "curvvae", "duration_s": 6.4, "id": "demo-1"}',
              "application/json", {"latent": [0.0, -1.2, 0.1], "model": "curvvae", "duration_s": 6.4,
                                   "command_id": "demo-1"}),
+    "json_fastest": ('{"latent": [0, -1.2, 0.1], "fastest": true}', "zenoh/bytes",
+                     {"latent": [0.0, -1.2, 0.1], "fastest": True}),
     "reject_nan": ("0,nan,1", "zenoh/bytes", None),
+    "reject_fastest_and_duration": ('{"latent": [0], "fastest": true, "duration_s": 2}', None, None),
     "reject_unknown_json_field": ('{"latent": [0], "speed": 2}', None, None),
 }

@@ -9,6 +9,7 @@ notation):
     0,-1.2,0.1              bare, comma-separated
     0 -1.2 0.1              bare, whitespace-separated
     {"latent": [0, -1.2, 0.1], "model": "curvvae", "duration_s": 6.4, "id": "demo-1"}
+    {"latent": [0, -1.2, 0.1], "fastest": true}     as fast as the joint limits allow
 
 A program sends ``LatentCommand(...).encode()`` with encoding
 ``application/msgpack`` (or ``application/x-msgpack``).  Encoding selection:
@@ -45,7 +46,8 @@ _SEPARATOR = re.compile(r"\s*,\s*|\s+")
 _NUMBER = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
 _NON_FINITE = frozenset(("nan", "inf", "infinity"))
 # JSON field -> LatentCommand field
-_JSON_FIELDS = {"latent": "latent", "model": "model", "duration_s": "duration_s", "id": "command_id"}
+_JSON_FIELDS = {"latent": "latent", "model": "model", "duration_s": "duration_s", "id": "command_id",
+                "fastest": "fastest"}
 
 
 def parse_latent_command(payload: bytes, encoding: str | None) -> LatentCommand:

@@ -208,11 +208,18 @@ class Event(Message):
 class LatentCommand(Message):
     """user -> planner on ``fork/latent`` (msgpack form; latent.py parses the text forms)."""
 
+    SCHEMA_VERSION: ClassVar[int] = 2  # 2: `fastest`; a version 1 message reads as fastest = false
+    SUPPORTED_VERSIONS: ClassVar[tuple[int, ...]] = (1, 2)
     DIMS: ClassVar = {"L": (1, 64)}
     latent: np.ndarray = wire(Floats(("L",)))  # (L,)
     model: str = wire(MODEL_OR_DEFAULT, "")
-    duration_s: float | None = wire(Float(0.0, 3600.0, lo_open=True, optional=True), None)  # None: model default
+    duration_s: float | None = wire(Float(0.0, 3600.0, lo_open=True, optional=True), None)  # None: planner default
     command_id: str = wire(ID, "")
+    fastest: bool = wire(Bool(), False)  # the learned motion as fast as the joint limits allow
+
+    def _check_message(self) -> None:
+        if self.fastest and self.duration_s is not None:
+            self._fail("fastest", f"asks for the fastest motion and duration_s = {self.duration_s:g} s: give one")
 
 
 @message

@@ -217,11 +217,11 @@ class PlannerAdapter:
             if refused is not None:
                 raise refused
         try:
-            plan = self.planner.plan(reply.poses[0], reply.t_s, state.q_rad)
+            plan = self.planner.plan(reply.poses[0], reply.t_s, state.q_rad, fastest=command.fastest)
         except PlanError as e:
             raise Refused(e.code, f"latent {command.latent.tolist()} refused: {e.message}", **e.details) from None
         self.metrics.planning.observe(plan.report.planning_s)
-        self.metrics.ruckig.observe(plan.report.ruckig_s)
+        self.metrics.timing.observe(plan.report.timing_s)
         self.metrics.ik_residual.observe(float(plan.report.position_error_m.max()))
         return reply.model, plan, list(flags)
 

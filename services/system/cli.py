@@ -34,7 +34,11 @@ def add_system_commands(sub) -> None:
     send = sub.add_parser("send", help="put a latent on fork/latent exactly as z_put would")
     send.add_argument("latent", type=float, nargs="+", help="latent values, e.g. 0 -1.2 0.1")
     send.add_argument("--model", default="", help="served model name (default: the planner's)")
-    send.add_argument("--duration", type=float, default=None, help="seconds for the learned motion")
+    timing = send.add_mutually_exclusive_group()
+    timing.add_argument("--duration", type=float, default=None, help="seconds for the learned motion (it lasts "
+                        "that long where the joint limits allow, else as short as they allow)")
+    timing.add_argument("--fastest", action="store_true", help="the learned motion as fast as the joint limits "
+                        "allow")
     send.add_argument("--id", default="", help="command id (default: a fresh one when --wait)")
     send.add_argument("--wait", action="store_true", help="follow the execution and print its result")
     send.add_argument("--timeout", type=float, default=60.0, help="seconds to wait with --wait")
@@ -110,7 +114,7 @@ def run_send(args) -> int:
     from .stack import Stack
 
     command_id = args.id or (new_command_id() if args.wait else "")
-    text = latent_text(args.latent, args.model, args.duration, command_id)
+    text = latent_text(args.latent, args.model, args.duration, command_id, args.fastest)
     stack = Stack(port_offset=args.port_offset)
     try:
         with stack.session("send") as session:

@@ -24,16 +24,19 @@ from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.messages import ControllerState, Event
 
 
-def latent_text(latent: Sequence[float], model: str = "", duration_s: float | None = None, command_id: str = "") -> str:
+def latent_text(latent: Sequence[float], model: str = "", duration_s: float | None = None, command_id: str = "",
+                fastest: bool = False) -> str:
     """What a person would type after `z_put -k fork/latent -p`."""
     values = [float(v) for v in latent]
-    if not (model or duration_s or command_id):
+    if not (model or duration_s or command_id or fastest):
         return "[" + ",".join(repr(v) for v in values) + "]"
     obj: dict = {"latent": values}
     if model:
         obj["model"] = model
     if duration_s:
         obj["duration_s"] = float(duration_s)
+    if fastest:
+        obj["fastest"] = True
     if command_id:
         obj["id"] = command_id
     return json.dumps(obj)

@@ -3,10 +3,12 @@
 import json
 from pathlib import Path
 
+import msgpack
 import pytest
 
 from curvvae_proto import MESSAGES, ProtoError, parse_latent_command
 from curvvae_proto.examples import LATENT_TEXT_EXAMPLES, message_examples
+from curvvae_proto.messages import LatentCommand
 
 GOLDEN = Path(__file__).resolve().parents[2] / "proto" / "golden"
 MSGPACK_FILES = sorted(GOLDEN.glob("*.msgpack"))
@@ -49,5 +51,16 @@ def test_golden_fork_latent_payloads(path):
             parse_latent_command(payload, case["encoding"])
     else:
         got = parse_latent_command(payload, case["encoding"]).to_dict()
-        want = {"model": "", "duration_s": None, "command_id": "", **case["command"]}
+        want = {"model": "", "duration_s": None, "command_id": "", "fastest": False, **case["command"]}
         assert got == want
+
+
+def test_a_version_1_latent_command_still_reads_and_means_what_it_meant():
+    v1 = msgpack.packb({"schema_version": 1, "latent": [0.0, -1.25, 0.5], "model": "curvvae", "duration_s": 6.4,
+                        "command_id": "demo-1"}, use_bin_type=True)
+    command = LatentCommand.decode(v1)
+    assert command.duration_s == 6.4 and command.fastest is False and command.latent.tolist() == [0.0, -1.25, 0.5]
+    with pytest.raises(ProtoError, match="unsupported version"):
+        LatentCommand.decode(msgpack.packb({"schema_version": 3, "latent": [0.0]}))
+    with pytest.raises(ProtoError, match="LatentCommand.fastest: .*give one"):
+        LatentCommand(latent=[0.0], fastest=True, duration_s=2.0)

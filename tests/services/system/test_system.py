@@ -164,6 +164,17 @@ def test_the_dry_run_returns_a_checked_plan_and_moves_nothing(stack):
     plan = PlanReply.decode(replies[0].ok.payload.to_bytes())
     assert plan.model == "curvvae" and len(plan.q_rad) == plan.n_approach + 64
     assert plan.position_error_m.max() <= 1e-3 and plan.duration_s > 6.4
+    assert plan.report["timing"] == "requested" and plan.report["requested_met"]
+    assert abs(plan.report["learned_duration_s"] - 6.4) <= 0.02 * 6.4
+    # as fast as the limits allow: the same motion, sooner, and the reply says so
+    fast = list(session.get(st.keys.planner_plan, payload=b'{"latent": [0.315, -0.013, -0.442], "fastest": true}',
+                            encoding=zenoh.Encoding.ZENOH_BYTES, timeout=10))
+    fastest = PlanReply.decode(fast[0].ok.payload.to_bytes())
+    assert fastest.report["timing"] == "fastest" and "requested_duration_s" not in fastest.report
+    assert fastest.duration_s < plan.duration_s and fastest.report["learned_duration_s"] < 6.4
+    both = list(session.get(st.keys.planner_plan, payload=b'{"latent": [0.3, 0, -0.4], "fastest": true, '
+                            b'"duration_s": 2}', encoding=zenoh.Encoding.ZENOH_BYTES, timeout=10))
+    assert "give one" in ErrorReply.decode(both[0].err.payload.to_bytes()).message
     bad = list(session.get(st.keys.planner_plan, payload=b"0,-1.2", encoding=zenoh.Encoding.ZENOH_BYTES,
                            timeout=10))
     err = ErrorReply.decode(bad[0].err.payload.to_bytes())
