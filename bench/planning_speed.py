@@ -61,9 +61,8 @@ def main() -> int:
     v_lim = planner.config.timing.speed_fraction * limits["velocity_rad_s"]
     a_lim = limits["acceleration_rad_s2"]
     planner.plan(poses[0], t, home)  # warm up
-    total, ik, timing, sizes, refused = [], [], [], [], 0
-    ratio, learned_error, approach_ratio = [], [], []
-    for k in range(args.plans):
+    total, ik, timing, sizes, plans, refused = [], [], [], [], {}, 0
+    for k in range(args.plans):  # planning time first, on its own
         t0 = time.perf_counter()
         try:
             plan = planner.plan(poses[k], t, home)
@@ -71,10 +70,13 @@ def main() -> int:
             refused += 1
             continue
         total.append(time.perf_counter() - t0)
-        r = plan.report
-        ik.append(r.ik_s)
-        timing.append(r.timing_s)
+        ik.append(plan.report.ik_s)
+        timing.append(plan.report.timing_s)
         sizes.append(len(plan.q_rad))
+        plans[k] = plan
+    ratio, learned_error, approach_ratio = [], [], []
+    for k, plan in plans.items():  # then how good the timing is, against TOPP-RA
+        r = plan.report
         learned_error.append(abs(r.learned_duration_s / 6.4 - 1.0))
         path, law = plan.trajectory.path, plan.trajectory.law
         s_entry = float(path.waypoint_s[r.n_approach + 1])  # the learned motion's first waypoint

@@ -110,10 +110,11 @@ class JointPath:
             M[1:-1] = np.linalg.solve(A, 6.0 * np.diff(np.diff(Q, axis=0) / h[:, None], axis=0))
         self.knots = np.concatenate([[0.0], np.cumsum(h)])
         self.h, self.Q, self.M = h, Q, M
-        # per segment, q = c0 + c1 a + c2 a^2 + c3 a^3 with a = s - knot: (n, 4, d)
+        # per segment, q = c0 + c1 a + c2 a^2 + c3 a^3 with a = s - knot: (4, n, d)
         hh = h[:, None]
         self._coef = np.stack([Q[:-1], (Q[1:] - Q[:-1]) / hh - hh * (2 * M[:-1] + M[1:]) / 6, M[:-1] / 2,
-                               (M[1:] - M[:-1]) / (6 * hh)], axis=1)
+                               (M[1:] - M[:-1]) / (6 * hh)])
+        self._bounds: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def length(self) -> float:
@@ -123,15 +124,27 @@ class JointPath:
     def dof(self) -> int:
         return self.Q.shape[1]
 
-    def derivatives(self, s: np.ndarray, order: int = 3) -> list[np.ndarray]:
-        """[q, q', q'', q'''][: order + 1] at path positions s (k,), each (k, d)."""
+    def segment_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The largest |q'|, |q''| and |q'''| of each joint on each segment: three (n, d) arrays."""
+        if self._bounds is None:
+            c0, c1, c2, c3 = self._coef
+            h = self.h[:, None]
+            vertex = np.where(np.abs(c3) > 0, -c2 / np.where(np.abs(c3) > 0, 3 * c3, 1.0), -1.0)
+            inside = (vertex > 0) & (vertex < h)
+            b1 = np.maximum(np.abs(c1), np.abs(c1 + 2 * c2 * h + 3 * c3 * h * h))
+            b1 = np.where(inside, np.maximum(b1, np.abs(c1 + 2 * c2 * vertex + 3 * c3 * vertex * vertex)), b1)
+            self._bounds = (b1, np.maximum(np.abs(2 * c2), np.abs(2 * c2 + 6 * c3 * h)), np.abs(6 * c3))
+        return self._bounds
+
+    def derivatives(self, s: np.ndarray, orders: tuple[int, ...] = (0, 1, 2, 3)) -> list[np.ndarray]:
+        """q, q', q'' or q''' at path positions s (k,), one (k, d) array per entry of `orders`."""
         s = np.asarray(s, dtype=np.float64)
         i = np.clip(np.searchsorted(self.knots, s, side="right") - 1, 0, len(self.h) - 1)
         a = (s - self.knots[i])[:, None]
-        c0, c1, c2, c3 = np.moveaxis(self._coef[i], 1, 0)
-        out = [lambda: c0 + a * (c1 + a * (c2 + a * c3)), lambda: c1 + a * (2 * c2 + 3 * a * c3),
-               lambda: 2 * c2 + 6 * a * c3, lambda: 6 * c3]
-        return [f() for f in out[:order + 1]]
+        c = {k: self._coef[k][i] for k in range(min(orders), 4)}  # the coefficients the orders need
+        ways = {0: lambda: c[0] + a * (c[1] + a * (c[2] + a * c[3])), 1: lambda: c[1] + a * (2 * c[2] + 3 * a * c[3]),
+                2: lambda: 2 * c[2] + 6 * a * c[3], 3: lambda: 6 * c[3]}
+        return [ways[k]() for k in orders]
 
 
 @dataclasses.dataclass
@@ -145,7 +158,7 @@ class _Stages:
 
 
 def _stages(path: JointPath, grid: np.ndarray, v_lim: np.ndarray, a_lim: np.ndarray, j_lim: float) -> _Stages:
-    _, d1, d2, d3 = path.derivatives(grid, 3)
+    d1, d2, d3 = path.derivatives(grid, (1, 2, 3))
     ad1 = np.abs(d1)
     moving = ad1 > 1e-12
     inv = np.where(moving, 1.0 / np.where(moving, ad1, 1.0), 0.0)
@@ -301,12 +314,12 @@ class TimedTrajectory:
     def sample(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Joint position, velocity, acceleration and jerk at times tau (k,): four (k, d) arrays."""
         s, sd, sdd, sddd = self.law.derivatives(tau)
-        q = self.path.derivatives(np.clip(s, 0.0, self.path.length), 0)[0]
+        q = self.path.derivatives(np.clip(s, 0.0, self.path.length), (0,))[0]
         return (q, *self._motion(s, sd, sdd, sddd))
 
     def _motion(self, s, sd, sdd, sddd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Joint velocity, acceleration and jerk from the law's s and its derivatives (chain rule)."""
-        _, q1, q2, q3 = self.path.derivatives(np.clip(s, 0.0, self.path.length), 3)
+        q1, q2, q3 = self.path.derivatives(np.clip(s, 0.0, self.path.length), (1, 2, 3))
         sd, sdd, sddd = sd[:, None], sdd[:, None], sddd[:, None]
         return q1 * sd, q2 * (sd * sd) + q1 * sdd, q3 * (sd * sd * sd) + 3.0 * q2 * (sd * sdd) + q1 * sddd
 
@@ -361,17 +374,21 @@ def time_path(q_start: np.ndarray, q: np.ndarray, v_max: np.ndarray, a_max: np.n
     window = float(np.clip(config.acceleration_fraction * a_lim.max() / (config.filter_share * config.jerk_rad_s3),
                            0.005, 0.5))
     x_limit = _erode(grid, st.x_limit, window)
-    # the fastest motion first: where it would go over a limit, x_limit is lowered for every request
-    result, x_limit = _checked(st, path, grid, x_limit, np.full(len(grid), np.inf), window, v_lim, a_lim, config)
-    if requested is not None:
-        fastest_s = result.traj.duration_s
+    no_cap = np.full(len(grid), np.inf)
+    if requested is None:
+        result, _ = _checked(st, path, grid, x_limit, no_cap, window, v_lim, a_lim, config)
+    else:
         cap = _requested_caps(path, grid, per, requested, n)
         cap, x = _settle_on_request(st, grid, x_limit, cap, _sweep(st, np.minimum(x_limit, cap)), window, path,
                                     requested)
         result, _ = _checked(st, path, grid, x_limit, cap, window, v_lim, a_lim, config, x)
-        # never faster than the fastest motion (its check may have stretched it where this one's did not)
-        law = result.traj.law
-        law.stretch = max(law.stretch, fastest_s / (law.raw_duration_s + law.window_s))
+        if result.traj.duration_s < 1.25 * (TimeLaw(grid, _sweep(st, x_limit), window).raw_duration_s + window):
+            # near the fastest motion: take the fastest's slow-downs too, and never be faster than it (its
+            # check may have slowed it where this one's did not)
+            fastest, x_limit = _checked(st, path, grid, x_limit, no_cap, window, v_lim, a_lim, config)
+            result, _ = _checked(st, path, grid, x_limit, cap, window, v_lim, a_lim, config)
+            law = result.traj.law
+            law.stretch = max(law.stretch, fastest.traj.duration_s / (law.raw_duration_s + law.window_s))
     traj = result.traj
     times = traj.waypoint_times(result.tau * traj.law.stretch, result.s)
     requested_met = False
@@ -444,19 +461,42 @@ def _limit_ratios(traj: TimedTrajectory, v_lim: np.ndarray, a_lim: np.ndarray, c
     """Per sample at check_hz: the time stretch that sample needs to stay within every limit; tau; s.
 
     Between samples dt apart a velocity (smooth, its second derivative the jerk) can peak at most
-    j dt^2 / 8 above its samples and an acceleration (continuous, its slope the jerk) j dt / 2; the
-    jerk gets 2 %. Stretching time by k divides velocity by k, acceleration by k^2 and jerk by k^3.
+    j dt^2 / 8 above its samples and an acceleration (continuous, its slope the jerk) j dt / 2, with j
+    the largest jerk of the sample and its neighbours; the jerk gets 2 %. Stretching time by k divides
+    velocity by k, acceleration by k^2 and jerk by k^3. Each sample is first judged by bounds (the
+    path's largest derivatives on its segment times the law's): only where those do not already keep
+    it within the limits are the joints evaluated exactly.
     """
     dt = 1.0 / config.check_hz
     tau = np.linspace(0.0, traj.duration_s, max(int(math.ceil(traj.duration_s * config.check_hz)), 2) + 1)
     s, sd, sdd, sddd = traj.law.derivatives(tau)
-    v, a, j = traj._motion(s, sd, sdd, sddd)
-    j_row = np.abs(j).max(axis=1)
-    j_near = np.maximum(j_row, np.maximum(np.roll(j_row, 1), np.roll(j_row, -1)))[:, None]
-    r_v = ((np.abs(v) + j_near * (dt * dt / 8)) / v_lim).max(axis=1)
-    r_a = ((np.abs(a) + j_near * (dt / 2)) / a_lim).max(axis=1)
-    r_j = j_near[:, 0] * (1.02 / config.jerk_rad_s3)
-    return np.maximum(np.maximum(r_v, np.sqrt(r_a)), np.cbrt(r_j)), tau, s
+    asdd, asddd = np.abs(sdd), np.abs(sddd)  # s' >= 0: the law never goes back
+    path = traj.path
+    i = np.clip(np.searchsorted(path.knots, s, side="right") - 1, 0, len(path.h) - 1)
+    b1, b2, b3 = path.segment_bounds()
+    v_min, a_min, jerk = float(v_lim.min()), float(a_lim.min()), config.jerk_rad_s3
+    j_row = b3.max(axis=1)[i] * sd ** 3 + 3.0 * b2.max(axis=1)[i] * sd * asdd + b1.max(axis=1)[i] * asddd
+    r_v = (b1 / v_lim).max(axis=1)[i] * sd
+    r_a = (b2 / a_lim).max(axis=1)[i] * sd * sd + (b1 / a_lim).max(axis=1)[i] * asdd
+    exact = np.flatnonzero(np.maximum(np.maximum(r_v + _near(j_row) * (dt * dt / 8 / v_min),
+                                                 np.sqrt(r_a + _near(j_row) * (dt / 2 / a_min))),
+                                      np.cbrt(_near(j_row) * 1.02 / jerk)) > 0.999)
+    if len(exact):
+        v, a, j = traj._motion(s[exact], sd[exact], sdd[exact], sddd[exact])
+        j_row[exact] = np.abs(j).max(axis=1)
+        r_v[exact], r_a[exact] = (np.abs(v) / v_lim).max(axis=1), (np.abs(a) / a_lim).max(axis=1)
+    j_near = _near(j_row)
+    r_v = r_v + j_near * (dt * dt / 8 / v_min)
+    r_a = r_a + j_near * (dt / 2 / a_min)
+    return np.maximum(np.maximum(r_v, np.sqrt(r_a)), np.cbrt(j_near * 1.02 / jerk)), tau, s
+
+
+def _near(r: np.ndarray) -> np.ndarray:
+    """The largest of each sample and its two neighbours."""
+    out = r.copy()
+    np.maximum(out[1:], r[:-1], out=out[1:])
+    np.maximum(out[:-1], r[1:], out=out[:-1])
+    return out
 
 
 def _dilate(r: np.ndarray, half: int) -> np.ndarray:

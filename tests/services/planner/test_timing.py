@@ -51,9 +51,19 @@ def test_the_joint_path_is_the_natural_cubic_spline_through_the_waypoints():
     path = JointPath(q)
     reference = CubicSpline(path.knots, q, bc_type="natural")
     s = np.linspace(0.0, path.length, 997)
-    for order, got in enumerate(path.derivatives(s, 3)):
+    for order, got in enumerate(path.derivatives(s)):
         assert np.abs(got - reference(s, order)).max() <= 1e-9 * max(1.0, np.abs(reference(s, order)).max())
-    assert np.allclose(path.derivatives(path.knots, 0)[0], q, atol=1e-12)
+    assert np.allclose(path.derivatives(path.knots, (0,))[0], q, atol=1e-12)
+
+
+def test_the_segment_bounds_hold_the_path_s_derivatives_and_are_reached():
+    path = JointPath(rough_path(2, 25))
+    bounds = path.segment_bounds()
+    for k in range(len(path.h)):
+        s = np.linspace(path.knots[k], path.knots[k + 1], 201)
+        for got, bound in zip(path.derivatives(s, (1, 2, 3)), bounds):
+            peak = np.abs(got).max(axis=0)
+            assert (peak <= bound[k] * (1 + 1e-9) + 1e-12).all() and (peak >= bound[k] * (1 - 1e-3) - 1e-9).all()
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -31,7 +31,7 @@ def toppra_duration(path: JointPath, v_max: np.ndarray, a_max: np.ndarray, s_fro
 
     class _Path(toppra.interpolator.AbstractGeometricPath):
         def __call__(self, s, order=0):
-            out = path.derivatives(np.atleast_1d(np.asarray(s, dtype=np.float64)), order)[order]
+            out = path.derivatives(np.atleast_1d(np.asarray(s, dtype=np.float64)), (order,))[0]
             return out if np.ndim(s) else out[0]
 
         @property
