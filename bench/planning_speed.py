@@ -11,8 +11,10 @@ motion in 6.4 s) and as fast as allowed. It reports:
 - the fastest plan's duration over the time-optimal one of the same joint path and limits (TOPP-RA,
   the `toppra` package: velocity speed_fraction x the limit, the acceleration limits, no jerk limit),
   p50 <= 1.25 and max <= 1.5 (issue #13);
-- at the default request, the learned part's duration error (<= 2 %) and the approach's duration over
-  its own optimum, from rest to the speed at which the plan enters the learned motion (<= 1.25);
+- at the default request, the learned part's duration error where the limits allow the request (<= 2 %;
+  allowed: its joint waypoints, timed exactly as requested by a natural cubic spline in time, stay
+  within every limit), and the approach's duration over its own optimum, from rest to the speed at
+  which the plan enters the learned motion (<= 1.25);
 - whether, for the stored tilt latents of every default model, the total duration never decreases
   over requests of 0.5, 1, 2, 4, 6.4, 10 and 20 s.
 
@@ -36,7 +38,7 @@ from curvvae.robot.kinematics import Kinematics
 from services.planner.core import PlanError, Planner
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.services.planner.timing_reference import toppra_duration  # noqa: E402
+from tests.services.planner.timing_reference import pace_ratio, toppra_duration  # noqa: E402
 
 GOAL_P50_MS = 20.0
 GOAL_RATIO_P50, GOAL_RATIO_MAX = 1.25, 1.5
@@ -74,10 +76,12 @@ def main() -> int:
         timing.append(plan.report.timing_s)
         sizes.append(len(plan.q_rad))
         plans[k] = plan
-    ratio, learned_error, approach_ratio = [], [], []
+    ratio, learned_error, beyond, approach_ratio = [], [], [], []
+    jerk = planner.config.timing.jerk_rad_s3
     for k, plan in plans.items():  # then how good the timing is, against TOPP-RA
         r = plan.report
-        learned_error.append(abs(r.learned_duration_s / 6.4 - 1.0))
+        allowed = pace_ratio(plan.q_rad[r.n_approach:], t, v_lim, a_lim, jerk) <= 1.0
+        (learned_error if allowed else beyond).append(r.learned_duration_s / 6.4 - 1.0)
         path, law = plan.trajectory.path, plan.trajectory.law
         s_entry = float(path.waypoint_s[r.n_approach + 1])  # the learned motion's first waypoint
         entry_speed = float(law.derivatives(np.array([r.approach_duration_s]))[1][0])
@@ -95,7 +99,8 @@ def main() -> int:
     ms = lambda a, q: float(np.percentile(np.asarray(a) * 1e3, q))  # noqa: E731
     p50 = ms(total, 50)
     r50, rmax = float(np.median(ratio)), float(np.max(ratio))
-    err, a50, amax = float(np.max(learned_error)), float(np.median(approach_ratio)), float(np.max(approach_ratio))
+    err = float(np.max(np.abs(learned_error)))
+    a50, amax = float(np.median(approach_ratio)), float(np.max(approach_ratio))
     met = (p50 <= GOAL_P50_MS and r50 <= GOAL_RATIO_P50 and rmax <= GOAL_RATIO_MAX and err <= GOAL_LEARNED_ERROR
            and amax <= GOAL_APPROACH_RATIO and monotone)
     ok = lambda c: "met" if c else "NOT met"  # noqa: E731
@@ -105,16 +110,20 @@ def main() -> int:
           f"{ms(timing, 50):.2f} ms); goal p50 <= {GOAL_P50_MS} ms: {ok(p50 <= GOAL_P50_MS)}")
     print(f"fastest plan / TOPP-RA optimum of the same path: p50 {r50:.3f}, max {rmax:.3f}; goal <= "
           f"{GOAL_RATIO_P50} / {GOAL_RATIO_MAX}: {ok(r50 <= GOAL_RATIO_P50 and rmax <= GOAL_RATIO_MAX)}")
-    print(f"at the default 6.4 s: learned part's duration error max {err:.2%} (p50 {np.median(learned_error):.2%}), "
-          f"goal <= {GOAL_LEARNED_ERROR:.0%}: {ok(err <= GOAL_LEARNED_ERROR)}; approach / its optimum p50 {a50:.3f}, "
-          f"max {amax:.3f}, goal <= {GOAL_APPROACH_RATIO}: {ok(amax <= GOAL_APPROACH_RATIO)}")
+    print(f"at the default 6.4 s, the {len(learned_error)} requests the limits allow: learned part's duration error "
+          f"max {err:.2%} (p50 {np.median(np.abs(learned_error)):.2%}), goal <= {GOAL_LEARNED_ERROR:.0%}: "
+          f"{ok(err <= GOAL_LEARNED_ERROR)}; the {len(beyond)} beyond them last "
+          f"{'-' if not beyond else f'{min(beyond):+.1%} .. {max(beyond):+.1%}'} longer")
+    print(f"approach / its own optimum p50 {a50:.3f}, max {amax:.3f}, goal <= {GOAL_APPROACH_RATIO}: "
+          f"{ok(amax <= GOAL_APPROACH_RATIO)}")
     print(f"total duration never decreases with the request ({', '.join(f'{T:g}' for T in REQUESTS_S)} s) for every "
           f"default model's stored tilt latents: {ok(monotone)}{'' if monotone else ' (' + worst + ')'}")
     print(json.dumps({"bench": "planning_speed", "plans": len(total), "refused": refused,
                       "waypoints_median": int(np.median(sizes)), "p50_ms": p50, "p99_ms": ms(total, 99),
                       "ik_p50_ms": ms(ik, 50), "timing_p50_ms": ms(timing, 50), "goal_p50_ms": GOAL_P50_MS,
                       "time_optimal_ratio_p50": r50, "time_optimal_ratio_max": rmax,
-                      "default_learned_duration_error": err, "approach_time_optimal_ratio_p50": a50,
+                      "default_learned_duration_error": err, "default_requests_allowed": len(learned_error),
+                      "approach_time_optimal_ratio_p50": a50,
                       "approach_time_optimal_ratio_max": amax, "duration_monotone": monotone, "met": met}))
     return 0
 

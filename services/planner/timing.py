@@ -59,11 +59,13 @@ class TimingConfig:
     # every joint's jerk limit; the Gen3's documentation gives none: MoveIt's reference limits for a 7-DoF
     # arm of its size and accelerations (moveit_resources, panda_moveit_config/config/joint_limits.yaml)
     jerk_rad_s3: float = 300.0
-    jerk_share: float = 0.5  # of the jerk limit, for the path's own curvature (q''' s'^3) in the profile
-    filter_share: float = 1 / 3  # of the jerk limit, for the box filter's ramps (sets its width)
+    jerk_share: float = 0.45  # of the jerk limit, for the path's own curvature (q''' s'^3) in the profile
+    filter_share: float = 0.5  # of the jerk limit, for the box filter's ramps (sets its width)
     grid_per_segment: int = 2  # profile grid points per waypoint segment
     check_hz: float = 250.0  # the timed trajectory is checked against the limits at this rate
-    stretch_tolerance: float = 0.02  # a check that needs a longer stretch slows the motion only where it failed
+    # the fastest motion: a check that needs a longer stretch slows it only where it failed (a requested one
+    # is always slowed only there, so its pace is kept)
+    stretch_tolerance: float = 0.02
 
 
 @dataclasses.dataclass(frozen=True)
@@ -381,12 +383,13 @@ def time_path(q_start: np.ndarray, q: np.ndarray, v_max: np.ndarray, a_max: np.n
         cap = _requested_caps(path, grid, per, requested, n)
         cap, x = _settle_on_request(st, grid, x_limit, cap, _sweep(st, np.minimum(x_limit, cap)), window, path,
                                     requested)
-        result, _ = _checked(st, path, grid, x_limit, cap, window, v_lim, a_lim, config, x)
+        # a stretch would slow the requested pace too: slow down only where it goes over, until nothing does
+        result, _ = _checked(st, path, grid, x_limit, cap, window, v_lim, a_lim, config, x, tolerance=0.0, rounds=3)
         if result.traj.duration_s < 1.25 * (TimeLaw(grid, _sweep(st, x_limit), window).raw_duration_s + window):
             # near the fastest motion: take the fastest's slow-downs too, and never be faster than it (its
             # check may have slowed it where this one's did not)
             fastest, x_limit = _checked(st, path, grid, x_limit, no_cap, window, v_lim, a_lim, config)
-            result, _ = _checked(st, path, grid, x_limit, cap, window, v_lim, a_lim, config)
+            result, _ = _checked(st, path, grid, x_limit, cap, window, v_lim, a_lim, config, tolerance=0.0, rounds=3)
             law = result.traj.law
             law.stretch = max(law.stretch, fastest.traj.duration_s / (law.raw_duration_s + law.window_s))
     traj = result.traj
@@ -411,20 +414,21 @@ class _Checked:
 
 
 def _checked(st: _Stages, path: JointPath, grid: np.ndarray, x_limit: np.ndarray, cap: np.ndarray, window: float,
-             v_lim: np.ndarray, a_lim: np.ndarray, config: TimingConfig, x: np.ndarray | None = None
-             ) -> tuple[_Checked, np.ndarray]:
+             v_lim: np.ndarray, a_lim: np.ndarray, config: TimingConfig, x: np.ndarray | None = None,
+             tolerance: float | None = None, rounds: int = 1) -> tuple[_Checked, np.ndarray]:
     """The law under x_limit and cap, checked against the limits, and the x_limit it ended with.
 
-    Where the law goes over a limit by more than `stretch_tolerance`, x_limit is lowered around that
-    place by what it went over and the law is made again, once; what still goes over is a uniform
-    stretch (`law.stretch`).
+    Where the law goes over a limit by more than `tolerance` (default `stretch_tolerance`), x_limit
+    is lowered around that place by what it went over and the law is made again, up to `rounds`
+    times; what still goes over is a uniform stretch (`law.stretch`).
     """
+    tolerance = config.stretch_tolerance if tolerance is None else tolerance
     if x is None:
         x = _sweep(st, np.minimum(x_limit, cap))
     traj = TimedTrajectory(path, TimeLaw(grid, x, window))
-    for attempt in range(2):
+    for attempt in range(rounds + 1):
         ratio, tau, s = _limit_ratios(traj, v_lim, a_lim, config)
-        if ratio.max() <= 1.0 + config.stretch_tolerance or attempt == 1:
+        if ratio.max() <= 1.0 + tolerance or attempt == rounds:
             break
         near = _dilate(ratio, int(math.ceil(window * config.check_hz)))
         r_grid = np.interp(grid, s, near)
@@ -475,20 +479,22 @@ def _limit_ratios(traj: TimedTrajectory, v_lim: np.ndarray, a_lim: np.ndarray, c
     i = np.clip(np.searchsorted(path.knots, s, side="right") - 1, 0, len(path.h) - 1)
     b1, b2, b3 = path.segment_bounds()
     v_min, a_min, jerk = float(v_lim.min()), float(a_lim.min()), config.jerk_rad_s3
+
+    def ratio(r_v: np.ndarray, r_a: np.ndarray, j_near: np.ndarray) -> np.ndarray:
+        return np.maximum(np.maximum(r_v + j_near * (dt * dt / 8 / v_min), np.sqrt(r_a + j_near * (dt / 2 / a_min))),
+                          np.cbrt(j_near * (1.02 / jerk)))
+
     j_row = b3.max(axis=1)[i] * sd ** 3 + 3.0 * b2.max(axis=1)[i] * sd * asdd + b1.max(axis=1)[i] * asddd
-    r_v = (b1 / v_lim).max(axis=1)[i] * sd
-    r_a = (b2 / a_lim).max(axis=1)[i] * sd * sd + (b1 / a_lim).max(axis=1)[i] * asdd
-    exact = np.flatnonzero(np.maximum(np.maximum(r_v + _near(j_row) * (dt * dt / 8 / v_min),
-                                                 np.sqrt(r_a + _near(j_row) * (dt / 2 / a_min))),
-                                      np.cbrt(_near(j_row) * 1.02 / jerk)) > 0.999)
-    if len(exact):
-        v, a, j = traj._motion(s[exact], sd[exact], sdd[exact], sddd[exact])
-        j_row[exact] = np.abs(j).max(axis=1)
-        r_v[exact], r_a[exact] = (np.abs(v) / v_lim).max(axis=1), (np.abs(a) / a_lim).max(axis=1)
-    j_near = _near(j_row)
-    r_v = r_v + j_near * (dt * dt / 8 / v_min)
-    r_a = r_a + j_near * (dt / 2 / a_min)
-    return np.maximum(np.maximum(r_v, np.sqrt(r_a)), np.cbrt(j_near * 1.02 / jerk)), tau, s
+    r = ratio((b1 / v_lim).max(axis=1)[i] * sd, (b2 / a_lim).max(axis=1)[i] * sd * sd + (b1 / a_lim).max(axis=1)[i] * asdd,
+              _near(j_row))
+    # exactly where the bounds do not settle it, and next to it (so those samples' margins use exact jerks)
+    hot = _near((r > 0.999).astype(np.float64)) > 0
+    if hot.any():
+        v, a, j = traj._motion(s[hot], sd[hot], sdd[hot], sddd[hot])
+        j_row[hot] = np.abs(j).max(axis=1)
+        exact = ratio((np.abs(v) / v_lim).max(axis=1), (np.abs(a) / a_lim).max(axis=1), _near(j_row)[hot])
+        r[hot] = np.minimum(r[hot], exact)  # both bound the sample: the bounds' and the exact values' ratio
+    return r, tau, s
 
 
 def _near(r: np.ndarray) -> np.ndarray:

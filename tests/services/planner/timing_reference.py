@@ -4,6 +4,8 @@
                       limits (toppra, Pham & Pham 2018); no jerk limit, so no jerk-limited timing can beat it
     ruckig_duration   Ruckig's time-optimal duration of a straight rest-to-rest joint move under velocity,
                       acceleration and jerk limits: exactly what the best jerk-limited timing of a line takes
+    pace_ratio        how far over the limits joint waypoints go when timed exactly as requested (a natural
+                      cubic spline in time through them): <= 1 where the limits allow the request
 
 Neither is shipped: the planner's own timing is services/planner/timing.py.
 """
@@ -68,3 +70,13 @@ def ruckig_duration(q0: np.ndarray, q1: np.ndarray, v_max: np.ndarray, a_max: np
     if otg.calculate(inp, trajectory) not in (Result.Working, Result.Finished):
         raise RuntimeError("Ruckig failed")
     return float(trajectory.duration)
+
+
+def pace_ratio(q: np.ndarray, t_s: np.ndarray, v_max: np.ndarray, a_max: np.ndarray, jerk: float) -> float:
+    """The largest of velocity, acceleration and jerk over their limits for q (n, d) passed at times t_s (n,)."""
+    from scipy.interpolate import CubicSpline
+
+    spline = CubicSpline(t_s, q, bc_type="natural")
+    t = np.linspace(t_s[0], t_s[-1], int((t_s[-1] - t_s[0]) * 1000) + 2)
+    return float(max((np.abs(spline(t, 1)) / v_max).max(), (np.abs(spline(t, 2)) / a_max).max(),
+                     np.abs(spline(t, 3)).max() / jerk))
