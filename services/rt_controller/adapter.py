@@ -206,8 +206,9 @@ class RtControllerAdapter:
         self._bad_states()
         for code, count in self._limiter.due().items():
             message, details = self._last_reject[code]
-            self.events.reject(code, f"{count} more since the last report; latest: {message}",
-                               count=count, **details)
+            # details as a dict: a refusal's details may have keys of emit's own (a violation's "code")
+            self.events.emit(self.events.REJECT, code, f"{count} more since the last report; latest: {message}",
+                             {**details, "count": count})
         self._metrics()
         if now >= self._next_status_s:
             self._next_status_s = max(self._next_status_s + self._status_period_s, now)
@@ -217,8 +218,8 @@ class RtControllerAdapter:
         self._last_reject[code] = (message, details)
         n = self._limiter.offer(code, count)
         if n is not None:
-            self.events.reject(code, message if n == 1 else f"{message} ({n} since the last report)",
-                               count=n, **details)
+            self.events.emit(self.events.REJECT, code, message if n == 1 else f"{message} ({n} since the last report)",
+                             {**details, "count": n})
 
     def _intake(self) -> None:
         for _ in range(_INTAKE_PER_CALL):

@@ -201,6 +201,25 @@ def test_garbage_on_every_input_key_changes_nothing_and_is_counted(stack):
     assert all(e.level == "warning" for e in mine)
 
 
+def test_trajectories_the_checks_refuse_are_refused_with_their_reasons_and_the_controller_goes_on(stack):
+    ctl, sim, session, watch = stack
+    before = wait_until(lambda: watch.status[-1] if watch.status[-1].mode in ("IDLE", "HOLD") else None)
+    far = HOME + np.array([0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0])  # 0.5 rad in 0.1 s: past the velocity limit
+    past = HOME.copy()
+    past[3] = 3.0  # joint 4 beyond its limit
+    _send(session, JointTrajectory(trajectory_id="too-fast", q_rad=np.tile(far, (2, 1)), time_to_goal_s=[0.1, 1.0],
+                                   stamp_s=0.0, seq=0))
+    watch.event("refused_start_velocity", trajectory_id="too-fast")
+    _send(session, JointTrajectory(trajectory_id="too-far", q_rad=np.vstack([HOME, past]), time_to_goal_s=[0.5, 5.0],
+                                   stamp_s=0.0, seq=1))
+    event = watch.event("refused_position_limit", trajectory_id="too-far")
+    assert event.level == "warning" and event.details["joint"] == "joint_4"
+    time.sleep(0.3)  # still alive and publishing, nothing moved
+    after = watch.status[-1]
+    assert (after.mode, after.trajectory_id) == (before.mode, before.trajectory_id) and after.seq > before.seq
+    np.testing.assert_allclose(after.q_cmd_rad, before.q_cmd_rad)
+
+
 def test_a_killed_sim_faults_the_controller_and_a_restarted_one_is_held_where_it_stands(stack):
     ctl, sim, session, watch = stack
     trips0 = ctl.metric("curvvae_rt_controller_watchdog_trips_total")
