@@ -37,6 +37,9 @@ from .metrics import PlannerMetrics
 
 log = logging.getLogger(__name__)
 
+# from the plan's publication until the controller takes it: transport and up to one control period
+START_MARGIN_S = 0.05
+
 
 class Refused(Exception):
     """A latent the planner will not execute: `code` for machines, the message for people."""
@@ -54,8 +57,12 @@ class _Latest:
     at_s: float = 0.0  # time.monotonic() of arrival
 
     def fresh(self, max_age_s: float) -> Any:
+        return self.fresh_with_time(max_age_s)[0]
+
+    def fresh_with_time(self, max_age_s: float) -> tuple[Any, float]:
+        """The message and its arrival time (time.monotonic()), or (None, 0.0) when older than max_age_s."""
         m, at = self.message, self.at_s
-        return m if m is not None and time.monotonic() - at <= max_age_s else None
+        return (m, at) if m is not None and time.monotonic() - at <= max_age_s else (None, 0.0)
 
 
 class PlannerAdapter:
@@ -206,7 +213,7 @@ class PlannerAdapter:
                           trajectory_id=state.trajectory_id)
 
     def _plan(self, command: LatentCommand) -> tuple[str, Plan, list[str]]:
-        state = self._robot.fresh(self.settings.state_timeout_s)
+        state, state_at = self._robot.fresh_with_time(self.settings.state_timeout_s)
         if state is None:
             raise Refused("no_robot_state", f"latent refused: no robot state in the last "
                                             f"{self.settings.state_timeout_s:g} s (is the robot up?)")
@@ -220,6 +227,9 @@ class PlannerAdapter:
             plan = self.planner.plan(reply.poses[0], reply.t_s, state.q_rad, fastest=command.fastest)
         except PlanError as e:
             raise Refused(e.code, f"latent {command.latent.tolist()} refused: {e.message}", **e.details) from None
+        # the arm may be moving (a preempted motion): time for it to get where the plan starts
+        plan = self.planner.allow_for_motion(plan, state.q_rad, state.dq_rad_s,
+                                             time.monotonic() - state_at + START_MARGIN_S)
         self.metrics.planning.observe(plan.report.planning_s)
         self.metrics.timing.observe(plan.report.timing_s)
         self.metrics.ik_residual.observe(float(plan.report.position_error_m.max()))

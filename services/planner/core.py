@@ -108,7 +108,8 @@ class Plan:
     tip_position_m: np.ndarray  # (N, 3) the fork-tip targets in the base frame
     tip_rotation: np.ndarray  # (N, 3, 3)
     report: PlanReport
-    trajectory: TimedTrajectory  # the timed motion the waypoints' times come from (from the arm's pose)
+    trajectory: TimedTrajectory  # the timed motion: waypoint i at its time_to_goal_s minus start_delay_s
+    start_delay_s: float = 0.0  # added to every time so a moving arm can reach the first waypoint (see `allow_for_motion`)
 
 
 class Planner:
@@ -173,6 +174,25 @@ class Planner:
             first.args = (first.message,)
             first.details["headings_tried"] = 1 + len(screened)
         raise first
+
+    def allow_for_motion(self, plan: Plan, q_then: np.ndarray, dq_then: np.ndarray, elapsed_s: float) -> Plan:
+        """`plan`, made from the arm's angles q_then while it moved at dq_then, for an arm `elapsed_s` later.
+
+        The controller moves each joint linearly from the angles it measures when it takes the plan to
+        waypoint 0, and refuses a plan whose first step would pass a velocity limit. A plan starts at
+        rest from q_then; where the arm was moving, it has moved on by up to |dq| * elapsed_s, so every
+        time is put back by what the first step then needs at `speed_fraction` of the limits (nothing,
+        for an arm at rest).
+        """
+        v = self.config.timing.speed_fraction * self._v_max
+        reach = np.abs(plan.q_rad[0] - q_then) + np.abs(np.asarray(dq_then, dtype=np.float64)) * elapsed_s
+        delay = float((reach / v).max()) - float(plan.time_to_goal_s[0])
+        if delay <= 0.0:
+            return plan
+        r = dataclasses.replace(plan.report, duration_s=plan.report.duration_s + delay,
+                                approach_duration_s=plan.report.approach_duration_s + delay)
+        return dataclasses.replace(plan, time_to_goal_s=plan.time_to_goal_s + delay, report=r,
+                                   start_delay_s=plan.start_delay_s + delay)
 
     def _screen(self, poses: np.ndarray, q_now: np.ndarray, food_yaw_rad: float) -> float | None:
         """A heading's chance: IK of the motion's first, lowest and last poses, chained from the arm's pose.

@@ -1,42 +1,44 @@
 """Time-to-goal per joint waypoint: the fastest time law along the joint path, jerk-bounded, checked.
 
     joint waypoints --JointPath--> q(s): natural cubic spline, s = chord length in joint space
-      --_profile--> fastest path speed under speed_fraction * v_max, acceleration_fraction * a_max,
-                    jerk_share * jerk for the path's own curvature, and, where a duration was
-                    requested, the requested timing's speed
+      --_stages, _sweep--> fastest path speed under speed_fraction * v_max, acceleration_fraction *
+                    a_max, jerk_share * jerk for the path's own curvature, and, where a duration
+                    was requested, the requested timing's speed
       --TimeLaw: box filter of width w in time--> s(t) with continuous acceleration
-      --check at check_hz--> one uniform stretch if any joint passes speed_fraction * v_max, a_max
-                    or the jerk limit
+      --_checked at check_hz--> slowed down locally where a joint passes speed_fraction * v_max,
+                    a_max or the jerk limit (a uniform stretch for what a fastest motion keeps)
       --> time-to-goal of each waypoint (the time the law passes it)
 
-`_profile` is the discrete time-optimal parameterisation of TOPP-RA (Pham & Pham 2018) reduced to
-its two sweeps. A joint's acceleration q'(s) s'' + q''(s) s'^2 is affine in the path acceleration
-s'' for a given squared speed x = s'^2, so each grid stage's admissible s'' is an interval whose
-ends are affine in x; the backward sweep (the largest x from which the end is still reachable)
-and the forward sweep (the greatest acceleration that stays inside that set) are each a minimum of
-seven affine functions per stage: no LP and no solver.
+The sweeps are the discrete time-optimal parameterisation of TOPP-RA (Pham & Pham 2018) reduced
+to its two passes. A joint's acceleration q'(s) s'' + q''(s) s'^2 is affine in the path
+acceleration s'' for a given squared speed x = s'^2, so each grid stage's admissible s'' is an
+interval whose ends are affine in x; the backward pass (the largest x from which the end is still
+reachable) and the forward pass (the greatest acceleration that stays inside that set) are each a
+minimum of a few lines per stage: no LP and no solver.
 
 A time-optimal profile switches the path acceleration instantly (infinite jerk). The box filter
 averages s(t) over a window of width w, so every acceleration change ramps over w and the path
-jerk is that change divided by w; w is chosen from the profile's largest joint-acceleration change
-and the jerk limit. What the filter and the path's own curvature still put over a limit, sampled
-at `check_hz`, is removed by stretching time uniformly: velocity scales as 1/k, acceleration as
-1/k^2 and jerk as 1/k^3, so one stretch suffices.
+jerk is that change divided by w; w comes from the largest acceleration change a profile makes and
+the filter's share of the jerk limit, and the speed limit's low points are widened by w/2 first so
+the filter averages over plateaus, not across dips. What the filter and the path's own curvature
+still put over a limit, sampled at `check_hz`, is slowed down where it happens (the speed limit
+lowered there by what it went over); a fastest motion's small remainders are removed by stretching
+time uniformly instead: velocity scales as 1/k, acceleration as 1/k^2 and jerk as 1/k^3.
 
 A requested timing (the learned motion's waypoints at the times the model gave, scaled to the
 requested duration) caps the path speed on that stretch: where the limits allow it the law follows
 it, and the stretch lasts as long as requested; where they do not, the law is as fast as they allow
 there. The rest of the path (the approach) is always as fast as the limits allow. A longer request
-only lowers caps, so it never gives a shorter motion.
+only lowers caps, and no request is faster than the fastest motion.
 
 Why not Ruckig, or toppra, here: Ruckig's free version plans state to state, so following a path
 means chaining one segment per waypoint with invented waypoint velocities, and each segment must
 be long enough for its own jerk-limited profile; on dense waypoints that made motions 2 to 14 times
 slower than the time-optimal parameterisation of the same path. toppra computes that
 parameterisation but not a jerk bound, and takes 20-40 ms per plan on this project's 2-core machine
-(the whole plan's budget is 20 ms; this module takes a few). Both are references in the tests and
-benchmarks: toppra for the time-optimal duration of the same path and limits, Ruckig for what a
-jerk-limited straight joint move takes.
+(the whole plan's budget is 20 ms). Both are references in the tests and benchmarks
+(tests/services/planner/timing_reference.py): toppra for the time-optimal duration of the same path
+and limits, Ruckig for what a jerk-limited straight joint move takes.
 """
 
 from __future__ import annotations
@@ -63,9 +65,10 @@ class TimingConfig:
     filter_share: float = 0.5  # of the jerk limit, for the box filter's ramps (sets its width)
     grid_per_segment: int = 2  # profile grid points per waypoint segment
     check_hz: float = 250.0  # the timed trajectory is checked against the limits at this rate
-    # the fastest motion: a check that needs a longer stretch slows it only where it failed (a requested one
-    # is always slowed only there, so its pace is kept)
+    # a check that needs a longer stretch than this slows the motion down only where it went over instead:
+    # the fastest motion, and a requested one (whose pace a stretch would change)
     stretch_tolerance: float = 0.02
+    requested_tolerance: float = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -383,13 +386,16 @@ def time_path(q_start: np.ndarray, q: np.ndarray, v_max: np.ndarray, a_max: np.n
         cap = _requested_caps(path, grid, per, requested, n)
         cap, x = _settle_on_request(st, grid, x_limit, cap, _sweep(st, np.minimum(x_limit, cap)), window, path,
                                     requested)
-        # a stretch would slow the requested pace too: slow down only where it goes over, until nothing does
-        result, _ = _checked(st, path, grid, x_limit, cap, window, v_lim, a_lim, config, x, tolerance=0.0, rounds=3)
+        # a stretch would slow the requested pace too: slow down only where it goes over, until (nearly)
+        # nothing does
+        result, _ = _checked(st, path, grid, x_limit, cap, window, v_lim, a_lim, config, x,
+                             tolerance=config.requested_tolerance, rounds=3)
         if result.traj.duration_s < 1.25 * (TimeLaw(grid, _sweep(st, x_limit), window).raw_duration_s + window):
             # near the fastest motion: take the fastest's slow-downs too, and never be faster than it (its
             # check may have slowed it where this one's did not)
             fastest, x_limit = _checked(st, path, grid, x_limit, no_cap, window, v_lim, a_lim, config)
-            result, _ = _checked(st, path, grid, x_limit, cap, window, v_lim, a_lim, config, tolerance=0.0, rounds=3)
+            result, _ = _checked(st, path, grid, x_limit, cap, window, v_lim, a_lim, config,
+                                 tolerance=config.requested_tolerance, rounds=3)
             law = result.traj.law
             law.stretch = max(law.stretch, fastest.traj.duration_s / (law.raw_duration_s + law.window_s))
     traj = result.traj

@@ -199,3 +199,21 @@ def test_a_plan_from_where_the_last_one_ended_lifts_off_the_plate_first(kin, lea
     assert len(rising) >= 3 and (np.diff(z[rising]) > 0).all() and z[rising[0]] > z_end
     n = second.report.n_approach
     assert z[:n].min() >= min(z_end, z[n]) - 1e-6  # never below where it started or where it is going
+
+
+def test_a_plan_made_while_the_arm_moves_leaves_it_time_to_reach_the_first_waypoint(kin, learned):
+    from services.rt_controller.interpolation import PreparedTrajectory
+    from services.rt_controller.safety import check_start
+
+    planner = Planner(kin)
+    plan = planner.plan(learned[(0.0, -1.2, 0.1)], T64, HOME)
+    assert planner.allow_for_motion(plan, HOME, np.zeros(7), 0.2) is plan  # at rest: nothing to allow for
+    dq = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.7, 0.7])  # the wrist turning fast, 0.2 s before the controller takes it
+    later = planner.allow_for_motion(plan, HOME, dq, 0.2)
+    q_then = HOME + dq * 0.2
+    assert check_start(PreparedTrajectory("t", plan.q_rad, plan.time_to_goal_s), q_then, GEN3_LIMITS) is not None
+    assert check_start(PreparedTrajectory("t", later.q_rad, later.time_to_goal_s), q_then, GEN3_LIMITS) is None
+    delay = later.start_delay_s
+    assert delay > 0 and np.allclose(later.time_to_goal_s, plan.time_to_goal_s + delay)
+    assert later.report.duration_s == pytest.approx(plan.report.duration_s + delay)
+    assert later.report.learned_duration_s == plan.report.learned_duration_s
