@@ -180,12 +180,15 @@ class Planner:
 
         The controller moves each joint linearly from the angles it measures when it takes the plan to
         waypoint 0, and refuses a plan whose first step would pass a velocity limit. A plan starts at
-        rest from q_then; where the arm was moving, it has moved on by up to |dq| * elapsed_s, so every
-        time is put back by what the first step then needs at `speed_fraction` of the limits (nothing,
-        for an arm at rest).
+        rest from q_then; where the arm was moving, it has moved on by up to |dq| * elapsed_s, and more
+        where its motion was speeding up (at most a_max * elapsed_s^2 / 2), so every time is put back by
+        what the first step then needs at `speed_fraction` of the limits (nothing, for an arm at rest).
         """
+        dq = np.abs(np.asarray(dq_then, dtype=np.float64))
+        if float(dq.max()) == 0.0:
+            return plan
         v = self.config.timing.speed_fraction * self._v_max
-        reach = np.abs(plan.q_rad[0] - q_then) + np.abs(np.asarray(dq_then, dtype=np.float64)) * elapsed_s
+        reach = np.abs(plan.q_rad[0] - q_then) + dq * elapsed_s + 0.5 * self._a_max * elapsed_s ** 2 * (dq > 0)
         delay = float((reach / v).max()) - float(plan.time_to_goal_s[0])
         if delay <= 0.0:
             return plan
