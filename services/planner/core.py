@@ -63,6 +63,7 @@ class PlannerConfig:
     max_position_error_m: float = 1e-3  # IK residual a waypoint may keep
     max_rotation_error_rad: float = math.radians(1.0)
     min_limit_margin_rad: float = 0.02  # every limited joint stays this far inside its range
+    moving_above_rad_s: float = 0.02  # an arm whose joints are all slower than this is at rest (allow_for_motion)
     ik: IKConfig = IKConfig()
     timing: TimingConfig = TimingConfig()
 
@@ -180,15 +181,18 @@ class Planner:
 
         The controller moves each joint linearly from the angles it measures when it takes the plan to
         waypoint 0, and refuses a plan whose first step would pass a velocity limit. A plan starts at
-        rest from q_then; where the arm was moving, it has moved on by up to |dq| * elapsed_s, and more
-        where its motion was speeding up (at most a_max * elapsed_s^2 / 2), so every time is put back by
-        what the first step then needs at `speed_fraction` of the limits (nothing, for an arm at rest).
+        rest from q_then; where the arm was moving (faster than `moving_above_rad_s`: a preempted
+        motion), it has moved on by up to |dq| * elapsed_s, and more where its motion was speeding up
+        (at most a_max * elapsed_s^2 / 2, never faster than the velocity limit), so every time is put
+        back by what the first step then needs at `speed_fraction` of the limits. An arm at rest (a
+        held pose's measured speeds are noise) changes nothing.
         """
         dq = np.abs(np.asarray(dq_then, dtype=np.float64))
-        if float(dq.max()) == 0.0:
+        if float(dq.max()) < self.config.moving_above_rad_s:
             return plan
         v = self.config.timing.speed_fraction * self._v_max
-        reach = np.abs(plan.q_rad[0] - q_then) + dq * elapsed_s + 0.5 * self._a_max * elapsed_s ** 2 * (dq > 0)
+        gone = np.minimum(dq * elapsed_s + 0.5 * self._a_max * elapsed_s ** 2, self._v_max * elapsed_s)
+        reach = np.abs(plan.q_rad[0] - q_then) + gone
         delay = float((reach / v).max()) - float(plan.time_to_goal_s[0])
         if delay <= 0.0:
             return plan

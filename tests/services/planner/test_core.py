@@ -208,6 +208,7 @@ def test_a_plan_made_while_the_arm_moves_leaves_it_time_to_reach_the_first_waypo
     planner = Planner(kin)
     plan = planner.plan(learned[(0.0, -1.2, 0.1)], T64, HOME)
     assert planner.allow_for_motion(plan, HOME, np.zeros(7), 0.2) is plan  # at rest: nothing to allow for
+    assert planner.allow_for_motion(plan, HOME, np.full(7, 0.005), 2.0) is plan  # a held pose's speeds are noise
     dq = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.7, 0.7])  # the wrist turning fast, 0.2 s before the controller takes it
     later = planner.allow_for_motion(plan, HOME, dq, 0.2)
     q_then = HOME + dq * 0.2
