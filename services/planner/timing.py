@@ -163,6 +163,7 @@ class _Stages:
 
 
 def _stages(path: JointPath, grid: np.ndarray, v_lim: np.ndarray, a_lim: np.ndarray, j_lim: float) -> _Stages:
+    """The limit curve and the sweeps' lines on `grid` for velocity v_lim, acceleration a_lim, curvature jerk j_lim."""
     d1, d2, d3 = path.derivatives(grid, (1, 2, 3))
     ad1 = np.abs(d1)
     moving = ad1 > 1e-12
@@ -201,7 +202,8 @@ def _stages(path: JointPath, grid: np.ndarray, v_lim: np.ndarray, a_lim: np.ndar
 
 
 def _envelopes(a: np.ndarray, b: np.ndarray) -> list[list[tuple[float, float]]]:
-    """Per stage, the lines y = a_j x + b_j (x >= 0, a >= 0) that can be the lowest: no other is below both."""
+    """Per stage, the lines y = a_j x + b_j (x >= 0) that can be the lowest there: none lies below one of them
+    in both slope and intercept (which puts it below everywhere on x >= 0)."""
     below = (a[:, :, None] <= a[:, None, :]) & (b[:, :, None] <= b[:, None, :])  # [k, i, j]: i under j
     strictly = (a[:, :, None] < a[:, None, :]) | (b[:, :, None] < b[:, None, :])
     n = a.shape[1]
@@ -529,7 +531,7 @@ def _requested_caps(path: JointPath, grid: np.ndarray, per: int, requested: Requ
         raise TimingError(f"requested timing: {len(dt)} positive intervals from waypoint {first} do not fit "
                           f"{n} waypoints")
     s = path.waypoint_s[first + 1:first + 2 + len(dt)]  # waypoint `first` is knot first + 1
-    seg = np.diff(s) / dt
+    seg = np.maximum(np.diff(s) / dt, 1e-6)  # a waypoint repeating the last one must not stall the profile
     at = np.concatenate([seg[:1], (seg[:-1] + seg[1:]) / 2, seg[-1:]])
     cap = np.full(len(grid), np.inf)
     inside = (grid >= s[0]) & (grid <= s[-1])

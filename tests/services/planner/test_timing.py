@@ -131,9 +131,10 @@ def test_a_straight_move_takes_no_less_than_ruckig_s_optimum_and_not_much_more(m
 def test_coincident_waypoints_keep_strictly_increasing_times():
     q = smooth_path(3, 20)
     q = np.insert(q, 7, q[6], axis=0)  # waypoint 7 repeats waypoint 6
-    timing = time_path(HOME, q, V_MAX, A_MAX, CONFIG)
-    assert (np.diff(timing.time_to_goal_s) > 0).all()
-    assert timing.time_to_goal_s[7] - timing.time_to_goal_s[6] < 1e-5
+    for requested in (None, RequestedTiming(2, np.full(len(q) - 3, 0.2))):
+        timing = time_path(HOME, q, V_MAX, A_MAX, CONFIG, requested)
+        assert (np.diff(timing.time_to_goal_s) > 0).all()
+        assert timing.time_to_goal_s[7] - timing.time_to_goal_s[6] < 1e-5
 
 
 def test_bad_input_is_a_timing_error_naming_it():
