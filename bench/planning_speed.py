@@ -83,8 +83,7 @@ def main() -> int:
         allowed = pace_ratio(plan.q_rad[r.n_approach:], t, v_lim, a_lim, jerk) <= 1.0
         (learned_error if allowed else beyond).append(r.learned_duration_s / 6.4 - 1.0)
         path, law = plan.trajectory.path, plan.trajectory.law
-        s_entry = float(path.waypoint_s[r.n_approach + 1])  # the learned motion's first waypoint
-        entry_speed = float(law.derivatives(np.array([r.approach_duration_s]))[1][0])
+        s_entry, entry_speed = (float(v[0]) for v in law.derivatives(np.array([r.approach_duration_s]))[:2])
         approach_ratio.append(r.approach_duration_s / toppra_duration(path, v_lim, a_lim, 0.0, s_entry, entry_speed))
         fastest = planner.plan(poses[k], t, home, fastest=True)
         ratio.append(fastest.report.duration_s / toppra_duration(fastest.trajectory.path, v_lim, a_lim))

@@ -63,6 +63,9 @@ class PlannerConfig:
     max_position_error_m: float = 1e-3  # IK residual a waypoint may keep
     max_rotation_error_rad: float = math.radians(1.0)
     min_limit_margin_rad: float = 0.02  # every limited joint stays this far inside its range
+    # waypoints sent at least this far apart in time (half the learned motion's own spacing at 6.4 s): the
+    # controller heads for each from the angles it measures, so a close one turns a lag into a large speed
+    min_segment_s: float = 0.05
     moving_above_rad_s: float = 0.02  # an arm whose joints are all slower than this is at rest (allow_for_motion)
     ik: IKConfig = IKConfig()
     timing: TimingConfig = TimingConfig()
@@ -258,21 +261,28 @@ class Planner:
             timing = time_path(q_now, ik.q_rad, self._v_max, self._a_max, c.timing, requested)
         except TimingError as e:
             raise PlanError("timing_failed", str(e)) from None
-        prev = np.vstack([q_now[None, :], ik.q_rad[:-1]])
-        speed = np.abs(ik.q_rad - prev) / timing.segment_s[:, None]  # (N, 7) the controller's linear moves
+        # the controller heads for each waypoint from the angles it measures, so a waypoint it reaches within a
+        # few ticks turns a small lag into a large speed: keep waypoints at least min_segment_s apart
+        keep = _thin(timing.time_to_goal_s, (m, len(q_all) - 1), c.min_segment_s)
+        m = int(np.searchsorted(keep, m))
+        q_all, positions, rotations, ep, er = q_all[keep], positions[keep], rotations[keep], ep[keep], er[keep]
+        times = timing.time_to_goal_s[keep]
+        ik = IKResult(q_all, ep, er, np.zeros(len(q_all), dtype=int))
+        prev = np.vstack([q_now[None, :], q_all[:-1]])
+        speed = np.abs(q_all - prev) / np.diff(times, prepend=0.0)[:, None]  # (N, 7) the controller's linear moves
         i, j = np.unravel_index(int(np.argmax(speed / self._v_max)), speed.shape)
         if speed[i, j] > self._v_max[j] * (1 + 1e-9):
             raise PlanError("joint_speed", f"{self._where(i, m)}, {JOINT_NAMES[j]}: {speed[i, j]:.4f} rad/s exceeds "
                                            f"its limit {self._v_max[j]:.4f} rad/s", waypoint=int(i),
                             joint=JOINT_NAMES[j], value=float(speed[i, j]), limit=float(self._v_max[j]))
-        t_learned = float(timing.time_to_goal_s[m])
-        report = PlanReport(ik.position_error_m, ik.rotation_error_rad, float(timing.time_to_goal_s[-1]),
+        t_learned = float(times[m])
+        report = PlanReport(ik.position_error_m, ik.rotation_error_rad, float(times[-1]),
                             float(speed[i, j]), JOINT_NAMES[j], margin, margin_joint, m, t_learned,
-                            float(timing.time_to_goal_s[-1]) - t_learned,
+                            float(times[-1]) - t_learned,
                             None if requested is None else requested.duration_s, timing.requested_met,
                             math.degrees(math.atan2(math.sin(food_yaw_rad), math.cos(food_yaw_rad))), 1, ik_s,
                             timing.timing_s, 0.0)
-        return Plan(ik.q_rad, timing.time_to_goal_s, positions, rotations, report, timing.trajectory)
+        return Plan(q_all, times, positions, rotations, report, timing.trajectory)
 
     # --- steps -------------------------------------------------------------------------------------
 
@@ -371,3 +381,24 @@ class Planner:
                                            f"of its limit {limit:.4f} rad", waypoint=int(i), joint=JOINT_NAMES[j],
                             value=float(q[i, j]), limit=float(limit))
         return float(room[i, k]), JOINT_NAMES[j]
+
+
+def _thin(times: np.ndarray, forced: tuple[int, ...], min_dt: float) -> np.ndarray:
+    """Indices of waypoints at `times` (from the start at 0) kept at least min_dt apart; `forced` always kept.
+
+    Going forward, a waypoint is kept once min_dt has passed since the last kept one; a forced one is
+    kept anyway, dropping the unforced ones kept less than min_dt before it.
+    """
+    must = set(forced)
+    keep: list[int] = []
+    last = 0.0
+    for i, t in enumerate(times.tolist()):
+        if i in must:
+            while keep and keep[-1] not in must and t - times[keep[-1]] < min_dt:
+                keep.pop()
+            keep.append(i)
+            last = t
+        elif t - last >= min_dt:
+            keep.append(i)
+            last = t
+    return np.asarray(keep, dtype=int)

@@ -74,14 +74,17 @@ def test_the_approach_comes_down_onto_the_start_from_above(kin, learned):
     plan = Planner(kin).plan(learned[(0.0, -1.2, 0.1)], T64, HOME)
     n = plan.report.n_approach
     start = plan.tip_position_m[n]
-    down = plan.tip_position_m[n - 8:n]  # the descent: 8 cm in 1 cm steps, straight down over the start
-    assert np.allclose(down[:, :2], start[:2], atol=1e-3) and (np.diff(down[:, 2]) < 0).all()
-    assert down[0, 2] == pytest.approx(start[2] + 0.08, abs=1e-3)
+    # the descent (8 cm, straight down over the start; waypoints at least 0.1 s apart are sent)
+    above = plan.tip_position_m[:n, 2] <= start[2] + 0.08 + 1e-3
+    over = np.flatnonzero((np.linalg.norm(plan.tip_position_m[:n, :2] - start[:2], axis=1) <= 1e-3) & above)
+    assert len(over) >= 1 and (over == np.arange(n - len(over), n)).all()
+    down = plan.tip_position_m[over]
+    assert (np.diff(down[:, 2]) < 0).all() and down[-1, 2] > start[2]
     # the transfer before it stays above the start's height plus the clearance
-    assert plan.tip_position_m[:n - 8, 2].min() >= plan.tip_position_m[n:, 2].min() + 0.03 - 1e-9
-    # and the joint path is continuous from the arm's pose: no step larger than the transfer step
-    steps = np.abs(np.diff(np.vstack([HOME, plan.q_rad[:n]]), axis=0))
-    assert steps.max() <= 0.05 + 1e-9
+    assert plan.tip_position_m[:over[0], 2].min() >= plan.tip_position_m[n:, 2].min() + 0.03 - 1e-9
+    # the controller gets its waypoints at least min_segment_s apart (the learned start and the end always)
+    gaps = np.diff(np.r_[0.0, plan.time_to_goal_s])
+    assert (np.delete(gaps, [n]) >= PlannerConfig().min_segment_s - 1e-9).all()
 
 
 def test_descent_transfer_and_unwrap_building_blocks():
