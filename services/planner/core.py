@@ -66,6 +66,7 @@ class PlannerConfig:
     # waypoints sent at least this far apart in time (half the learned motion's own spacing at 6.4 s): the
     # controller heads for each from the angles it measures, so a close one turns a lag into a large speed
     min_segment_s: float = 0.05
+    min_approach_segment_s: float = 0.1  # the same for the approach, which moves at the limits' speed
     moving_above_rad_s: float = 0.02  # an arm whose joints are all slower than this is at rest (allow_for_motion)
     ik: IKConfig = IKConfig()
     timing: TimingConfig = TimingConfig()
@@ -263,7 +264,8 @@ class Planner:
             raise PlanError("timing_failed", str(e)) from None
         # the controller heads for each waypoint from the angles it measures, so a waypoint it reaches within a
         # few ticks turns a small lag into a large speed: keep waypoints at least min_segment_s apart
-        keep = _thin(timing.time_to_goal_s, (m, len(q_all) - 1), c.min_segment_s)
+        keep = _thin(timing.time_to_goal_s, (m, len(q_all) - 1),
+                     np.where(np.arange(len(q_all)) < m, c.min_approach_segment_s, c.min_segment_s))
         m = int(np.searchsorted(keep, m))
         q_all, positions, rotations, ep, er = q_all[keep], positions[keep], rotations[keep], ep[keep], er[keep]
         times = timing.time_to_goal_s[keep]
@@ -383,22 +385,22 @@ class Planner:
         return float(room[i, k]), JOINT_NAMES[j]
 
 
-def _thin(times: np.ndarray, forced: tuple[int, ...], min_dt: float) -> np.ndarray:
-    """Indices of waypoints at `times` (from the start at 0) kept at least min_dt apart; `forced` always kept.
+def _thin(times: np.ndarray, forced: tuple[int, ...], min_dt: np.ndarray) -> np.ndarray:
+    """Indices of waypoints at `times` (from the start at 0) kept at least min_dt[i] apart; `forced` always kept.
 
-    Going forward, a waypoint is kept once min_dt has passed since the last kept one; a forced one is
-    kept anyway, dropping the unforced ones kept less than min_dt before it.
+    Going forward, waypoint i is kept once min_dt[i] has passed since the last kept one; a forced one
+    is kept anyway, dropping the unforced ones kept less than its min_dt before it.
     """
     must = set(forced)
     keep: list[int] = []
     last = 0.0
-    for i, t in enumerate(times.tolist()):
+    for i, (t, gap) in enumerate(zip(times.tolist(), np.broadcast_to(min_dt, times.shape).tolist())):
         if i in must:
-            while keep and keep[-1] not in must and t - times[keep[-1]] < min_dt:
+            while keep and keep[-1] not in must and t - times[keep[-1]] < gap:
                 keep.pop()
             keep.append(i)
             last = t
-        elif t - last >= min_dt:
+        elif t - last >= gap:
             keep.append(i)
             last = t
     return np.asarray(keep, dtype=int)

@@ -84,7 +84,8 @@ def test_the_approach_comes_down_onto_the_start_from_above(kin, learned):
     assert plan.tip_position_m[:over[0], 2].min() >= plan.tip_position_m[n:, 2].min() + 0.03 - 1e-9
     # the controller gets its waypoints at least min_segment_s apart (the learned start and the end always)
     gaps = np.diff(np.r_[0.0, plan.time_to_goal_s])
-    assert (np.delete(gaps, [n]) >= PlannerConfig().min_segment_s - 1e-9).all()
+    assert (np.delete(gaps[:n], [n - 1]) >= PlannerConfig().min_approach_segment_s - 1e-9).all()
+    assert (gaps[n + 1:] >= PlannerConfig().min_segment_s - 1e-9).all()
 
 
 def test_descent_transfer_and_unwrap_building_blocks():
