@@ -256,10 +256,9 @@ class Planner:
         self._check_residuals(ep, er, m)
         margin, margin_joint = self._check_inside(q_all, "waypoint", c.min_limit_margin_rad, m)
         self._check_clearance(positions[n_lift:n_lift + k], float(p_traj[:, 2].min()), n_lift)
-        ik = IKResult(q_all, ep, er, np.zeros(len(q_all), dtype=int))
         requested = None if requested_dt_s is None else RequestedTiming(m, requested_dt_s)
         try:
-            timing = time_path(q_now, ik.q_rad, self._v_max, self._a_max, c.timing, requested)
+            timing = time_path(q_now, q_all, self._v_max, self._a_max, c.timing, requested)
         except TimingError as e:
             raise PlanError("timing_failed", str(e)) from None
         # the controller heads for each waypoint from the angles it measures, so a waypoint it reaches within a
@@ -269,7 +268,6 @@ class Planner:
         m = int(np.searchsorted(keep, m))
         q_all, positions, rotations, ep, er = q_all[keep], positions[keep], rotations[keep], ep[keep], er[keep]
         times = timing.time_to_goal_s[keep]
-        ik = IKResult(q_all, ep, er, np.zeros(len(q_all), dtype=int))
         prev = np.vstack([q_now[None, :], q_all[:-1]])
         speed = np.abs(q_all - prev) / np.diff(times, prepend=0.0)[:, None]  # (N, 7) the controller's linear moves
         i, j = np.unravel_index(int(np.argmax(speed / self._v_max)), speed.shape)
@@ -278,7 +276,7 @@ class Planner:
                                            f"its limit {self._v_max[j]:.4f} rad/s", waypoint=int(i),
                             joint=JOINT_NAMES[j], value=float(speed[i, j]), limit=float(self._v_max[j]))
         t_learned = float(times[m])
-        report = PlanReport(ik.position_error_m, ik.rotation_error_rad, float(times[-1]),
+        report = PlanReport(ep, er, float(times[-1]),
                             float(speed[i, j]), JOINT_NAMES[j], margin, margin_joint, m, t_learned,
                             float(times[-1]) - t_learned,
                             None if requested is None else requested.duration_s, timing.requested_met,

@@ -114,7 +114,7 @@ class JointPath:
             A[i[:-1], i[1:]] = h[1:-1]
             M[1:-1] = np.linalg.solve(A, 6.0 * np.diff(np.diff(Q, axis=0) / h[:, None], axis=0))
         self.knots = np.concatenate([[0.0], np.cumsum(h)])
-        self.h, self.Q, self.M = h, Q, M
+        self.h, self.Q = h, Q
         # per segment, q = c0 + c1 a + c2 a^2 + c3 a^3 with a = s - knot: (4, n, d)
         hh = h[:, None]
         self._coef = np.stack([Q[:-1], (Q[1:] - Q[:-1]) / hh - hh * (2 * M[:-1] + M[1:]) / 6, M[:-1] / 2,
@@ -351,10 +351,8 @@ class TimedTrajectory:
 @dataclasses.dataclass
 class Timing:
     time_to_goal_s: np.ndarray  # (n,) cumulative from the start, strictly increasing
-    segment_s: np.ndarray  # (n,) duration of each segment (from the previous waypoint or the start)
-    trajectory: TimedTrajectory  # the motion the times come from, for checks and plots
+    trajectory: TimedTrajectory  # the motion the times come from (its law's stretch: what the check applied)
     requested_met: bool  # the requested timing was followed within 2 % (False when none was requested)
-    stretch: float  # the uniform stretch the limit check applied (1: none)
     timing_s: float  # time spent computing this
 
 
@@ -410,8 +408,7 @@ def time_path(q_start: np.ndarray, q: np.ndarray, v_max: np.ndarray, a_max: np.n
     times = times[1:]
     if not (times[0] > 0.0 and (np.diff(times) > 0.0).all()):  # never hand the controller such a trajectory
         raise TimingError("the waypoints' times are not strictly increasing")
-    return Timing(times, np.diff(times, prepend=0.0), traj, requested_met, traj.law.stretch,
-                  time.perf_counter() - t0)
+    return Timing(times, traj, requested_met, time.perf_counter() - t0)
 
 
 @dataclasses.dataclass
