@@ -1,41 +1,48 @@
-"""Compile a C file of this package once per machine and load it with ctypes.
+"""The project's native modules: compiled when it is installed (setup.py), imported here.
 
-`load(source, flags)` builds `source` with the system C compiler into the cache
-(CURVVAE_CACHE_DIR, default ~/.cache/curvvae), keyed by the source, the flags,
-the compiler and the CPU (for -march=native), and returns the loaded library;
-`NativeUnavailable` says why when that is impossible (no compiler, a compile
-error), so callers can fall back to their Python path. The build writes a
-temporary file and renames it, so concurrent processes never load a half-
-written library.
-
-`Library(source, flags, signatures)` is the per-process side: built and loaded
-on first use, its functions' ctypes signatures declared, an optional check of
-the library against its Python side, and the reason when it is unavailable,
-all once per process (every C file of the project goes through one).
-
-`py=True` loads with `ctypes.PyDLL`: calls keep the GIL. That is what a
-microsecond kernel on a realtime thread wants — `CDLL` releases and re-takes
-the GIL around every call, and another thread may take it in between.
+`require(name, what)` imports the extension module `name` and returns it; where it was not built (an
+install without a C compiler or Python's headers, a source tree never installed) it raises
+`NativeUnavailable`, naming the module, what needs it and how to build it. Services call it when
+they start, so a service whose native part is missing refuses to start instead of running slower.
+Nothing here compiles anything.
 """
 
 from __future__ import annotations
 
-import ctypes
-import hashlib
-import os
-import platform
-import shutil
-import subprocess
-import tempfile
-from collections.abc import Callable, Mapping
-from pathlib import Path
-from typing import Any
+import importlib
+from types import ModuleType
 
-__all__ = ["NativeUnavailable", "Library", "load", "cache_dir"]
+__all__ = ["NativeUnavailable", "require"]
+
+BUILD_HINT = "build it by installing the project (bash scripts/setup.sh, which needs a C compiler and Python's headers)"
 
 
 class NativeUnavailable(RuntimeError):
-    """The C library cannot be built or loaded here; the message says why."""
+    """A native module is missing or does not fit this Python side; the message says which and why."""
+
+
+def require(name: str, what: str) -> ModuleType:
+    """The extension module `name` (e.g. "services.runtime._awake"), needed by `what`; NativeUnavailable
+    when it cannot be imported."""
+    try:
+        return importlib.import_module(name)
+    except ImportError as e:
+        raise NativeUnavailable(f"{what} needs the native module {name}, which is not built here ({e}); "
+                                f"{BUILD_HINT}") from None
+
+
+# -- transitional: run-time compilation, removed once every C file is an installed module ------------
+
+import ctypes  # noqa: E402
+import hashlib  # noqa: E402
+import os  # noqa: E402
+import platform  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+from collections.abc import Callable, Mapping  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 
 def cache_dir() -> Path:

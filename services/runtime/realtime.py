@@ -36,7 +36,6 @@ import ctypes.util
 import gc
 import os
 import sys
-from pathlib import Path
 
 from curvvae import native
 
@@ -90,45 +89,33 @@ def apply(priority: int = 0, cpus: tuple[int, ...] = (), mlock: bool = False) ->
     return [w for w in results if w]
 
 
-_AWAKE = native.Library(Path(__file__).with_name("_awake.c"), ["-O2", "-pthread"], {
-    "awake_start": (ctypes.c_void_p, [ctypes.c_int, ctypes.c_void_p]),
-    "awake_stop": (None, [ctypes.c_void_p]),
-})
-
-
 class KeepAwake:
     """`with KeepAwake(cpus) as awake:` one idle-priority (SCHED_IDLE) spinning thread per CPU in `cpus`,
     so those CPUs never halt between a loop's periods (see _awake.c). `awake.warnings`: what could not
-    be done (no C compiler, a CPU that does not exist); the service runs without it. `KeepAwake(())`
-    does nothing."""
+    be done (a CPU that does not exist or refuses); the service runs without it. `KeepAwake(())`
+    does nothing. Asking for CPUs without the native module built raises NativeUnavailable."""
 
     def __init__(self, cpus: tuple[int, ...]) -> None:
         self.cpus = tuple(cpus)
         self.warnings: list[str] = []
         self._handles: list[int] = []
-        self._lib = None
 
     def __enter__(self) -> KeepAwake:
         if not self.cpus:
             return self
-        lib = _AWAKE.get()  # built on first use only (it may compile the C file)
-        if lib is None:
-            self.warnings.append(f"keeping CPUs {list(self.cpus)} awake is unavailable ({_AWAKE.error}): "
-                                 "they may idle")
-            return self
-        self._lib = lib
+        awake = native.require("services.runtime._awake", "keep_cpu_awake")
+        self._stop = awake.stop
         for cpu in self.cpus:
-            err = ctypes.c_int(0)
-            handle = lib.awake_start(cpu, ctypes.byref(err))
-            if handle:
-                self._handles.append(handle)
-            else:
-                self.warnings.append(f"keeping CPU {cpu} awake refused ({os.strerror(err.value)}): it may idle")
+            try:
+                self._handles.append(awake.start(cpu))
+            except (OSError, ValueError) as e:
+                self.warnings.append(f"keeping CPU {cpu} awake refused ({getattr(e, 'strerror', None) or e}): "
+                                     "it may idle")
         return self
 
     def __exit__(self, *exc) -> None:
         while self._handles:
-            self._lib.awake_stop(self._handles.pop())
+            self._stop(self._handles.pop())
 
 
 def keep_awake(enabled: bool, cpus: tuple[int, ...]) -> KeepAwake:
