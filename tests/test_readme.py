@@ -45,3 +45,27 @@ def test_the_learning_pipeline_runs_end_to_end_on_a_small_budget(tmp_path):
         assert (Path(m["artifact"]) / "model.safetensors").is_file()
     assert (out / "summary.png").stat().st_size > 10_000
     assert "attempts" in proc.stdout and "test RMSE" in proc.stdout
+
+
+def _zenoh_tool_lines() -> list[tuple[str, str]]:
+    """Every z_put / z_sub command in the README and the docs: (file, line)."""
+    files = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "services").glob("*/README.md"))]
+    return [(f.name, line) for f in files for line in f.read_text().splitlines()
+            if re.search(r"\bz_(put|sub)\s+-", line)]
+
+
+def test_every_documented_zenoh_tool_command_reaches_the_service_it_talks_to():
+    """The one-machine stack has no router and no scouting: a z_put / z_sub must connect (-e) to the
+    service that owns its key, on that service's embedded port, or name a client config (-c)."""
+    from services.runtime.config import EMBEDDED_PORTS
+
+    lines = _zenoh_tool_lines()
+    assert any("fork/latent" in line for _, line in lines)
+    for name, line in lines:
+        if re.search(r"\s-c\s", line):
+            continue
+        endpoint = re.search(r"-e\s+tcp/127\.0\.0\.1:(\d+)", line)
+        assert endpoint, f"{name}: {line.strip()!r} names no endpoint: a default Zenoh client finds nothing"
+        key = re.search(r"-k\s+'?([^\s'`]+)", line).group(1)
+        service = "planner" if key == "fork/latent" else key.removeprefix("curvvae/events/")
+        assert int(endpoint.group(1)) == EMBEDDED_PORTS[service], f"{name}: {line.strip()!r}: {key} is {service}'s"
