@@ -10,8 +10,11 @@ from services.runtime.config import ServiceSettings, setting
 from services.runtime.robot import RobotSettings
 
 from .core import PlannerConfig
-from .ik import IKConfig
-from .timing import TimingConfig
+
+# The planner core's configuration is the one source of every default below that it reads: each such
+# setting takes its default from it (in the setting's units), and `planner_config` gives back exactly
+# `PlannerConfig()` when nothing is set (tests/services/planner/test_config.py).
+CORE = PlannerConfig()
 
 
 def _n(k: int):
@@ -29,25 +32,27 @@ class PlannerSettings(ServiceSettings):
     duration_s: float = setting(6.4, help="duration of the learned motion when a command gives none (it lasts "
                                 "that long where the joint limits allow, else as short as they allow; a command "
                                 "may ask for the fastest outright)", min=0.1, max=600.0)
-    food_xyz_m: tuple[float, ...] = setting((0.5, 0.0, 0.015), help="where the trajectories' origin (impact "
+    food_xyz_m: tuple[float, ...] = setting(CORE.food_xyz_m, help="where the trajectories' origin (impact "
                                             "point, lowest Z) goes in the robot base frame (m): the plate's top "
                                             "under the food", check=_n(3))
-    food_yaw_deg: float = setting(180.0, help="heading of the demonstrations' frame about the base's vertical (deg), "
-                                  "tried first; 180 puts the demonstrator across the plate from the arm, where most "
-                                  "motions fit the wrist. A motion that does not fit is tried at other headings (the "
-                                  "plate is round); the plan report says which one it uses", min=-180.0, max=180.0)
-    approach_height_m: float = setting(0.08, help="come down onto the trajectory's start from this far above it",
-                                       min=0.0, max=0.5)
-    max_position_error_mm: float = setting(1.0, help="IK residual a waypoint may keep (mm)", min=0.01, max=50.0)
-    max_rotation_error_deg: float = setting(1.0, help="IK rotation residual a waypoint may keep (deg)",
-                                            min=0.01, max=30.0)
-    min_limit_margin_rad: float = setting(0.02, help="limited joints stay this far inside their range",
-                                          min=0.0, max=1.0)
-    speed_fraction: float = setting(0.9, help="fraction of each joint's velocity limit the plan may use",
-                                    min=0.05, max=1.0)
-    jerk_rad_s3: float = setting(300.0, help="every joint's jerk limit for the timed trajectory (rad/s³); the "
-                                 "Gen3's documentation gives none: MoveIt's reference limit for a 7-DoF arm of its "
-                                 "size (moveit_resources, panda_moveit_config)", min=1.0, max=100000.0)
+    food_yaw_deg: float = setting(math.degrees(CORE.food_yaw_rad), help="heading of the demonstrations' frame "
+                                  "about the base's vertical (deg), tried first; 180 puts the demonstrator across the "
+                                  "plate from the arm, where most motions fit the wrist. A motion that does not fit is "
+                                  "tried at other headings (the plate is round); the plan report says which one it "
+                                  "uses", min=-180.0, max=180.0)
+    approach_height_m: float = setting(CORE.approach_height_m, help="come down onto the trajectory's start from this "
+                                       "far above it", min=0.0, max=0.5)
+    max_position_error_mm: float = setting(CORE.max_position_error_m * 1e3, help="IK residual a waypoint may keep (mm)",
+                                           min=0.01, max=50.0)
+    max_rotation_error_deg: float = setting(math.degrees(CORE.max_rotation_error_rad),
+                                            help="IK rotation residual a waypoint may keep (deg)", min=0.01, max=30.0)
+    min_limit_margin_rad: float = setting(CORE.min_limit_margin_rad, help="limited joints stay this far inside their "
+                                          "range", min=0.0, max=1.0)
+    speed_fraction: float = setting(CORE.timing.speed_fraction, help="fraction of each joint's velocity limit the "
+                                    "plan may use", min=0.05, max=1.0)
+    jerk_rad_s3: float = setting(CORE.timing.jerk_rad_s3, help="every joint's jerk limit for the timed trajectory "
+                                 "(rad/s³); the Gen3's documentation gives none: MoveIt's reference limit for a 7-DoF "
+                                 "arm of its size (moveit_resources, panda_moveit_config)", min=1.0, max=100000.0)
     busy_policy: Literal["refuse", "preempt"] = setting("refuse", help="a latent that arrives while a trajectory "
                                                         "executes: refuse it (event) or replace the motion")
     allow_out_of_distribution: bool = setting(False, help="execute latents the model server flags as outside "
@@ -58,10 +63,12 @@ class PlannerSettings(ServiceSettings):
                                      min=0.01, max=60.0)
 
     def planner_config(self) -> PlannerConfig:
-        return PlannerConfig(
-            food_xyz_m=tuple(self.food_xyz_m), food_yaw_rad=math.radians(self.food_yaw_deg),
+        """The core's configuration with these settings applied; the rest of it is the core's own."""
+        return dataclasses.replace(
+            CORE, food_xyz_m=tuple(self.food_xyz_m), food_yaw_rad=math.radians(self.food_yaw_deg),
             approach_height_m=self.approach_height_m,
             max_position_error_m=self.max_position_error_mm * 1e-3,
             max_rotation_error_rad=math.radians(self.max_rotation_error_deg),
-            min_limit_margin_rad=self.min_limit_margin_rad, ik=IKConfig(),
-            timing=TimingConfig(speed_fraction=self.speed_fraction, jerk_rad_s3=self.jerk_rad_s3))
+            min_limit_margin_rad=self.min_limit_margin_rad,
+            timing=dataclasses.replace(CORE.timing, speed_fraction=self.speed_fraction,
+                                       jerk_rad_s3=self.jerk_rad_s3))

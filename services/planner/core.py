@@ -44,7 +44,12 @@ REACH_CODES = frozenset(("ik_residual", "joint_limit", "transfer_too_low", "join
 
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
-    food_xyz_m: tuple[float, float, float] = (0.5, 0.0, 0.02)  # where the data frame's origin goes in base
+    # Where the data frame's origin goes in the base frame: the plate's top under the food. The origin is
+    # the learned motion's lowest point, and the demonstrators push the fork through the slice to the plate
+    # (cleaning detects that contact, and puts the lowest point at Z = 0; curvvae/data/synth.py does the
+    # same); the sim's plate (services/sim_robot/config.py) lies on the table at z = 0 and is 0.015 m thick,
+    # its banana slice on top of it. A higher origin would stop the tines inside the slice.
+    food_xyz_m: tuple[float, float, float] = (0.5, 0.0, 0.015)
     # Heading of the data frame about the base's z, tried first: at 180° the demonstrator sits across the
     # plate from the arm, the heading at which the most motions fit the Gen3's wrist (bench/reach.py). The
     # plate is round, so where a motion does not fit at this heading the planner turns the frame about the
