@@ -105,8 +105,14 @@ class RtControllerSettings(ServiceSettings):
                                         "the trajectory and holds (0 = off)", min=0.0, max=10.0)
     state_position_tolerance_rad: float = setting(0.05, help="measured angles this far beyond a joint limit "
                                                   "-> FAULT", min=0.0, max=1.0)
+    # 2 x the 0.8727 rad/s (50 deg/s) that every accepted trajectory keeps to (the URDF's limit, checked at
+    # intake), which is also the Gen3 user guide's hardware maximum of joints 1-4 (100 deg/s): a measured
+    # speed above it is either a bad measurement or a motion no accepted trajectory asks for (a controller
+    # going unstable), so the state is implausible. The wrist's hardware maximum (180 deg/s) is higher, but
+    # no plan moves it faster than 50 deg/s either; one threshold keeps the check simple and strict.
     state_velocity_fault_rad_s: float = setting(2.0 * GEN3_LIMITS.velocity_rad_s[0],
-                                                help="measured joint speed above this -> FAULT", min=0.01, max=100.0)
+                                                help="measured joint speed above this -> FAULT (2 x the "
+                                                "trajectories' 0.8727 rad/s limit)", min=0.01, max=100.0)
 
     # -- reporting
     timing_record_path: Path | None = setting(None, help="write every tick's period, wake latency and compute "

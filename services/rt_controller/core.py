@@ -50,6 +50,7 @@ from curvvae.native import NativeUnavailable
 from curvvae.robot.gen3 import GEN3_LIMITS, JointLimits
 from curvvae_proto.messages import CONTROLLER_MODES
 
+from .config import RtControllerSettings
 from .dynamics import ArmDynamics
 from .fasttick import OK as KERNEL_OK, TickKernel
 from .interpolation import PreparedTrajectory, WaypointFollower
@@ -70,17 +71,23 @@ _AT_END, _AT_ACTUAL, _SAFE = "end", "actual", "safe"
 INFO, WARNING, ERROR = "info", "warning", "error"  # EventLog levels: accept, reject, fault
 
 
+def _service_default(name: str):
+    """The service's default of setting `name` (config.py declares every default once)."""
+    return RtControllerSettings.__dataclass_fields__[name].default
+
+
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
-    """What the state machine needs; built from the service settings (config.py) or directly in tests."""
+    """What the state machine needs; built from the service settings (main.controller_config) or directly in
+    tests. Every default is the service's (config.RtControllerSettings), read from its declaration."""
 
     gains: PidGains
     limits: JointLimits = GEN3_LIMITS
-    period_s: float = 0.002
-    stale_timeout_s: float = 0.010  # no new state for this long (wall-clock) -> FAULT
-    path_tolerance_rad: float = 0.2  # |reference - measured| beyond this while tracking -> HOLD; 0 = off
-    state_position_tolerance_rad: float = 0.05  # measured angles this far beyond a limit -> FAULT
-    state_velocity_fault_rad_s: float = 2.0  # measured speed above this -> FAULT
+    period_s: float = 1.0 / _service_default("rate_hz")
+    stale_timeout_s: float = _service_default("stale_timeout_s")  # no new state for this long (wall-clock) -> FAULT
+    path_tolerance_rad: float = _service_default("path_tolerance_rad")  # |reference - measured| beyond -> HOLD; 0 = off
+    state_position_tolerance_rad: float = _service_default("state_position_tolerance_rad")  # beyond a limit -> FAULT
+    state_velocity_fault_rad_s: float = _service_default("state_velocity_fault_rad_s")  # measured speed above -> FAULT
 
     def __post_init__(self) -> None:
         if self.gains.n_joints != len(self.limits.names):

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from services.runtime.config import ConfigError, load_settings
 from services.rt_controller.config import RtControllerSettings
+from services.rt_controller.core import ControllerConfig
 from services.rt_controller.main import controller_config
 
 
@@ -38,3 +41,12 @@ def test_gains_come_one_per_joint_from_flags_or_environment():
 def test_bad_settings_are_refused_naming_the_setting(argv, words):
     with pytest.raises(ConfigError, match=words.replace("(", r"\(").replace(")", r"\)")):
         load_settings(RtControllerSettings, argv, env={})
+
+
+def test_every_controller_config_default_is_the_services_default():
+    """ControllerConfig's defaults are read from the settings' declaration; this holds them to it."""
+    service = controller_config(load_settings(RtControllerSettings, [], env={}))
+    direct = ControllerConfig(gains=service.gains)
+    for f in dataclasses.fields(ControllerConfig):
+        assert getattr(direct, f.name) == getattr(service, f.name), f.name
+    assert direct.state_velocity_fault_rad_s == pytest.approx(2 * 0.8727)
