@@ -13,12 +13,13 @@ from curvvae import artifact, fork
 from curvvae.fit import fit, latent_stats
 from curvvae.latent_search import (LatentSearchError, SearchConfig, search_tilts, store, stored_tilt_latents,
                                    tilt_key)
+from services.model_server.core import ServiceConfig
 
 DEFAULTS = Path(curvvae.__file__).parent / "default_models"
 TILTS = (30.0, 45.0, 60.0)
 # what each shipped model stores (scripts/make_default_models.sh): the tilts among 30/45/60 that it reaches
 STORED = {"curvvae": TILTS, "betavae": TILTS[:2], "pca": TILTS[:2], "banana-authors": TILTS[:2]}
-OOD_LIMIT = 5.0  # the model server's out-of-distribution limit (Mahalanobis), services/model_server/config.py
+OOD_LIMIT = ServiceConfig().ood_mahalanobis  # the model server's out-of-distribution limit (Mahalanobis)
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from services.runtime.session import StartupError
 
 from .adapter import ModelServerAdapter
 from .config import ModelServerSettings
-from .core import ModelService, ModelStore, ServiceConfig
+from .core import ModelService, ModelStore
 from .metrics import ModelServerMetrics
 
 log = logging.getLogger("curvvae.model_server")
@@ -41,10 +41,7 @@ def _run(argv: Sequence[str] | None) -> int:
     if not store.models:
         problems = "; ".join(f"{k}: {v}" for k, v in first.failed.items()) or "no artifact folders found"
         raise StartupError(f"no model to serve in {settings.models_dir} ({problems})")
-    service = ModelService(store, ServiceConfig(default_model=settings.default_model,
-                                                ood_mahalanobis=settings.ood_mahalanobis,
-                                                ood_prior_mahalanobis=settings.ood_prior_mahalanobis,
-                                                max_latents=settings.max_latents))
+    service = ModelService(store, settings.service_config())
     with Service(settings) as svc:
         metrics = ModelServerMetrics(svc.metrics.registry)
         _report(first, svc.events, metrics)
