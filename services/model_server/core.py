@@ -171,8 +171,8 @@ class ModelStore:
         return report
 
 
-@dataclass
-class ServiceConfig:
+@dataclass(frozen=True)
+class ServiceConfig:  # the defaults of the settings that set it (config.py)
     default_model: str = "curvvae"
     ood_mahalanobis: float = 5.0  # flag latents farther than this from the training latents
     ood_prior_mahalanobis: float = 5.0  # ... from N(0, I), for models whose latent_stats are the prior
