@@ -1,6 +1,6 @@
 """The sim robot's Zenoh side: efforts in, states out, snapshots on request.
 
-  <prefix>/robot/effort    subscriber   RobotEffort -> core.EffortInbox (validated here, in Zenoh's thread)
+  <prefix>/robot/effort    subscriber   RobotEffort -> inbox.EffortInbox (validated here, in Zenoh's thread)
   <prefix>/robot/state     publisher    RobotState from the physics loop (express, real-time priority)
   <prefix>/robot/snapshot  queryable    SnapshotRequest or no payload -> Snapshot / ErrorReply
                                         (the arm as in the last published state, rendered in a child process)
@@ -26,8 +26,9 @@ from curvvae_proto.messages import RobotEffort, RobotState, Snapshot, SnapshotRe
 from services.runtime.events import RejectLimiter, reject_reason
 from services.runtime.session import reply_error, undeclare_all
 
-from .core import EffortInbox, SnapshotRenderer
+from .inbox import EffortInbox
 from .metrics import SimRobotMetrics
+from .snapshot import SnapshotRenderer
 
 log = logging.getLogger(__name__)
 

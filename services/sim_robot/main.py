@@ -22,7 +22,11 @@ from services.runtime import realtime
 
 from .adapter import SimRobotAdapter
 from .config import SimRobotSettings
-from .core import EffortInbox, FreeRunner, LockstepRunner, LoopStats, Recorder, SimArm, SnapshotRenderer
+from .arm import SimArm
+from .inbox import EffortInbox
+from .loops import FreeRunner, LockstepRunner, LoopStats
+from .recording import Recorder
+from .snapshot import SnapshotRenderer
 from .metrics import SimRobotMetrics
 
 log = logging.getLogger("curvvae.sim_robot")

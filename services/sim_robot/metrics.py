@@ -2,7 +2,7 @@
 
 Two kinds: counters the network threads update (efforts received, bad messages,
 snapshots), and the physics loop's own numbers, which the loop keeps as plain
-ints in `core.LoopStats` (no lock inside a step) and a collector reads at
+ints in `loops.LoopStats` (no lock inside a step) and a collector reads at
 scrape time.
 """
 
@@ -17,7 +17,9 @@ from prometheus_client.registry import Collector
 from curvvae.robot.gen3 import JOINT_NAMES
 from services.runtime.metrics import metric_name
 
-from .core import EffortInbox, LoopStats, SimArm
+from .arm import SimArm
+from .inbox import EffortInbox
+from .loops import LoopStats
 
 # Rendering with pybullet's tiny renderer: a few ms (small) to a few hundred ms (1920x1080).
 SNAPSHOT_BUCKETS_S = (2e-3, 5e-3, 10e-3, 25e-3, 50e-3, 100e-3, 250e-3, 500e-3, 1.0, 2.5)

@@ -4,7 +4,7 @@
 
 pybullet holds the GIL for the whole of a render (tens of ms), which would stall
 the sim's real-time physics loop; so the sim renders here instead
-(`core.SnapshotRenderer` starts and talks to this process). Everything but the
+(`snapshot.SnapshotRenderer` starts and talks to this process). Everything but the
 joint angles is static, so a request carries only those and the image size.
 
 Protocol on stdin / stdout, little-endian, no pickle:
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     from curvvae.robot.gen3 import HOME_Q_RAD, ForkMount
 
     from .config import CameraSettings, SceneSettings
-    from .core import SimArm
+    from .arm import SimArm
 
     spec = json.loads(argv[0])
     tuples = lambda d: {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}  # noqa: E731

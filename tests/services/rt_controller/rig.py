@@ -2,7 +2,7 @@
 
 `LockstepRig` drives `loop.ControlLoop.step` (decode, state machine, PID, encode:
 exactly what the service runs) with RobotState bytes built from
-`services.sim_robot.core.SimArm`, and applies the RobotEffort bytes it returns
+`services.sim_robot.arm.SimArm`, and applies the RobotEffort bytes it returns
 for 2 × 1 ms physics steps per 2 ms tick, as the lockstep sim does. No Zenoh,
 no threads: deterministic and faster than real time. The "wall clock" handed to
 the loop is the simulated time unless a test moves it on its own (staleness).
@@ -18,7 +18,7 @@ from curvvae.robot.gen3 import HOME_Q_RAD
 from curvvae_proto.messages import JointTrajectory, RobotEffort
 from services.rt_controller.config import RtControllerSettings
 from services.rt_controller.main import build_loop
-from services.sim_robot.core import SimArm
+from services.sim_robot.arm import SimArm
 
 HOME = np.array(HOME_Q_RAD)
 STEPS_PER_TICK = 2  # 2 × 1 ms physics per 2 ms control tick

@@ -16,7 +16,7 @@ from curvvae.robot.gen3 import GEN3_LIMITS
 from curvvae_proto.messages import RobotEffort
 from services.rt_controller.core import FAULT, HOLD, TRACKING
 from services.rt_controller.inputs import Refusal
-from services.sim_robot.core import SimArm
+from services.sim_robot.arm import SimArm
 
 from .rig import HOME, LockstepRig, desired, sine_trajectory
 

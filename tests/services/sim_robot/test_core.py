@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import io
 import threading
 import time
 
-import matplotlib.image
 import numpy as np
+import PIL.Image
 import pytest
 
 from curvvae.robot.gen3 import GEN3_LIMITS, HOME_Q_RAD
@@ -15,10 +17,13 @@ from curvvae.robot.kinematics import Kinematics
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import RobotEffort, Snapshot
 from curvvae.robot.gen3 import ForkMount
-from services.sim_robot.config import CameraSettings, SceneSettings
-from services.sim_robot.core import (
-    EffortInbox, FreeRunner, LockstepRunner, Recorder, SimArm, SimError, SnapshotRenderer, load_recording, png_bytes,
-)
+from services.sim_robot.config import CameraSettings, SceneSettings, SimRobotSettings
+from services.sim_robot.arm import SimArm, SimError
+from services.sim_robot.images import png_bytes
+from services.sim_robot.inbox import EffortInbox
+from services.sim_robot.loops import FreeRunner, LockstepRunner
+from services.sim_robot.recording import Recorder, load_recording
+from services.sim_robot.snapshot import SnapshotRenderer
 from services.runtime.events import reject_reason
 from tests.services.runtime.helpers import wait_until
 
@@ -140,26 +145,37 @@ def test_same_efforts_give_identical_states(kin):
 # -------------------------------------------------------------------------------------------- images
 
 
+def _decoded(png: bytes) -> np.ndarray:
+    """The PNG decoded by Pillow: (H, W, 3) uint8, and it must be an 8-bit RGB PNG."""
+    with PIL.Image.open(io.BytesIO(png)) as img:
+        assert img.format == "PNG" and img.mode == "RGB"
+        return np.asarray(img)
+
+
 def test_png_bytes_encode_the_pixels_exactly():
     rgb = np.random.default_rng(0).integers(0, 256, size=(5, 7, 3), dtype=np.uint8)
-    back = matplotlib.image.imread(io.BytesIO(png_bytes(rgb)), format="png")
-    assert np.array_equal((back * 255).round().astype(np.uint8), rgb)
-    with pytest.raises(ValueError):
-        png_bytes(rgb.astype(np.float32))
+    assert np.array_equal(_decoded(png_bytes(rgb)), rgb)
+    for bad in (rgb.astype(np.float32), rgb[:, :, :2], rgb[:, :, 0], rgb.tolist()):
+        with pytest.raises(ValueError, match=r"expected an \(H, W, 3\) uint8 image"):
+            png_bytes(bad)
 
 
-def test_snapshot_is_a_valid_png_of_the_requested_size(arm):
+def test_snapshot_is_a_png_of_exactly_the_rendered_pixels_at_the_requested_size(arm):
+    arm.reset(HOME + 0.2)
+    rgb = arm.snapshot_rgb(200, 120)
+    assert rgb.shape == (120, 200, 3) and rgb.dtype == np.uint8
+    assert rgb.std() > 12  # a scene, not a blank frame
     png = arm.snapshot_png(200, 120)
-    img = matplotlib.image.imread(io.BytesIO(png), format="png")
-    assert img.shape == (120, 200, 3)
-    assert img.std() > 0.05  # a scene, not a blank frame
+    assert np.array_equal(_decoded(png), rgb)  # the renderer is deterministic: the same pose, the same pixels
     Snapshot(png=png, width_px=200, height_px=120, stamp_s=0.0, state_seq=0)  # the contract accepts it
-    default = matplotlib.image.imread(io.BytesIO(arm.snapshot_png()), format="png")
-    assert default.shape == (arm.camera.height_px, arm.camera.width_px, 3)
+    assert _decoded(arm.snapshot_png()).shape == (arm.camera.height_px, arm.camera.width_px, 3)
+    for w, h in ((0, 10), (10, 4097)):
+        with pytest.raises(SimError, match="outside 1..4096"):
+            arm.snapshot_png(w, h)
 
 
 def _image(png):
-    return matplotlib.image.imread(io.BytesIO(png), format="png")
+    return _decoded(png).astype(np.float64) / 255.0
 
 
 def test_the_renderer_process_draws_the_pose_it_is_given_and_restarts_when_it_dies():
@@ -194,6 +210,32 @@ def test_rendering_in_the_child_does_not_stall_physics_in_this_process(arm):
             gaps.append(now - last)
             last = now
     assert max(gaps) < 0.05
+
+
+# ---------------------------------------------------------------------------------------------- settings
+
+
+def _defaults(cls) -> dict[str, object]:
+    return {name: p.default for name, p in inspect.signature(cls.__init__).parameters.items()
+            if p.default is not inspect.Parameter.empty}
+
+
+def test_every_default_of_the_core_is_the_service_settings_default():
+    """Tests that build the arm and loops directly run with what the deployed service runs with."""
+    s = SimRobotSettings()
+    expected = {
+        SimArm: {"mount": s.robot.mount(), "physics_hz": s.physics_hz, "scene": s.scene, "camera": s.camera,
+                 "joint_damping_nm_s_rad": s.joint_damping_nm_s_rad, "brake_torque_scale": s.brake_torque_scale},
+        FreeRunner: {"effort_timeout_s": s.effort_timeout_s, "spin_s": s.spin_us * 1e-6},
+        LockstepRunner: {"republish_s": s.republish_s},
+        SnapshotRenderer: {},
+    }
+    settings_fields = {f.name for f in dataclasses.fields(SimRobotSettings)} | {"mount", "spin_s"}
+    for cls, want in expected.items():
+        got = _defaults(cls)
+        # a new core argument named like a setting must be listed above, so it cannot drift unseen
+        assert {k for k in got if k in settings_fields} == set(want), cls.__name__
+        assert {k: got[k] for k in want} == want, cls.__name__
 
 
 # --------------------------------------------------------------------------------------------- recording

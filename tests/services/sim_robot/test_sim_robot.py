@@ -30,7 +30,7 @@ from curvvae.robot.kinematics import Kinematics
 from curvvae_proto.keys import KEYS
 from curvvae_proto.messages import ErrorReply, Event, RobotEffort, RobotState, Snapshot, SnapshotRequest
 from services.runtime.session import open_session
-from services.sim_robot.core import load_recording
+from services.sim_robot.recording import load_recording
 from tests.services.runtime.helpers import free_port, isolated_flags, isolated_settings, spawn, wait_until
 
 HOME = np.array(HOME_Q_RAD)
