@@ -1,4 +1,4 @@
-"""The `curvvae` command: data, train, evaluate, and the end-to-end pipeline.
+"""The library's commands of the `curvvae` command line: data, train, evaluate, the pipeline, figures and analyses.
 
   curvvae data synth OUT_DIR [--subjects 12 --seed N]
   curvvae data clean RAW_DIR -o clean.npz
@@ -21,6 +21,10 @@ Every command accepts --json and then prints a one-line JSON summary last.
 Bad input exits 2 with `error: <what was wrong>` on stderr and no traceback;
 nothing is written unless the whole step succeeded. `latent-search` exits 1
 when a target tilt cannot be reached (the others are still reported).
+
+The `curvvae` program is composed in services/system/cli.py, which registers
+these commands (`add_library_commands`) beside the robot system's; the library
+never imports the services.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ import sys
 import time
 from pathlib import Path
 
-from curvvae import __version__, artifact
+from curvvae import artifact
 from curvvae.artifact import ArtifactError
 from curvvae.data.cli import add_data_commands
 from curvvae.data.demos import DataError, DemoSet
@@ -78,10 +82,8 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
                    help="fused C training kernels (auto: when a C compiler is available)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="curvvae", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--version", action="version", version=f"curvvae {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
+def add_library_commands(sub) -> None:
+    """Register the library's commands on the `curvvae` parser's subcommands (`sub`)."""
     add_data_commands(sub)
 
     tr = sub.add_parser("train", help="train a CurvVAE, beta-VAE or PCA model into an artifact folder")
@@ -99,18 +101,6 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=run_evaluate)
 
-    q = sub.add_parser("query", help="ask the running model server for the trajectory of one latent")
-    q.add_argument("latent", type=float, nargs="+", help="latent values, e.g. 0 -1.2 0.1")
-    q.add_argument("--model", default="curvvae", help="served model name (default curvvae)")
-    q.add_argument("--waypoints", type=int, default=64)
-    q.add_argument("--duration", type=float, default=6.4, help="seconds (default 6.4)")
-    q.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint of the server or a router, e.g. tcp/127.0.0.1:7451 "
-                        "(default: the embedded one-machine mesh)")
-    q.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the answer")
-    q.add_argument("--json", action="store_true")
-    q.set_defaults(func=run_query)
-
     pl = sub.add_parser("pipeline", help="synthesise -> clean -> train curvvae, betavae, pca -> evaluate")
     pl.add_argument("--out", type=Path, default=Path("runs/pipeline"))
     pl.add_argument("--subjects", type=int, default=12)
@@ -123,11 +113,6 @@ def build_parser() -> argparse.ArgumentParser:
     _add_latent_commands(sub)
     add_sweep_command(sub)
     _add_import_commands(sub)
-
-    from services.system.cli import add_system_commands  # up, send, demo: the robot system
-
-    add_system_commands(sub)
-    return parser
 
 
 def _add_latent_commands(sub) -> None:
@@ -266,69 +251,8 @@ def run_evaluate(args) -> int:
     return 0
 
 
-def run_query(args) -> int:
-    """`curvvae query 0 -1.2 0.1`: a summary of the served trajectory, or the server's error."""
-    import numpy as np
-
-    from curvvae_proto.codec import ProtoError
-    from curvvae_proto.keys import KEYS
-    from curvvae_proto.messages import ErrorReply, TrajectoryReply, TrajectoryRequest
-    from services.model_server.core import start_tilt_deg
-    from services.runtime.config import ServiceSettings, ZenohSettings
-    from services.runtime.session import StartupError, open_session
-
-    try:
-        key = KEYS.model_trajectory(args.model)
-        request = TrajectoryRequest(latents=np.asarray([args.latent], dtype=np.float64), model=args.model,
-                                    n_waypoints=args.waypoints, duration_s=args.duration)
-    except ProtoError as e:
-        return _error(e)
-    zenoh_settings = (ZenohSettings(mode="peer", connect=tuple(args.connect), embedded_mesh=False)
-                      if args.connect else ZenohSettings())
-    settings = ServiceSettings(name="query", zenoh=zenoh_settings)
-    reply = None
-    try:
-        with open_session(settings) as session:
-            deadline = time.monotonic() + args.timeout
-            while reply is None and time.monotonic() < deadline:  # peers may still be connecting
-                for r in session.get(key, payload=request.encode(), timeout=max(0.1, deadline - time.monotonic())):
-                    reply = r
-                    break
-                if reply is None:
-                    time.sleep(0.1)
-    except StartupError as e:
-        return _error(e)
-    if reply is None:
-        return _error(f"no model server answered on {key} within {args.timeout:g} s")
-    if reply.ok is None:
-        try:
-            err = ErrorReply.decode(reply.err.payload.to_bytes())
-            return _error(f"model server refused the query ({err.code}): {err.message}")
-        except ProtoError:
-            return _error(f"model server refused the query: {reply.err.payload.to_bytes()[:200]!r}")
-    traj = TrajectoryReply.decode(reply.ok.payload.to_bytes())
-    poses = traj.poses[0]
-    pos_mm = poses[:, :3] * 1000
-    length = float(np.linalg.norm(np.diff(pos_mm, axis=0), axis=1).sum())
-    tilt = start_tilt_deg(poses)
-    print(f"model {traj.model}: {len(traj.t_s)} waypoints over {traj.t_s[-1]:.2f} s")
-    print(f"  start  xyz {pos_mm[0].round(1).tolist()} mm, quat (w,x,y,z) {poses[0, 3:7].round(3).tolist()}")
-    print(f"  end    xyz {pos_mm[-1].round(1).tolist()} mm, quat (w,x,y,z) {poses[-1, 3:7].round(3).tolist()}")
-    print(f"  path length {length:.1f} mm, start tilt {tilt:.1f} deg off vertical, "
-          f"Mahalanobis distance {traj.latent_mahalanobis[0]:.2f} (to the model's training latents, or to "
-          "N(0, I) where its latent_stats are the prior)")
-    if traj.flags[0]:
-        print(f"  warning: {', '.join(traj.flags[0])}")
-    if args.json:
-        print(json.dumps({"model": traj.model, "waypoints": len(traj.t_s), "duration_s": float(traj.t_s[-1]),
-                          "start": poses[0].tolist(), "end": poses[-1].tolist(), "path_length_mm": length,
-                          "start_tilt_deg": tilt, "mahalanobis": float(traj.latent_mahalanobis[0]),
-                          "flags": traj.flags[0]}))
-    return 0
-
-
 def run_pipeline(args) -> int:
-    """The README's main job until the robot services exist."""
+    """Synthesise, clean, train the three families and evaluate them: the library's work end to end."""
     from curvvae.data.clean import CleaningConfig, clean_dataset
     from curvvae.data.synth import synthesize
 
@@ -585,17 +509,3 @@ def run_import_authors(args) -> int:
                           "published_sha256": result.published_sha256, "matches_published": result.matches_published,
                           "warnings": result.warnings}))
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

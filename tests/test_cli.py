@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from curvvae.cli import main
+from services.system.cli import main
 from curvvae.data.demos import FORK_POSE_KINDS
 
 TINY = ["--hidden", "32", "--batches", "50", "--batch-size", "32", "--quiet"]

@@ -10,7 +10,7 @@ import json
 
 import pytest
 
-from curvvae.cli import main
+from services.system.cli import main
 from curvvae.sweep import CSV_NAME, FIGURE_NAME, SUMMARY_NAME
 from curvvae.sweep_cli import _config, add_sweep_command
 

@@ -1,20 +1,28 @@
-"""The system commands of the `curvvae` CLI: up, send, demo.
+"""The `curvvae` command line: the library's commands (curvvae/cli.py) and the robot system's.
 
     curvvae up                      # all four services on this machine, until Ctrl-C
     curvvae send 0 -1.2 0.1 --wait  # what z_put would send, then follow the execution
     curvvae demo                    # the README's main job: the CurvVAE's 30/45/60 degree latents end to end
     curvvae demo --model banana-authors    # the authors' model of the real demonstrations: its stored tilts
+    curvvae query 0 -1.2 0.1        # the model server's trajectory for one latent, summarised
 
-Registered by curvvae/cli.py; nothing here runs at import time.
+`main` is the `curvvae` console script (pyproject.toml): the one place where the command line is
+composed. The library registers its own commands (`curvvae.cli.add_library_commands`) and never
+imports the services; nothing here runs at import time.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import time
 from pathlib import Path
+
+from curvvae import __version__
+from curvvae.cli import add_library_commands
+from services.planner.config import PlannerSettings
 
 EXIT_USAGE = 2
 
@@ -56,6 +64,21 @@ def add_system_commands(sub) -> None:
     demo.add_argument("--json", action="store_true")
     demo.set_defaults(func=run_demo)
 
+    planner = PlannerSettings()  # a query asks what the planner would
+    q = sub.add_parser("query", help="ask the running model server for the trajectory of one latent")
+    q.add_argument("latent", type=float, nargs="+", help="latent values, e.g. 0 -1.2 0.1")
+    q.add_argument("--model", default=planner.model, help=f"served model name (default {planner.model})")
+    q.add_argument("--waypoints", type=int, default=planner.n_waypoints,
+                   help=f"waypoints (default {planner.n_waypoints}, the planner's)")
+    q.add_argument("--duration", type=float, default=planner.duration_s,
+                   help=f"seconds (default {planner.duration_s:g}, the planner's)")
+    q.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint of the server or a router, e.g. tcp/127.0.0.1:7451 "
+                        "(default: the embedded one-machine mesh)")
+    q.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the answer")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=run_query)
+
 
 def run_demo(args) -> int:
     from .demo import run_demo as run
@@ -63,7 +86,7 @@ def run_demo(args) -> int:
     return run(args)
 
 
-def _error(message: str) -> int:
+def _error(message: object) -> int:
     print(f"error: {message}", file=sys.stderr)
     return EXIT_USAGE
 
@@ -140,6 +163,67 @@ def run_send(args) -> int:
     return 1
 
 
+def run_query(args) -> int:
+    """`curvvae query 0 -1.2 0.1`: a summary of the served trajectory, or the server's error."""
+    import numpy as np
+
+    from curvvae_proto.codec import ProtoError
+    from curvvae_proto.keys import KEYS
+    from curvvae_proto.messages import ErrorReply, TrajectoryReply, TrajectoryRequest
+    from services.model_server.core import start_tilt_deg
+    from services.runtime.config import ServiceSettings, ZenohSettings
+    from services.runtime.session import StartupError, open_session
+
+    try:
+        key = KEYS.model_trajectory(args.model)
+        request = TrajectoryRequest(latents=np.asarray([args.latent], dtype=np.float64), model=args.model,
+                                    n_waypoints=args.waypoints, duration_s=args.duration)
+    except ProtoError as e:
+        return _error(e)
+    zenoh_settings = (ZenohSettings(mode="peer", connect=tuple(args.connect), embedded_mesh=False)
+                      if args.connect else ZenohSettings())
+    settings = ServiceSettings(name="query", zenoh=zenoh_settings)
+    reply = None
+    try:
+        with open_session(settings) as session:
+            deadline = time.monotonic() + args.timeout
+            while reply is None and time.monotonic() < deadline:  # peers may still be connecting
+                for r in session.get(key, payload=request.encode(), timeout=max(0.1, deadline - time.monotonic())):
+                    reply = r
+                    break
+                if reply is None:
+                    time.sleep(0.1)
+    except StartupError as e:
+        return _error(e)
+    if reply is None:
+        return _error(f"no model server answered on {key} within {args.timeout:g} s")
+    if reply.ok is None:
+        try:
+            err = ErrorReply.decode(reply.err.payload.to_bytes())
+            return _error(f"model server refused the query ({err.code}): {err.message}")
+        except ProtoError:
+            return _error(f"model server refused the query: {reply.err.payload.to_bytes()[:200]!r}")
+    traj = TrajectoryReply.decode(reply.ok.payload.to_bytes())
+    poses = traj.poses[0]
+    pos_mm = poses[:, :3] * 1000
+    length = float(np.linalg.norm(np.diff(pos_mm, axis=0), axis=1).sum())
+    tilt = start_tilt_deg(poses)
+    print(f"model {traj.model}: {len(traj.t_s)} waypoints over {traj.t_s[-1]:.2f} s")
+    print(f"  start  xyz {pos_mm[0].round(1).tolist()} mm, quat (w,x,y,z) {poses[0, 3:7].round(3).tolist()}")
+    print(f"  end    xyz {pos_mm[-1].round(1).tolist()} mm, quat (w,x,y,z) {poses[-1, 3:7].round(3).tolist()}")
+    print(f"  path length {length:.1f} mm, start tilt {tilt:.1f} deg off vertical, "
+          f"Mahalanobis distance {traj.latent_mahalanobis[0]:.2f} (to the model's training latents, or to "
+          "N(0, I) where its latent_stats are the prior)")
+    if traj.flags[0]:
+        print(f"  warning: {', '.join(traj.flags[0])}")
+    if args.json:
+        print(json.dumps({"model": traj.model, "waypoints": len(traj.t_s), "duration_s": float(traj.t_s[-1]),
+                          "start": poses[0].tolist(), "end": poses[-1].tolist(), "path_length_mm": length,
+                          "start_tilt_deg": tilt, "mahalanobis": float(traj.latent_mahalanobis[0]),
+                          "flags": traj.flags[0]}))
+    return 0
+
+
 def _wait_for_planner(session, stack, timeout_s: float) -> bool:
     """Peers connect in the background: give the mesh a moment to see the planner before putting."""
     key = stack.keys.alive("planner")
@@ -152,11 +236,25 @@ def _wait_for_planner(session, stack, timeout_s: float) -> bool:
     return False
 
 
-def main(argv=None) -> int:  # for `python -m services.system.cli`
-    parser = argparse.ArgumentParser(prog="curvvae")
-    add_system_commands(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="curvvae", description="CurvVAE: learn fork strategies from human "
+                                     "demonstrations (data, train, evaluate, figures) and execute them on the "
+                                     "simulated Gen3 (up, send, demo, query).")
+    parser.add_argument("--version", action="version", version=f"curvvae {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_library_commands(sub)
+    add_system_commands(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The `curvvae` console script (also `python -m services.system.cli`)."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

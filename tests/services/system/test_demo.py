@@ -20,7 +20,7 @@ from services.system.demo import GOALS
 def test_curvvae_demo_executes_the_models_stored_strategies_within_the_figures(tmp_path, model, tilts):
     out = tmp_path / "demo"
     args = [] if model == "curvvae" else ["--model", model]  # the README's main job runs the default
-    proc = subprocess.run([sys.executable, "-m", "curvvae.cli", "demo", "--out", str(out), "--json", *args],
+    proc = subprocess.run([sys.executable, "-m", "services.system.cli", "demo", "--out", str(out), "--json", *args],
                           capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])

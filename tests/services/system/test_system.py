@@ -145,7 +145,7 @@ def _oversized_model(models_dir: Path) -> None:
 def test_a_good_latent_sent_with_curvvae_send_executes(stack):
     st, session, watcher = stack
     q_before = watcher.q.copy()
-    proc = subprocess.run([sys.executable, "-m", "curvvae.cli", "send", "0.315", "-0.013", "-0.442", "--wait",
+    proc = subprocess.run([sys.executable, "-m", "services.system.cli", "send", "0.315", "-0.013", "-0.442", "--wait",
                            "--port-offset", str(st.port_offset), "--timeout", "90"],
                           capture_output=True, text=True, timeout=150)
     assert proc.returncode == 0, proc.stdout + proc.stderr

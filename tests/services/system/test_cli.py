@@ -1,0 +1,99 @@
+"""The `curvvae` command line, composed in services/system/cli.py: the library's commands beside the system's;
+every command the docs show parses; `curvvae query` asks a real model server."""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import re
+import shlex
+import shutil
+from pathlib import Path
+
+import pytest
+
+import curvvae
+from curvvae.cli import add_library_commands
+from services.system.cli import add_system_commands, build_parser, main
+from tests.services.runtime.helpers import REPO, free_port, isolated_flags, spawn
+
+DOCS = ["README.md", *sorted(glob.glob("docs/*.md", root_dir=REPO)), *sorted(glob.glob("services/*/README.md",
+                                                                                         root_dir=REPO))]
+
+
+def _commands(register) -> set[str]:
+    sub = argparse.ArgumentParser().add_subparsers()
+    register(sub)
+    return set(sub.choices)
+
+
+def test_the_command_line_has_the_librarys_commands_and_the_systems():
+    library, system = _commands(add_library_commands), _commands(add_system_commands)
+    assert {"data", "train", "evaluate", "pipeline", "plot", "analyse", "latent-search", "sweep", "import"} == library
+    assert {"up", "send", "demo", "query"} == system
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    assert set(sub.choices) == library | system
+
+
+# `curvvae` where a shell runs it: at the line's start, after && ; do time, or in "(or: curvvae ...)"
+PROGRAM = re.compile(r"(?:^\s*|&&\s*|;\s*|\bdo\s+|\btime\s+(?:-v\s+)?|\(or:\s*)(?:\S*/)?curvvae ([^#;)]*)")
+
+
+def _documented() -> list[tuple[str, str]]:
+    """(where, argv after `curvvae`) of every `curvvae ...` line in the docs' code blocks."""
+    out = []
+    for doc in DOCS:
+        fenced, lines = False, (REPO / doc).read_text().splitlines()
+        for n, line in enumerate(lines, 1):
+            if line.lstrip().startswith("```"):
+                fenced = not fenced
+                continue
+            while line.endswith("\\") and n < len(lines):  # a command continued on the next line
+                line, n = line[:-1] + lines[n], n + 1
+            m = PROGRAM.search(line) if fenced else None
+            if m:
+                out.append((f"{doc}:{n}", m.group(1).replace("$m", "curvvae")))
+    return out
+
+
+def test_the_docs_show_commands():
+    assert len(_documented()) > 30
+
+
+@pytest.mark.parametrize("where, command", _documented(), ids=lambda v: v if ":" in v else "")
+def test_every_documented_command_parses(where, command, capsys):
+    words = shlex.split(command)
+    try:
+        build_parser().parse_args(words)
+    except SystemExit:
+        pytest.fail(f"{where}: `curvvae {command}` does not parse: {capsys.readouterr().err.strip()}")
+
+
+def test_query_asks_the_model_server_and_summarises_its_trajectory(tmp_path, capsys):
+    shutil.copytree(Path(curvvae.__file__).parent / "default_models" / "curvvae", tmp_path / "curvvae")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = spawn("services.model_server.main", *isolated_flags(listen=[endpoint]), "--models-dir", str(tmp_path))
+    try:
+        code = main(["query", "0", "-1.2", "0.1", "--connect", endpoint, "--timeout", "60", "--json"])
+    finally:
+        server.kill()
+        server.wait(timeout=10)
+    out = capsys.readouterr().out
+    assert code == 0, out
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["model"] == "curvvae" and summary["waypoints"] == 64 and summary["duration_s"] == pytest.approx(6.4)
+    assert 0 < summary["start_tilt_deg"] < 90 and summary["path_length_mm"] > 10
+    assert "start tilt" in out and "path length" in out
+
+
+def test_query_without_a_server_says_so(capsys):
+    code = main(["query", "0", "0", "0", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no model server answered on curvvae/model/curvvae/trajectory within 0.5 s" in err
+
+
+def test_query_refuses_a_bad_request_before_asking(capsys):
+    code = main(["query", "0", "0", "0", "--waypoints", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error: ") and "n_waypoints" in err
