@@ -12,6 +12,7 @@ import pytest
 from services.planner.config import PlannerSettings
 from services.planner.core import PlannerConfig
 from services.runtime.config import ServiceSettings, load_settings
+from services.sim_robot.config import SimRobotSettings
 from tests.services.defaults import differences
 
 PLANNER = Path(__file__).resolve().parents[3] / "services" / "planner"
@@ -29,8 +30,11 @@ def test_a_setting_that_drifts_from_the_core_is_found():
         "food_xyz_m", "timing.jerk_rad_s3"]
 
 
-def test_the_food_lies_on_the_plate_top():
-    assert PlannerSettings().food_xyz_m == PlannerConfig().food_xyz_m == (0.5, 0.0, 0.015)
+def test_the_learned_motions_lowest_point_goes_to_the_sim_plates_top_under_the_slice():
+    scene = SimRobotSettings().scene
+    x, y, z = PlannerConfig().food_xyz_m
+    assert (x, y) == scene.banana_xyz_m[:2] == scene.plate_xyz_m[:2]
+    assert z == pytest.approx(scene.plate_xyz_m[2] + scene.plate_height_m) == scene.banana_xyz_m[2]
 
 
 def _other(value, tp):
