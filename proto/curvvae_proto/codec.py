@@ -1,20 +1,26 @@
-"""The codec: one table-driven way to validate, encode and decode every message.
+"""The codec: every message validated, encoded and decoded from its one declaration.
 
-A message is a frozen dataclass whose fields each carry a *kind* (``Str``,
-``Int``, ``Float``, ``Floats``, ``ListOf``, ``Json``, ``Record``, ``Bytes``).  The kind
-says how the value is checked and normalised, how it looks on the wire and
-how it is read back.  Construction and decoding run the same checks, so a
-message object that exists is a valid message.
+A message is a frozen dataclass whose fields each carry a *kind* (``Str``, ``Int``, ``Float``,
+``Bool``, ``Floats``, ``ListOf``, ``Json``, ``Record``, ``Bytes``).  From the declaration,
+``@message`` derives the message's wire schema, a msgspec Struct: field names and order, each
+field's msgpack type and the limits msgspec checks in C (string lengths, patterns and choices,
+integer ranges, list lengths, typed-array maps, unknown and missing fields).  What a msgpack
+type cannot say the kind checks on the decoded values, once, in Python (``Kind.from_wire``):
+finite floats and their ranges, array shapes bound across fields, increasing times, unit
+vectors, JSON trees, the message's cross-field rules.
 
-Wire form: one msgpack map, ``schema_version`` first, then the fields in
-declaration order (deterministic bytes, see proto/README.md).  Float arrays
-are either plain msgpack float lists (small vectors) or a typed binary map
-``{"dtype": "<f4"|"<f8", "shape": [...], "data": <bin>}`` read with
-``numpy.frombuffer``.
+Construction and decoding run the same checks: ``Message(...)`` turns each value into its wire
+form (``Kind.to_wire``), validates that with ``msgspec.convert`` against the same schema and
+finishes with the same ``from_wire`` step as ``decode``.  So a message object that exists is a
+valid message, and both name a problem the same way.
 
-This module must never unpickle, evaluate or import anything named by a
-payload, accept msgpack extension types, or let any exception other than
-``ProtoError`` out of ``decode``.
+Wire form: one msgpack map, ``schema_version`` first, then the fields in declaration order
+(deterministic bytes, see proto/README.md).  Float arrays are plain msgpack float lists (small
+vectors) or a typed binary map ``{"dtype": "<f4"|"<f8", "shape": [...], "data": <bin>}`` read
+with ``numpy.frombuffer``.
+
+This module must never unpickle, evaluate or import anything named by a payload, accept
+msgpack extension types, or let any exception other than ``ProtoError`` out of ``decode``.
 """
 
 from __future__ import annotations
@@ -26,10 +32,12 @@ import math
 import re
 import reprlib
 from collections.abc import Mapping, Sequence
-from typing import Any, ClassVar, Self
+from typing import Annotated, Any, ClassVar, Literal, Self, Union
 
 import msgpack
+import msgspec
 import numpy as np
+from msgspec import UNSET, Meta, UnsetType
 
 __all__ = [
     "ProtoError", "Kind", "Str", "Int", "Float", "Bool", "Floats", "ListOf", "Json", "Record", "Bytes",
@@ -71,8 +79,48 @@ def _index(idx: Sequence[int]) -> str:
     return "".join(f"[{int(i)}]" for i in idx)
 
 
-# msgpack integers span int64 and uint64; anything outside cannot be encoded.
+# msgpack integers span int64 and uint64; msgspec checks bounds that fit int64, the kind the rest
 _INT_MIN, _INT_MAX = -(2**63), 2**64 - 1
+_I64_MIN, _I64_MAX = -(2**63), 2**63 - 1
+
+# msgspec's validation messages end in " - at `$.field[0]`" (or "`key` in `$.field`" for a map key)
+_AT = re.compile(r" - at `(key` in `)?\$(.*)`$")
+_MISSING = re.compile(r"^Object missing required field `(.*)`$")
+_UNKNOWN = re.compile(r"^Object contains unknown field `(.*)`$")
+_FIELD_PATH = re.compile(r"\.([A-Za-z_][A-Za-z0-9_]*)(.*)$")
+
+
+def _schema_problem(e: msgspec.ValidationError) -> tuple[str, str]:
+    """msgspec's message -> (problem in this codec's words, path such as '.latents.shape[0]')."""
+    text = str(e)
+    m = _AT.search(text)
+    path = ""
+    if m:
+        text, path = text[:m.start()], m.group(2)
+        if m.group(1):
+            text = f"{text} (a map key)"
+    if mm := _MISSING.match(text):
+        text = f"missing field(s) {mm.group(1)!r}"
+    elif mm := _UNKNOWN.match(text):
+        text = f"unknown field(s) {mm.group(1)!r}"
+    else:
+        text = text[:1].lower() + text[1:]
+        for word, plain in _WORDS.items():
+            text = text.replace(word, plain)
+    return text, path
+
+
+def _enum_words(problem: str, choices: Sequence[str] | None) -> str:
+    """msgspec's 'invalid enum value' (a Literal) says what the value may be, where that is known."""
+    if choices and problem.startswith("invalid enum value "):
+        return f"expected one of {', '.join(map(repr, choices))}, got {problem[19:]}"
+    return problem
+
+
+# msgspec's type names in the contract's words (proto/README.md)
+_WORDS = {"`object`": "a map", "`array`": "an array", "`float | null`": "a number or nil", "`float`": "a number",
+          "`int`": "an integer", "`str`": "a string", "`bytes`": "bytes (msgpack bin)", "`bool`": "a bool",
+          "`None`": "nil", "`null`": "nil", "`ext`": "a msgpack extension type"}
 
 
 # ---------------------------------------------------------------------------
@@ -110,71 +158,92 @@ class _Dims:
 
 
 class Kind:
-    """How one field is checked (``check``), written (``to_wire``) and read (``from_wire``)."""
+    """One field's rules: its wire schema (``wire_type``), the Python value's wire form (``to_wire``),
+    the checks msgpack types cannot say (``from_wire``), and its JSON meaning (golden vectors)."""
 
-    def check(self, value: Any, dims: _Dims) -> Any:
-        """Validate and normalise a Python-side value; raise _Invalid."""
+    # False where the schema says everything and ``from_wire`` returns its input (the decoder skips it)
+    residual: ClassVar[bool] = True
+
+    def wire_type(self) -> Any:
+        """The msgspec annotation of this field on the wire, limits included."""
         raise NotImplementedError
 
-    def from_wire(self, raw: Any) -> Any:
-        """Turn a decoded msgpack value into something ``check`` accepts (structure only)."""
+    def to_wire(self, value: Any) -> Any:
+        """A Python-side value (a constructor's argument or a message's own) -> its wire form; raise _Invalid
+        for what has none. The result is checked against ``wire_type`` (msgspec) before ``from_wire``."""
+        return value
+
+    def from_wire(self, raw: Any, dims: _Dims) -> Any:
+        """A wire value that passed ``wire_type`` -> the message's value; raise _Invalid."""
         return raw
 
-    def to_wire(self, value: Any) -> Any:
-        return value
+    # None: a message's own value of this kind is its wire form (``encode`` writes it as it is); else
+    # a function of the value, for kinds whose Python side differs from the wire (float arrays)
+    encode_value: Any = None
 
     def to_meaning(self, value: Any) -> Any:
         """JSON-compatible view used by golden vectors and ``Message.to_dict``."""
         return self.to_wire(value)
 
     def from_meaning(self, value: Any) -> Any:
-        """The inverse of ``to_meaning``, for ``Message.from_dict`` (structure only; ``check`` follows)."""
+        """The inverse of ``to_meaning``, for ``Message.from_dict`` (construction checks it)."""
         return value
 
 
+def _anchored(pattern: str, allow_empty: bool) -> str:
+    # msgspec searches; the contract means the whole string (empty allowed where min_len is 0)
+    return rf"\A(?:{pattern}){'?' if allow_empty else ''}\Z"
+
+
 class Str(Kind):
+    residual = False
+
     def __init__(self, max_len: int = 256, *, min_len: int = 0, pattern: str | None = None,
                  choices: Sequence[str] | None = None) -> None:
         self.min_len, self.max_len = min_len, max_len
         self.pattern = re.compile(pattern) if pattern else None
         self.choices = tuple(choices) if choices else None
 
-    def check(self, value: Any, dims: _Dims) -> str:
-        if type(value) is not str:
-            raise _Invalid(f"expected a string, got {_got(value)}")
+    def wire_type(self) -> Any:
         if self.choices is not None:
-            if value not in self.choices:
-                raise _Invalid(f"expected one of {', '.join(map(repr, self.choices))}, got {_got(value)}")
-            return value
-        if not self.min_len <= len(value) <= self.max_len:
-            raise _Invalid(f"expected {self.min_len}..{self.max_len} characters, got {len(value)}")
-        # empty is always allowed when min_len is 0 (e.g. model "" = the default model)
-        if self.pattern is not None and value and self.pattern.fullmatch(value) is None:
-            raise _Invalid(f"expected a string matching {self.pattern.pattern}, got {_got(value)}")
-        return value
+            return Literal[self.choices]
+        meta = {"max_length": self.max_len}
+        if self.min_len:
+            meta["min_length"] = self.min_len
+        if self.pattern is not None:
+            # empty is always allowed when min_len is 0 (e.g. model "" = the default model)
+            meta["pattern"] = _anchored(self.pattern.pattern, self.min_len == 0)
+        return Annotated[str, Meta(**meta)]
 
 
 class Int(Kind):
     def __init__(self, lo: int = _INT_MIN, hi: int = _INT_MAX) -> None:
         self.lo, self.hi = lo, hi
+        # msgspec checks bounds within int64; a bound beyond (uint64's top) is checked here
+        self.residual = not (_I64_MIN <= lo and hi <= _I64_MAX)
 
-    def check(self, value: Any, dims: _Dims) -> int:
-        # bool is an int subclass in Python but never a count on the wire
-        if type(value) is not int:
-            if isinstance(value, np.integer):
-                value = int(value)
-            else:
-                raise _Invalid(f"expected an integer, got {_got(value)}")
-        if not self.lo <= value <= self.hi:
-            raise _Invalid(f"expected an integer in {self.lo}..{self.hi}, got {value}")
-        return value
+    def wire_type(self) -> Any:
+        meta = {}
+        if _I64_MIN <= self.lo <= _I64_MAX:
+            meta["ge"] = self.lo
+        if _I64_MIN <= self.hi <= _I64_MAX:
+            meta["le"] = self.hi
+        return Annotated[int, Meta(**meta)] if meta else int
+
+    def to_wire(self, value: Any) -> Any:
+        return int(value) if isinstance(value, np.integer) else value
+
+    def from_wire(self, raw: int, dims: _Dims) -> int:
+        if not self.lo <= raw <= self.hi:
+            raise _Invalid(f"expected an integer in {self.lo}..{self.hi}, got {raw}")
+        return raw
 
 
 class Bool(Kind):
-    def check(self, value: Any, dims: _Dims) -> bool:
-        if type(value) is not bool:
-            raise _Invalid(f"expected a bool, got {_got(value)}")
-        return value
+    residual = False
+
+    def wire_type(self) -> Any:
+        return bool
 
 
 def _range_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
@@ -183,34 +252,45 @@ def _range_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
 
 
 class Float(Kind):
-    """A finite float in [lo, hi] (or (lo, hi] with lo_open); ``optional`` allows None (msgpack nil)."""
+    """A finite float in [lo, hi] (or (lo, hi] with lo_open); ``optional`` allows None (msgpack nil).
+
+    msgpack ints are accepted (another encoder may write 6 for 6.0) and become floats; bools are not numbers.
+    """
 
     def __init__(self, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
                  optional: bool = False) -> None:
         self.lo, self.hi, self.lo_open, self.optional = lo, hi, lo_open, optional
+        self._lo = -math.inf if lo is None else lo
+        self._hi = math.inf if hi is None else hi
 
-    def check(self, value: Any, dims: _Dims) -> float | None:
-        if value is None and self.optional:
-            return None
-        if type(value) is not float:
-            # ints are accepted (another encoder may write 6 for 6.0); bools are not numbers here
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-                raise _Invalid(f"expected a number, got {_got(value)}")
-            try:
-                value = float(value)
-            except OverflowError:
-                raise _Invalid(f"expected a finite number, got {_got(value)}") from None
-        if not math.isfinite(value):
-            raise _Invalid(f"expected a finite number, got {value!r}")
-        lo, hi = self.lo, self.hi
-        if (lo is not None and (value <= lo if self.lo_open else value < lo)) or (hi is not None and value > hi):
-            raise _Invalid(f"expected a number in {_range_text(lo, hi, self.lo_open)}, got {value!r}")
-        return value
+    def wire_type(self) -> Any:
+        return Union[float, None] if self.optional else float
+
+    def to_wire(self, value: Any) -> Any:
+        if isinstance(value, np.floating):
+            return float(value)
+        return int(value) if isinstance(value, np.integer) else value
+
+    def from_wire(self, raw: float | None, dims: _Dims) -> float | None:
+        # one chained comparison accepts the common case (nan fails it, inf fails the finite test)
+        if raw is None or ((self._lo < raw if self.lo_open else self._lo <= raw) and raw <= self._hi
+                           and raw - raw == 0.0):
+            return raw
+        if not math.isfinite(raw):
+            raise _Invalid(f"expected a finite number, got {raw!r}")
+        raise _Invalid(f"expected a number in {_range_text(self.lo, self.hi, self.lo_open)}, got {raw!r}")
 
 
-_BIN_KEYS = frozenset(("dtype", "shape", "data"))
-_BIN_DTYPES = {"<f8": np.dtype("<f8"), "<f4": np.dtype("<f4")}
+class _TypedArray(msgspec.Struct, forbid_unknown_fields=True):
+    """The wire form of a large float array (proto/README.md, "Array encoding")."""
+
+    dtype: Literal["<f8", "<f4"]
+    shape: list[int]
+    data: bytes
+
+
 _F64 = np.dtype(np.float64)
+_F32 = np.dtype("<f4")
 
 
 class Floats(Kind):
@@ -234,27 +314,89 @@ class Floats(Kind):
         # a shape of plain ints (e.g. (7,)) is checked by one tuple comparison on the fast path
         self._fixed_shape = shape if all(type(n) is int for n in shape) else None
 
-    # --- Python side
+    def wire_type(self) -> Any:
+        return Annotated[list[float], Meta(max_length=64)] if self.wire == "list" else _TypedArray
 
-    def check(self, value: Any, dims: _Dims) -> np.ndarray:
-        finite_known = owned = False
-        if type(value) is list and self._ndim == 1:
-            a, finite_known, owned = self._from_list(value), True, True
-        elif type(value) is np.ndarray and value.dtype == _F64:
-            a = value  # decoded '<f8' arrays arrive here, read-only views of the payload
+    # --- Python side -> wire form
+
+    def to_wire(self, value: Any) -> Any:
+        if type(value) is np.ndarray and value.dtype == _F64:
+            a = value
+        elif self.wire == "list" and (type(value) is list or type(value) is tuple):
+            return value  # msgspec checks the element types
         else:
-            a, owned = self._to_array(value), True
+            a = self._to_array(value)
+        if a.ndim != self._ndim:
+            raise _Invalid(f"expected shape ({', '.join(map(str, self.shape))}), got {a.shape}")
+        if self.wire == "list":
+            return a.tolist()
+        return _TypedArray("<f8", list(a.shape), a.tobytes())
+
+    def _to_array(self, value: Any) -> np.ndarray:
+        try:
+            a = np.asarray(value)
+        except (ValueError, TypeError, OverflowError):
+            raise _Invalid(f"expected an array of numbers, got {_got(value)}") from None
+        if a.dtype.kind not in "iuf":
+            raise _Invalid(f"expected an array of numbers, got an array of {a.dtype} from {_got(value)}")
+        return a.astype(np.float64)
+
+    # --- wire form -> checked array
+
+    def encode_value(self, value: np.ndarray) -> Any:
+        if type(value) is not np.ndarray or value.dtype is not _F64:
+            return self.to_wire(value)  # a trusted caller's other array type: convert, never mislabel
+        if self.wire == "list":
+            return value.tolist()
+        return _TypedArray("<f8", list(value.shape), value.tobytes())
+
+    def from_wire(self, raw: Any, dims: _Dims) -> np.ndarray:
+        if self.wire == "list":
+            return self._from_list(raw, dims)
+        a = self._from_bin(raw)
         if a.shape != self._fixed_shape:
             self._bind_shape(a.shape, dims)
-        if not self._values_ok(a, finite_known):
+        if not self._values_ok(a):
             self._explain(a)
-        if owned:
-            a.setflags(write=False)
-        elif a.flags.writeable:
-            # never share a caller's mutable buffer: the message must stay as validated
-            a = a.copy()
+        if a.flags.writeable:
             a.setflags(write=False)
         return a
+
+    def _from_list(self, raw: list[float], dims: _Dims) -> np.ndarray:
+        # a handful of Python floats: the checks in plain Python beat numpy's per-call cost
+        n = len(raw)
+        if self._fixed_shape is None or n != self._fixed_shape[0]:
+            self._bind_shape((n,), dims)
+        ok = True
+        if n:
+            total = sum(raw)
+            ok = total - total == 0.0  # finite (a false alarm on overflow is cleared by _explain)
+            if ok and (self.lo is not None or self.hi is not None):
+                ok = self._in_range(min(raw), max(raw))
+            if ok and self.increasing:
+                ok = all(a < b for a, b in zip(raw, raw[1:]))
+            if ok and self.unit_norm_tol is not None:
+                ok = abs(math.hypot(*raw) - 1.0) <= self.unit_norm_tol
+        a = np.array(raw, dtype=np.float64)
+        if not ok:
+            self._explain(a)
+        a.setflags(write=False)
+        return a
+
+    def _from_bin(self, raw: _TypedArray) -> np.ndarray:
+        shape, data = raw.shape, raw.data
+        if len(shape) != self._ndim or any(n < 0 for n in shape):
+            raise _Invalid(f"expected a shape of {self._ndim} non-negative integers, got {_got(shape)}", ".shape")
+        dtype = _F64 if raw.dtype == "<f8" else _F32
+        count = math.prod(shape)
+        if count * dtype.itemsize != len(data):
+            raise _Invalid(f"expected {count * dtype.itemsize} bytes for shape {shape} {raw.dtype}, "
+                           f"got {len(data)}", ".data")
+        try:
+            a = np.frombuffer(data, dtype).reshape(shape)  # read-only: a view of the payload's bytes
+        except ValueError:  # e.g. a zero-size array with an axis beyond numpy's limits
+            raise _Invalid(f"expected a shape numpy can hold, got {_got(shape)}", ".shape") from None
+        return a if dtype is _F64 else a.astype(np.float64)
 
     def _bind_shape(self, shape: tuple[int, ...], dims: _Dims) -> None:
         if len(shape) != self._ndim:
@@ -268,31 +410,7 @@ class Floats(Kind):
         if self.wire == "list" and math.prod(shape) > 64:
             raise _Invalid(f"expected at most 64 numbers, got {math.prod(shape)}")
 
-    def _from_list(self, value: list) -> np.ndarray:
-        # the small-vector wire case: exact element types (no bools, no strings) and finiteness,
-        # in plain Python, which beats numpy's per-call overhead for a handful of numbers
-        for i, x in enumerate(value):
-            tx = type(x)
-            if tx is float:
-                if x - x != 0.0:  # nan or +-inf
-                    raise _Invalid(f"expected a finite number, got {x!r}", f"[{i}]")
-            elif tx is not int:
-                raise _Invalid(f"expected a number, got {_got(x)}", f"[{i}]")
-        try:
-            return np.array(value, dtype=np.float64)
-        except (OverflowError, ValueError):
-            raise _Invalid(f"expected a finite number, got {_got(value)}") from None
-
-    def _to_array(self, value: Any) -> np.ndarray:
-        try:
-            a = np.asarray(value)
-        except (ValueError, TypeError, OverflowError):
-            raise _Invalid(f"expected an array of numbers, got {_got(value)}") from None
-        if a.dtype.kind not in "iuf":
-            raise _Invalid(f"expected an array of numbers, got an array of {a.dtype} from {_got(value)}")
-        return a.astype(np.float64)
-
-    def _values_ok(self, a: np.ndarray, finite_known: bool) -> bool:
+    def _values_ok(self, a: np.ndarray) -> bool:
         """Fast accept: as few numpy reductions as possible. False means 'look closer' (_explain)."""
         if a.size == 0:
             return True
@@ -301,18 +419,18 @@ class Floats(Kind):
             # and the ends are the extremes
             first, last = float(a[0]), float(a[-1])
             ok = bool((a[1:] > a[:-1]).all()) and self._in_range(first, last)
+        elif a.size <= 16:
+            # numpy's per-call cost dominates tiny arrays (e.g. K = 1): plain Python;
+            # a finite sum rules out nan/inf, which Python's min/max would not notice
+            vals = a.ravel().tolist()
+            ok = math.isfinite(sum(vals)) and (self.lo is None and self.hi is None
+                                               or self._in_range(min(vals), max(vals)))
         elif self.lo is not None or self.hi is not None:
-            if a.size <= 16:
-                # numpy's per-call cost dominates tiny arrays (e.g. K = 1): plain Python;
-                # a finite sum rules out nan/inf, which Python's min/max would not notice
-                vals = a.ravel().tolist()
-                ok = math.isfinite(sum(vals)) and self._in_range(min(vals), max(vals))
-            else:
-                # nan propagates through numpy's min and max, inf shows in one of them
-                ok = self._in_range(float(a.min()), float(a.max()))
+            # nan propagates through numpy's min and max, inf shows in one of them
+            ok = self._in_range(float(a.min()), float(a.max()))
         else:
             # a finite sum implies finite elements (a false alarm on overflow is cleared by _explain)
-            ok = finite_known or math.isfinite(float(a.sum()))
+            ok = math.isfinite(float(a.sum()))
         if ok and self.unit_norm_tol is not None:
             flat = a.reshape(-1)
             ok = abs(math.sqrt(float(flat @ flat)) - 1.0) <= self.unit_norm_tol
@@ -352,41 +470,8 @@ class Floats(Kind):
             if abs(norm - 1.0) > self.unit_norm_tol:
                 raise _Invalid(f"expected a unit vector (|norm - 1| <= {self.unit_norm_tol:g}), got norm {norm!r}")
 
-    # --- wire side
-
-    def to_wire(self, value: np.ndarray) -> Any:
-        if self.wire == "list":
-            return value.tolist()
-        return {"dtype": "<f8", "shape": list(value.shape), "data": value.astype("<f8", copy=False).tobytes()}
-
     def to_meaning(self, value: np.ndarray) -> Any:
         return value.tolist()
-
-    def from_wire(self, raw: Any) -> Any:
-        if self.wire == "list":
-            if type(raw) is not list:
-                raise _Invalid(f"expected a msgpack array of numbers, got {_got(raw)}")
-            if len(raw) > 64:
-                raise _Invalid(f"expected at most 64 numbers, got {len(raw)}")
-            return raw
-        if type(raw) is not dict or raw.keys() != _BIN_KEYS:
-            raise _Invalid(f"expected a typed array map {{dtype, shape, data}}, got {_got(raw)}")
-        dtype_name, shape, data = raw["dtype"], raw["shape"], raw["data"]
-        dtype = _BIN_DTYPES.get(dtype_name) if type(dtype_name) is str else None
-        if dtype is None:
-            raise _Invalid(f"expected dtype '<f8' or '<f4', got {_got(dtype_name)}", ".dtype")
-        if type(shape) is not list or len(shape) != len(self.shape) or \
-                any(type(n) is not int or n < 0 for n in shape):
-            raise _Invalid(f"expected a shape of {len(self.shape)} non-negative integers, got {_got(shape)}",
-                           ".shape")
-        if type(data) is not bytes:
-            raise _Invalid(f"expected bytes, got {_got(data)}", ".data")
-        count = math.prod(shape)
-        if count * dtype.itemsize != len(data):
-            raise _Invalid(f"expected {count * dtype.itemsize} bytes for shape {shape} {dtype_name}, "
-                           f"got {len(data)}", ".data")
-        a = np.frombuffer(data, dtype).reshape(shape)
-        return a if dtype == _F64 else a.astype(np.float64)
 
 
 class ListOf(Kind):
@@ -395,52 +480,61 @@ class ListOf(Kind):
     def __init__(self, item: Kind, *, length: str | int | None = None, max_items: int = 1024,
                  as_tuple: bool = False) -> None:
         self.item, self.length, self.max_items, self.as_tuple = item, length, max_items, as_tuple
+        self.residual = item.residual or length is not None or as_tuple
 
-    def check(self, value: Any, dims: _Dims) -> list | tuple:
-        if type(value) not in (list, tuple):
+    def wire_type(self) -> Any:
+        return Annotated[list[self.item.wire_type()], Meta(max_length=self.max_items)]
+
+    def to_wire(self, value: Any) -> Any:
+        if type(value) is not list and type(value) is not tuple:
             raise _Invalid(f"expected a list, got {_got(value)}")
-        if len(value) > self.max_items:
-            raise _Invalid(f"expected at most {self.max_items} items, got {len(value)}")
-        dims.bind(self.length, len(value), "length")
+        if type(self.item).to_wire is Kind.to_wire:
+            return value
         out = []
         for i, x in enumerate(value):
             try:
-                out.append(self.item.check(x, dims))
-            except _Invalid as e:
-                raise e.inside(f"[{i}]") from None
-        return tuple(out) if self.as_tuple else out
-
-    def from_wire(self, raw: Any) -> Any:
-        if type(raw) is not list:
-            raise _Invalid(f"expected a msgpack array, got {_got(raw)}")
-        out = []
-        for i, x in enumerate(raw):
-            try:
-                out.append(self.item.from_wire(x))
+                out.append(self.item.to_wire(x))
             except _Invalid as e:
                 raise e.inside(f"[{i}]") from None
         return out
 
-    def to_wire(self, value: Sequence) -> list:
-        return [self.item.to_wire(x) for x in value]
+    def from_wire(self, raw: list, dims: _Dims) -> list | tuple:
+        dims.bind(self.length, len(raw), "length")
+        if self.item.residual:
+            out = []
+            for i, x in enumerate(raw):
+                try:
+                    out.append(self.item.from_wire(x, dims))
+                except _Invalid as e:
+                    raise e.inside(f"[{i}]") from None
+            raw = out
+        return tuple(raw) if self.as_tuple else raw
 
     def to_meaning(self, value: Sequence) -> list:
         return [self.item.to_meaning(x) for x in value]
 
 
 class Json(Kind):
-    """A JSON-compatible tree: dict (str keys) / list / str / int / finite float / bool / None.
+    """A JSON-compatible object: dict (str keys) of dict / list / str / int / finite float / bool / None.
 
     Normalised to lists and key-sorted dicts, so equal trees encode to equal bytes.
     """
 
-    def __init__(self, *, max_depth: int = 16, max_str: int = 65536, top: type | None = dict) -> None:
-        self.max_depth, self.max_str, self.top = max_depth, max_str, top
+    def __init__(self, *, max_depth: int = 16, max_str: int = 65536) -> None:
+        self.max_depth, self.max_str = max_depth, max_str
 
-    def check(self, value: Any, dims: _Dims) -> Any:
-        if self.top is dict and not isinstance(value, Mapping):
-            raise _Invalid(f"expected a {self.top.__name__}, got {_got(value)}")
-        return self._tree(value, 1)
+    def wire_type(self) -> Any:
+        return dict[str, Any]
+
+    def to_wire(self, value: Any) -> Any:
+        if type(value) is dict:
+            return value
+        if not isinstance(value, Mapping):
+            raise _Invalid(f"expected a dict, got {_got(value)}")
+        return dict(value)
+
+    def from_wire(self, raw: dict, dims: _Dims) -> dict:
+        return self._tree(raw, 1)
 
     def _tree(self, v: Any, depth: int) -> Any:
         t = type(v)
@@ -490,15 +584,20 @@ class Record(Json):
     def __init__(self, required: Mapping[str, Kind], **json_options: Any) -> None:
         super().__init__(**json_options)
         self.required = dict(required)
+        self._types = {k: kind.wire_type() for k, kind in self.required.items()}
 
-    def check(self, value: Any, dims: _Dims) -> dict:
-        out = super().check(value, dims)
+    def from_wire(self, raw: dict, dims: _Dims) -> dict:
+        out = super().from_wire(raw, dims)
         missing = [k for k in self.required if k not in out]
         if missing:
             raise _Invalid(f"missing key(s) {', '.join(map(repr, missing))}")
         for k, kind in self.required.items():
             try:
-                out[k] = kind.check(out[k], dims)
+                value = msgspec.convert(kind.to_wire(out[k]), self._types[k])
+                out[k] = kind.from_wire(value, dims) if kind.residual else value
+            except msgspec.ValidationError as e:
+                problem, path = _schema_problem(e)
+                raise _Invalid(_enum_words(problem, getattr(kind, "choices", None)), f"[{k!r}]{path}") from None
             except _Invalid as e:
                 raise e.inside(f"[{k!r}]") from None
         return out
@@ -507,22 +606,20 @@ class Record(Json):
 class Bytes(Kind):
     """Opaque bytes (e.g. a PNG): msgpack bin on the wire, ``bytes`` in Python, base64 text in the meaning."""
 
+    residual = False
+
     def __init__(self, max_len: int, *, min_len: int = 0) -> None:
         self.min_len, self.max_len = min_len, max_len
 
-    def check(self, value: Any, dims: _Dims) -> bytes:
-        if type(value) is not bytes:
-            if not isinstance(value, (bytearray, memoryview)):
-                raise _Invalid(f"expected bytes, got {_got(value)}")
-            value = bytes(value)  # never keep a caller's mutable buffer
-        if not self.min_len <= len(value) <= self.max_len:
-            raise _Invalid(f"expected {self.min_len}..{self.max_len} bytes, got {len(value)}")
-        return value
+    def wire_type(self) -> Any:
+        return Annotated[bytes, Meta(min_length=self.min_len, max_length=self.max_len)]
 
-    def from_wire(self, raw: Any) -> Any:
-        if type(raw) is not bytes:
-            raise _Invalid(f"expected msgpack bin, got {_got(raw)}")
-        return raw
+    def to_wire(self, value: Any) -> Any:
+        if type(value) is bytes:
+            return value
+        if not isinstance(value, (bytearray, memoryview)):
+            raise _Invalid(f"expected bytes, got {_got(value)}")
+        return bytes(value)  # never keep a caller's mutable buffer
 
     def to_meaning(self, value: bytes) -> str:
         return base64.b64encode(value).decode("ascii")
@@ -537,7 +634,7 @@ class Bytes(Kind):
 
 
 # ---------------------------------------------------------------------------
-# msgpack
+# msgpack: the strict reading for bytes that are not this codec's own encoding
 
 
 def _pairs_to_dict(pairs: list[tuple[Any, Any]]) -> dict:
@@ -557,7 +654,8 @@ def _no_ext(code: int, data: bytes) -> Any:
 
 
 def unpack(data: Any, what: str) -> Any:
-    """msgpack bytes -> plain Python values; every failure becomes ProtoError naming ``what``."""
+    """msgpack bytes -> plain Python values, refusing duplicate map keys and extension types;
+    every failure becomes ProtoError naming ``what``."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtoError(f"{what}: expected bytes, got {_got(data)}")
     try:
@@ -567,6 +665,18 @@ def unpack(data: Any, what: str) -> Any:
         raise ProtoError(f"{what}: {e.problem}") from None
     except Exception as e:  # msgpack's own errors (truncated, extra data, bad UTF-8, key types, ...)
         raise ProtoError(f"{what}: not a valid msgpack payload ({type(e).__name__}: {e})") from None
+
+
+_ENCODER = msgspec.msgpack.Encoder()
+
+
+class _Version(msgspec.Struct):
+    """Only the version of a payload, for a clear error when the rest does not fit the schema."""
+
+    schema_version: Any = UNSET
+
+
+_VERSION_DECODER = msgspec.msgpack.Decoder(_Version)
 
 
 # ---------------------------------------------------------------------------
@@ -591,27 +701,51 @@ class Message:
     _FIELDS: ClassVar[tuple[tuple[str, Kind], ...]]
     _REQUIRED: ClassVar[frozenset[str]]
     _NAMES: ClassVar[frozenset[str]]
+    _WIRE: ClassVar[type[msgspec.Struct]]  # the wire schema derived from the fields (``message``)
+    _DECODER: ClassVar[msgspec.msgpack.Decoder]
+    # per field: name, kind (None where the schema says all), wire-form default (UNSET: required)
+    _PLAN: ClassVar[tuple[tuple[str, Kind | None, Any], ...]]
+    _ENCODE: ClassVar[tuple[tuple[str, Any], ...]]  # per field: name, Kind.encode_value
 
     def __post_init__(self) -> None:
-        dims = _Dims(self.DIMS)
-        for name, kind in self._FIELDS:
-            value = getattr(self, name)
+        cls = type(self)
+        values: dict[str, Any] = {"schema_version": cls.SCHEMA_VERSION}
+        for name, kind in cls._FIELDS:
             try:
-                checked = kind.check(value, dims)
+                values[name] = kind.to_wire(getattr(self, name))
             except _Invalid as e:
-                raise self._error(name, e) from None
-            if checked is not value:
-                object.__setattr__(self, name, checked)
+                raise cls._error(name, e) from None
+        try:
+            checked = msgspec.convert(values, cls._WIRE)
+        except msgspec.ValidationError as e:
+            raise cls._schema_error(e) from None
+        cls._fill(self, checked)
+
+    @classmethod
+    def _fill(cls, self: Message, checked: msgspec.Struct) -> None:
+        """Set the fields from a schema-checked wire struct, through each kind's remaining checks."""
+        dims = _Dims(cls.DIMS)
+        setattr_ = object.__setattr__
+        for name, kind, default in cls._PLAN:
+            raw = getattr(checked, name)
+            if raw is UNSET:
+                raw = default() if callable(default) else default
+            if kind is not None:
+                try:
+                    raw = kind.from_wire(raw, dims)
+                except _Invalid as e:
+                    raise cls._error(name, e) from None
+            setattr_(self, name, raw)
         self._check_message()
 
     @classmethod
     def trusted(cls, **values: Any) -> Self:
         """Build a message *without* validating it, for a producer whose values are valid by construction.
 
-        For hot paths only (the model server's replies: ~30 µs of checks per reply
-        otherwise). The caller guarantees what `__post_init__` would check; arrays
-        must be float64 and are made read-only here. Decoding is never trusted:
-        whatever this sends is checked again by the receiver's `decode`.
+        For hot paths only (the model server's replies, the controller's efforts). The caller
+        guarantees what construction would check; arrays must be float64 and are made read-only
+        here. Decoding is never trusted: whatever this sends is checked again by the receiver's
+        `decode`.
         """
         self = object.__new__(cls)
         for name, kind in cls._FIELDS:
@@ -642,6 +776,19 @@ class Message:
             return ProtoError(f"{cls.__name__}.{field}{e.where}: {e.problem}")
         return ProtoError(f"{cls.__name__}.{field}: {e.problem}{where}")
 
+    @classmethod
+    def _schema_error(cls, e: msgspec.ValidationError) -> ProtoError:
+        problem, path = _schema_problem(e)
+        m = _FIELD_PATH.match(path)
+        if m is None:
+            if problem.startswith("expected a map"):
+                problem = "expected a msgpack map" + problem[len("expected a map"):]
+            return ProtoError(f"{cls.__name__}: {problem}")
+        field, rest = m.group(1), m.group(2)
+        choices = getattr(dict(cls._FIELDS).get(field), "choices", None) or (("<f8", "<f4") if rest == ".dtype" else None)
+        problem = _enum_words(problem, choices)
+        return cls._error(field, _Invalid(problem, rest))
+
     def _fail(self, field: str, problem: str, where: str = "") -> None:
         raise self._error(field, _Invalid(problem, where))
 
@@ -649,44 +796,48 @@ class Message:
 
     def encode(self) -> bytes:
         out: dict[str, Any] = {"schema_version": self.SCHEMA_VERSION}
-        for name, kind in self._FIELDS:
-            out[name] = kind.to_wire(getattr(self, name))
-        return msgpack.packb(out, use_bin_type=True)
+        for name, convert in self._ENCODE:
+            value = getattr(self, name)
+            out[name] = value if convert is None else convert(value)
+        return _ENCODER.encode(out)
 
     @classmethod
     def decode(cls, data: bytes) -> Self:
-        name = cls.__name__
-        obj = unpack(data, name)
-        if type(obj) is not dict:
-            raise ProtoError(f"{name}: expected a msgpack map, got {_got(obj)}")
-        version = obj.pop("schema_version", None)
-        if type(version) is not int or version not in cls.SUPPORTED_VERSIONS:
-            known = ", ".join(map(str, cls.SUPPORTED_VERSIONS))
-            problem = "missing" if version is None else f"unsupported version {_got(version)}"
-            raise ProtoError(f"{name}.schema_version: {problem} (this decoder reads {known})")
-        cls._check_keys(obj)
-        return cls._from_fields(obj, "from_wire")
+        if type(data) is not bytes and not isinstance(data, (bytearray, memoryview)):
+            raise ProtoError(f"{cls.__name__}: expected bytes, got {_got(data)}")
+        try:
+            checked = cls._DECODER.decode(data)
+        except msgspec.ValidationError as e:
+            raise cls._wire_error(data, e) from None
+        except Exception as e:  # malformed, truncated or trailing bytes, invalid UTF-8, nesting too deep
+            raise ProtoError(f"{cls.__name__}: not a valid msgpack payload ({type(e).__name__}: {e})") from None
+        if _ENCODER.encode(checked) != data:
+            # not this codec's own bytes (another encoder, omitted defaults, another order): read them
+            # strictly once more for what the schema decoder lets through, duplicate keys and extensions
+            unpack(data, cls.__name__)
+        if checked.schema_version not in cls.SUPPORTED_VERSIONS:
+            raise cls._version_error(checked.schema_version)
+        self = object.__new__(cls)
+        cls._fill(self, checked)
+        return self
 
     @classmethod
-    def _from_fields(cls, obj: Mapping, convert: str) -> Self:
-        """Build from a checked field map, each value through its kind's `convert` (from_wire/from_meaning)."""
-        values = {}
-        for field, kind in cls._FIELDS:
-            if field in obj:
-                try:
-                    values[field] = getattr(kind, convert)(obj[field])
-                except _Invalid as e:
-                    raise cls._error(field, e) from None
-        return cls(**values)
+    def _version_error(cls, version: Any) -> ProtoError:
+        known = ", ".join(map(str, cls.SUPPORTED_VERSIONS))
+        problem = "missing" if version is UNSET else f"unsupported version {_got(version)}"
+        return ProtoError(f"{cls.__name__}.schema_version: {problem} (this decoder reads {known})")
 
     @classmethod
-    def _check_keys(cls, obj: Mapping) -> None:
-        unknown = [k for k in obj if k not in cls._NAMES]
-        if unknown:
-            raise ProtoError(f"{cls.__name__}: unknown field(s) {', '.join(sorted(map(repr, unknown)))}")
-        missing = [k for k, _ in cls._FIELDS if k in cls._REQUIRED and k not in obj]
-        if missing:
-            raise ProtoError(f"{cls.__name__}: missing field(s) {', '.join(map(repr, missing))}")
+    def _wire_error(cls, data: bytes, e: msgspec.ValidationError) -> ProtoError:
+        """A payload the schema refuses: first say so if it is another version of the message."""
+        try:
+            version = _VERSION_DECODER.decode(data).schema_version
+        except Exception:  # not a map at all: the schema's own words say it
+            version = None
+        if version is UNSET or (version is not None and (type(version) is not int or
+                                                         version not in cls.SUPPORTED_VERSIONS)):
+            return cls._version_error(version)
+        return cls._schema_error(e)
 
     # --- JSON-compatible meaning (golden vectors, logs)
 
@@ -697,8 +848,20 @@ class Message:
     def from_dict(cls, d: Mapping[str, Any]) -> Self:
         if not isinstance(d, Mapping):
             raise ProtoError(f"{cls.__name__}: expected a dict, got {_got(d)}")
-        cls._check_keys(d)
-        return cls._from_fields(d, "from_meaning")
+        unknown = [k for k in d if k not in cls._NAMES]
+        if unknown:
+            raise ProtoError(f"{cls.__name__}: unknown field(s) {', '.join(sorted(map(repr, unknown)))}")
+        missing = [k for k, _ in cls._FIELDS if k in cls._REQUIRED and k not in d]
+        if missing:
+            raise ProtoError(f"{cls.__name__}: missing field(s) {', '.join(map(repr, missing))}")
+        values = {}
+        for field, kind in cls._FIELDS:
+            if field in d:
+                try:
+                    values[field] = kind.from_meaning(d[field])
+                except _Invalid as e:
+                    raise cls._error(field, e) from None
+        return cls(**values)
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
@@ -716,7 +879,7 @@ class Message:
 
 
 def message(cls: type) -> type:
-    """Class decorator: a frozen dataclass plus the compiled field table the codec runs on."""
+    """Class decorator: a frozen dataclass, plus the wire schema and the plan the codec runs on."""
     cls = dataclasses.dataclass(frozen=True, eq=False)(cls)
     fields = dataclasses.fields(cls)
     for f in fields:
@@ -728,4 +891,25 @@ def message(cls: type) -> type:
                               if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
     if cls.STREAM and not {"stamp_s", "seq"} <= cls._NAMES:
         raise TypeError(f"{cls.__name__}: a stream message needs stamp_s and seq")
+    # The wire schema: schema_version first, then the fields in order. A field with a default may be
+    # omitted on the wire (UNSET after decoding, then its default); encoding always writes it.
+    schema: list[tuple] = [("schema_version", int)]
+    plan = []
+    for f in fields:
+        kind = f.metadata["kind"]
+        if f.name in cls._REQUIRED:
+            schema.append((f.name, kind.wire_type()))
+            default = UNSET
+        else:
+            schema.append((f.name, Union[kind.wire_type(), UnsetType], UNSET))
+            if f.default_factory is not dataclasses.MISSING:
+                default = (lambda make=f.default_factory, kind=kind: kind.to_wire(make()))
+            else:
+                default = kind.to_wire(f.default)
+        plan.append((f.name, kind if kind.residual else None, default))
+    cls._WIRE = msgspec.defstruct(f"{cls.__name__}Wire", schema, kw_only=True, forbid_unknown_fields=True,
+                                  module=cls.__module__)
+    cls._DECODER = msgspec.msgpack.Decoder(cls._WIRE)
+    cls._PLAN = tuple(plan)
+    cls._ENCODE = tuple((name, kind.encode_value) for name, kind in cls._FIELDS)
     return cls

@@ -15,12 +15,9 @@ no defaults that depend on the environment.
 
 from __future__ import annotations
 
-import math
-import re
 import struct
 from typing import Any, ClassVar
 
-import msgpack
 import numpy as np
 
 from .codec import Bool, Bytes, Float, Floats, Int, Json, ListOf, Message, Record, Str, message, wire
@@ -64,13 +61,6 @@ class TrajectoryRequest(Message):
     duration_s: float = wire(DURATION_S, 6.4)
     request_id: str = wire(ID, "")
 
-    @classmethod
-    def decode(cls, data: bytes) -> "TrajectoryRequest":
-        # The model server's hot path: most requests take the straight-line check below; anything
-        # it is not sure about goes through the generic decoder, which accepts or names the problem.
-        fast = _fast_trajectory_request(data)
-        return fast if fast is not None else super().decode(data)
-
 
 @message
 class TrajectoryReply(Message):
@@ -84,19 +74,6 @@ class TrajectoryReply(Message):
     flags: list[list[str]] = wire(ListOf(ListOf(LABEL, max_items=64), length="K"))  # per trajectory
     latent_mahalanobis: np.ndarray = wire(Floats(("K",), wire="bin", lo=0.0))  # (K,), to the model's latent stats
     request_id: str = wire(ID, "")
-
-    def encode(self) -> bytes:
-        # The model server's hot path: the same map Message.encode builds, written out (golden-vector
-        # tests hold the two to identical bytes).
-        return msgpack.packb({
-            "schema_version": self.SCHEMA_VERSION, "model": self.model, "t_s": _bin(self.t_s),
-            "poses": _bin(self.poses), "pose_names": list(self.pose_names), "flags": self.flags,
-            "latent_mahalanobis": _bin(self.latent_mahalanobis), "request_id": self.request_id,
-        }, use_bin_type=True)
-
-
-def _bin(a: np.ndarray) -> dict:
-    return {"dtype": "<f8", "shape": list(a.shape), "data": a.astype("<f8", copy=False).tobytes()}
 
 
 @message
@@ -338,54 +315,6 @@ class PlanReply(Message):
     def _check_message(self) -> None:
         if self.n_approach >= len(self.q_rad):
             self._fail("n_approach", f"expected fewer than the {len(self.q_rad)} waypoints, got {self.n_approach}")
-
-
-_TR_FIELDS = frozenset(("schema_version", "latents", "model", "n_waypoints", "duration_s", "request_id"))
-_NAME_RE = re.compile(NAME_PATTERN)
-
-
-def _fast_trajectory_request(data: Any) -> TrajectoryRequest | None:
-    """TrajectoryRequest.decode's accept-only fast path: the message, or None for "ask the generic decoder".
-
-    Accepts only what the generic decoder accepts (canonical msgpack as this package writes it, exact
-    types, '<f8' latents, finite values, every range); returns None on anything else, never raises.
-    """
-    if type(data) is not bytes:
-        return None
-    try:
-        fields = msgpack.unpackb(data, raw=False, strict_map_key=True)
-        # Canonical bytes only: re-encoding must give the payload back, which rules out duplicate keys
-        # (a dict keeps one of them), trailing bytes and foreign encodings of the same values; those
-        # take the generic path.
-        if type(fields) is not dict or fields.keys() - _TR_FIELDS or msgpack.packb(fields, use_bin_type=True) != data:
-            return None
-    except Exception:
-        return None
-    version, lat = fields.get("schema_version"), fields.get("latents")
-    if type(version) is not int or version not in TrajectoryRequest.SUPPORTED_VERSIONS or type(lat) is not dict \
-            or lat.keys() != {"dtype", "shape", "data"}:
-        return None
-    shape, raw = lat.get("shape"), lat.get("data")
-    if lat.get("dtype") != "<f8" or type(shape) is not list or len(shape) != 2 or type(raw) is not bytes:
-        return None
-    K, L = shape
-    if type(K) is not int or type(L) is not int or not (1 <= K <= 10000 and 1 <= L <= 64) or len(raw) != K * L * 8:
-        return None
-    latents = np.frombuffer(raw, "<f8").reshape(K, L)
-    if not math.isfinite(float(latents.sum())):
-        return None
-    model = fields.get("model", "")
-    if type(model) is not str or len(model) > 128 or (model and _NAME_RE.fullmatch(model) is None):
-        return None
-    n = fields.get("n_waypoints", 64)
-    duration = fields.get("duration_s", 6.4)
-    request_id = fields.get("request_id", "")
-    if type(n) is not int or not 2 <= n <= 4096 or type(duration) is not float or not 0.0 < duration <= 3600.0:
-        return None
-    if type(request_id) is not str or len(request_id) > 128:
-        return None
-    return TrajectoryRequest.trusted(latents=latents, model=model, n_waypoints=n, duration_s=duration,
-                                     request_id=request_id)
 
 
 MESSAGES: dict[str, type[Message]] = {cls.__name__: cls for cls in (

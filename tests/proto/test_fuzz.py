@@ -10,6 +10,7 @@ import warnings
 
 import msgpack
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -84,68 +85,52 @@ def test_parse_latent_command_of_anything(payload, encoding):
             pass
 
 
-# --- TrajectoryRequest's accept-only fast path must never accept what the generic decoder refuses
+# --- bytes other encoders write: the same values in other msgpack forms read alike
 
-from curvvae_proto.messages import TrajectoryRequest, _fast_trajectory_request  # noqa: E402
 from tests.proto.msgpack_forms import pack_any  # noqa: E402
 
 
-def _generic(data: bytes):
-    try:
-        return Message.decode.__func__(TrajectoryRequest, data)
-    except ProtoError:
-        return None
-
-
-def _agrees(data: bytes) -> None:
-    fast = _fast_trajectory_request(data)
-    if fast is not None:
-        assert fast == _generic(data), data
-
-
-request_fields = st.fixed_dictionaries({
-    "schema_version": st.sampled_from([1, 1, 1, 2, True, 1.0]),
-    "latents": st.fixed_dictionaries({
-        "dtype": st.sampled_from(["<f8", "<f8", "<f4"]),
-        "shape": st.lists(st.integers(0, 4), min_size=1, max_size=3),
-        "data": st.binary(max_size=96)}),
-}, optional={
-    "model": st.sampled_from(["", "curvvae", "a/b", "x" * 129]) | st.text(max_size=6),
-    "n_waypoints": st.integers(0, 5000) | st.booleans() | st.floats(),
-    "duration_s": st.floats() | st.integers(-2, 5),
-    "request_id": st.text(max_size=140),
-    "extra": st.integers(-(2**63), 2**63 - 1),
-})
+@SETTINGS
+@given(st.sampled_from(sorted(EXAMPLES)), st.randoms(use_true_random=False), st.sampled_from([1.0, 0.9, 0.5, 0.0]))
+def test_any_msgpack_form_of_a_message_decodes_to_the_same_message(name, rnd, p_shortest):
+    # longer headers, float32 where exact, ints where floats are meant: the schema decoder reads them,
+    # the strict second reading finds nothing to refuse, and the message is the one encoded
+    msg = EXAMPLES[name]
+    wire = msgpack.unpackb(msg.encode(), raw=False)
+    data, shortest = pack_any(wire, rnd, p_shortest)
+    assert type(msg).decode(data) == msg
+    assert shortest == (data == msg.encode())
 
 
 @SETTINGS
-@given(request_fields)
-def test_trajectory_request_fast_path_agrees_on_structures(fields):
-    _agrees(msgpack.packb(fields, use_bin_type=True))
+@given(st.sampled_from(sorted(EXAMPLES)), st.data())
+def test_a_duplicate_map_key_at_any_depth_is_refused(name, data):
+    msg = EXAMPLES[name]
+    wire = msgpack.unpackb(msg.encode(), raw=False)
+    maps = []  # every map in the message, with its path
 
+    def walk(v):
+        if isinstance(v, dict):
+            if v:
+                maps.append(v)
+            for x in v.values():
+                walk(x)
+        elif isinstance(v, list):
+            for x in v:
+                walk(x)
+    walk(wire)
+    target = data.draw(st.sampled_from(range(len(maps))))
+    key = data.draw(st.sampled_from(sorted(maps[target])))
 
-@SETTINGS
-@given(st.binary(max_size=200))
-def test_trajectory_request_fast_path_agrees_on_bytes(data):
-    _agrees(data)
+    def pack_dup(v):  # msgpack with `key` written twice in the target map
+        if isinstance(v, dict):
+            items = list(v.items()) + ([(key, v[key])] if v is maps[target] else [])
+            head = bytes([0x80 | len(items)]) if len(items) < 16 else b"\xde" + len(items).to_bytes(2, "big")
+            return head + b"".join(msgpack.packb(k) + pack_dup(x) for k, x in items)
+        if isinstance(v, list):
+            head = bytes([0x90 | len(v)]) if len(v) < 16 else b"\xdc" + len(v).to_bytes(2, "big")
+            return head + b"".join(pack_dup(x) for x in v)
+        return msgpack.packb(v, use_bin_type=True)
 
-
-@SETTINGS
-@given(st.lists(st.floats(-1e300, 1e300), min_size=2, max_size=6),  # a sum that overflows is declined too
-       st.randoms(use_true_random=False), st.sampled_from([1.0, 0.9, 0.5]))
-def test_trajectory_request_fast_path_takes_only_the_shortest_encoding(z, rnd, p_shortest):
-    # the same values in other header forms: the generic decoder reads them all alike, the fast path
-    # only msgpack-python's own (shortest) bytes
-    fields = {"schema_version": 1, "latents": {"dtype": "<f8", "shape": [1, len(z)], "data": np.array(z).tobytes()},
-              "model": "curvvae", "n_waypoints": 300, "duration_s": 2.5, "request_id": "r" * 40}
-    data, shortest = pack_any(fields, rnd, p_shortest)
-    fast, generic = _fast_trajectory_request(data), _generic(data)
-    assert generic is not None and (fast is not None) == shortest
-    if fast is not None:
-        assert fast == generic
-
-
-def test_trajectory_request_fast_path_takes_the_common_request():
-    for name in ("trajectory_request", "trajectory_request_defaults"):
-        data = EXAMPLES[name].encode()
-        assert _fast_trajectory_request(data) == EXAMPLES[name] == TrajectoryRequest.decode(data)
+    with pytest.raises(ProtoError, match=f"duplicate map key str {key!r}"):
+        type(msg).decode(pack_dup(wire))

@@ -139,28 +139,28 @@ INVALID = [
     (*_rep("trajectory_request", latents=[0.0, 1.0]), "latents: expected shape (K, L), got (2,)"),
     (*_rep("trajectory_request", latents=[["a", "b"]]), "latents: expected an array of numbers"),
     (*_rep("trajectory_request", latents=[[1.0], [1.0, 2.0]]), "latents: expected an array of numbers"),
-    (*_rep("trajectory_request", n_waypoints=1), "n_waypoints: expected an integer in 2..4096, got 1"),
-    (*_rep("trajectory_request", n_waypoints=4097), "n_waypoints: expected an integer in 2..4096"),
-    (*_rep("trajectory_request", n_waypoints=True), "n_waypoints: expected an integer, got bool"),
-    (*_rep("trajectory_request", n_waypoints=4.0), "n_waypoints: expected an integer, got float"),
+    (*_rep("trajectory_request", n_waypoints=1), "n_waypoints: expected an integer >= 2"),
+    (*_rep("trajectory_request", n_waypoints=4097), "n_waypoints: expected an integer <= 4096"),
+    (*_rep("trajectory_request", n_waypoints=True), "n_waypoints: expected an integer, got a bool"),
+    (*_rep("trajectory_request", n_waypoints=4.0), "n_waypoints: expected an integer, got a number"),
     (*_rep("trajectory_request", duration_s=0.0), "duration_s: expected a number in (0, 3600], got 0.0"),
     (*_rep("trajectory_request", duration_s=3600.5), "duration_s: expected a number in (0, 3600]"),
     (*_rep("trajectory_request", duration_s=math.nan), "duration_s: expected a finite number, got nan"),
-    (*_rep("trajectory_request", duration_s="6.4"), "duration_s: expected a number, got str"),
-    (*_rep("trajectory_request", model="a/b"), "model: expected a string matching"),
-    (*_rep("trajectory_request", model="*"), "model: expected a string matching"),
-    (*_rep("trajectory_request", model=3), "model: expected a string, got int"),
-    (*_rep("trajectory_request", request_id="x" * 129), "request_id: expected 0..128 characters, got 129"),
+    (*_rep("trajectory_request", duration_s="6.4"), "duration_s: expected a number, got a string"),
+    (*_rep("trajectory_request", model="a/b"), "model: expected a string matching regex"),
+    (*_rep("trajectory_request", model="*"), "model: expected a string matching regex"),
+    (*_rep("trajectory_request", model=3), "model: expected a string, got an integer"),
+    (*_rep("trajectory_request", request_id="x" * 129), "request_id: expected a string of length <= 128"),
     # TrajectoryReply: shapes bind across fields
-    (*_rep("trajectory_reply", model=""), "TrajectoryReply.model: expected 1..128 characters, got 0"),
+    (*_rep("trajectory_reply", model=""), "TrajectoryReply.model: expected a string of length >= 1"),
     (*_rep("trajectory_reply", t_s=[0.0, 0.1, 0.1, 0.3]), "t_s: expected strictly increasing values, got 0.1 after 0.1 at [2]"),
     (*_rep("trajectory_reply", t_s=[-0.1, 0.1, 0.2, 0.3]), "t_s: expected values in [0, inf], got -0.1 at [0]"),
     (*_rep("trajectory_reply", t_s=[0.0]), "t_s: length n = 1 is outside 2..4096"),
     (*_rep("trajectory_reply", poses=np.zeros((2, 5, 7))), "poses: dimension 5 does not match n = 4 set by an earlier field (axis 1)"),
     (*_rep("trajectory_reply", pose_names=("x", "y")), "pose_names: length 2 does not match D = 7"),
-    (*_rep("trajectory_reply", pose_names=("",) * 7), "pose_names: expected 1..64 characters, got 0 at [0]"),
+    (*_rep("trajectory_reply", pose_names=("",) * 7), "pose_names: expected a string of length >= 1 at [0]"),
     (*_rep("trajectory_reply", flags=[[]]), "flags: length 1 does not match K = 2"),
-    (*_rep("trajectory_reply", flags=[[], [3]]), "flags: expected a string, got int 3 at [1][0]"),
+    (*_rep("trajectory_reply", flags=[[], [3]]), "flags: expected a string, got an integer at [1][0]"),
     (*_rep("trajectory_reply", flags=[[], "ood"]), "flags: expected a list, got str 'ood' at [1]"),
     (*_rep("trajectory_reply", latent_mahalanobis=[0.5]), "latent_mahalanobis: length 1 does not match K = 2"),
     (*_rep("trajectory_reply", latent_mahalanobis=[0.5, -1.0]), "latent_mahalanobis: expected values in [0, inf], got -1.0 at [1]"),
@@ -168,31 +168,31 @@ INVALID = [
     # ModelInfo: JSON trees
     (*_rep("model_info", info=[1, 2]), "info: expected a dict, got list"),
     (*_rep("model_info", info={"a": math.inf}), "info: expected a finite number, got inf at ['a']"),
-    (*_rep("model_info", info={1: "a"}), "info: expected string keys, got int 1"),
+    (*_rep("model_info", info={1: "a"}), "info: expected a string, got an integer (a map key)"),
     (*_rep("model_info", info={"a": b"raw"}), "info: expected a JSON value"),
     (*_rep("model_info", info={"a": 2**64}), "info: expected an integer that fits 64 bits"),
     (*_rep("model_info", info={"a": _nested_lists(16)}), "info: expected nesting of at most 16 levels"),
     # ModelList
     (*_rep("model_list", models=[{"name": "m", "family": "pca"}]), "models: missing key(s) 'setting', 'latent_dim', 'data_dim', 'default', 'source', 'latent_stats' at [0]"),
-    (*_rep("model_list", models=[{**_ENTRY, "latent_dim": 0}]), "models: expected an integer in 1..64, got 0 at [0]['latent_dim']"),
-    (*_rep("model_list", models=[{**_ENTRY, "default": 1}]), "models: expected a bool, got int 1 at [0]['default']"),
-    (*_rep("model_list", models=[{**_ENTRY, "source": ""}]), "models: expected 1..256 characters, got 0 at [0]['source']"),
-    (*_rep("model_list", models=[{**_ENTRY, "latent_stats": "guessed"}]), "models: expected one of 'training', 'prior', got str 'guessed' at [0]['latent_stats']"),
+    (*_rep("model_list", models=[{**_ENTRY, "latent_dim": 0}]), "models: expected an integer >= 1 at [0]['latent_dim']"),
+    (*_rep("model_list", models=[{**_ENTRY, "default": 1}]), "models: expected a bool, got an integer at [0]['default']"),
+    (*_rep("model_list", models=[{**_ENTRY, "source": ""}]), "models: expected a string of length >= 1 at [0]['source']"),
+    (*_rep("model_list", models=[{**_ENTRY, "latent_stats": "guessed"}]), "models: expected one of 'training', 'prior', got 'guessed' at [0]['latent_stats']"),
     (*_rep("model_list", models=[{**_ENTRY, "name": n, "default": False} for n in "aa"]), "models: duplicate model name 'a' at [1]['name']"),
     (*_rep("model_list", models=[{**_ENTRY, "name": n, "default": True} for n in "ab"]), "models: expected at most one default model, got 2 at [1]['default']"),
     # ErrorReply, Event
-    (*_rep("error_reply", code="Bad Request"), "code: expected a string matching"),
-    (*_rep("error_reply", message="x" * 4097), "message: expected 0..4096 characters, got 4097"),
-    (*_rep("event", level="debug"), "level: expected one of 'info', 'warning', 'error', got str 'debug'"),
-    (*_rep("event", service="planner/x"), "service: expected a string matching"),
+    (*_rep("error_reply", code="Bad Request"), "code: expected a string matching regex"),
+    (*_rep("error_reply", message="x" * 4097), "message: expected a string of length <= 4096"),
+    (*_rep("event", level="debug"), "level: expected one of 'info', 'warning', 'error', got 'debug'"),
+    (*_rep("event", service="planner/x"), "service: expected a string matching regex"),
     (*_rep("event", stamp_s=-1.0), "stamp_s: expected a number in [0, inf], got -1.0"),
-    (*_rep("event", seq=-1), "seq: expected an integer in 0..18446744073709551615, got -1"),
+    (*_rep("event", seq=-1), "seq: expected an integer >= 0"),
     (*_rep("event", details={"t": math.nan}), "details: expected a finite number, got nan at ['t']"),
     # LatentCommand
-    (*_rep("latent_command", latent=[0.0] * 65), "latent: length L = 65 is outside 1..64"),
+    (*_rep("latent_command", latent=[0.0] * 65), "latent: expected an array of length <= 64"),
     (*_rep("latent_command", latent=[]), "latent: length L = 0 is outside 1..64"),
-    (*_rep("latent_command", latent=[0.0, True]), "latent: expected a number, got bool True at [1]"),
-    (*_rep("latent_command", latent=[0.0, "1"]), "latent: expected a number, got str '1' at [1]"),
+    (*_rep("latent_command", latent=[0.0, True]), "latent: expected a number, got a bool at [1]"),
+    (*_rep("latent_command", latent=[0.0, "1"]), "latent: expected a number, got a string at [1]"),
     (*_rep("latent_command", duration_s=-1.0), "duration_s: expected a number in (0, 3600], got -1.0"),
     # JointTrajectory
     (*_rep("joint_trajectory", q_rad=np.zeros((2, 6))), "q_rad: expected dimension 7, got 6"),
@@ -200,23 +200,23 @@ INVALID = [
     (*_rep("joint_trajectory", time_to_goal_s=[1.0, 0.5]), "time_to_goal_s: expected strictly increasing values, got 0.5 after 1.0 at [1]"),
     (*_rep("joint_trajectory", time_to_goal_s=[1.0]), "time_to_goal_s: length 1 does not match N = 2"),
     # ControllerState
-    (*_rep("controller_state", mode="RUNNING"), "mode: expected one of 'IDLE', 'TRACKING', 'HOLD', 'FAULT'"),
+    (*_rep("controller_state", mode="RUNNING"), "mode: expected one of 'IDLE', 'TRACKING', 'HOLD', 'FAULT', got 'RUNNING'"),
     (*_rep("controller_state", progress=1.5), "progress: expected a number in [0, 1], got 1.5"),
     (*_rep("controller_state", tau_cmd_nm=[0.0] * 6), "tau_cmd_nm: expected length 7, got 6"),
     (*_rep("controller_state", loop_period_us_max=-3.0), "loop_period_us_max: expected a number in [0, inf]"),
-    (*_rep("controller_state", overruns=-1), "overruns: expected an integer in 0.."),
+    (*_rep("controller_state", overruns=-1), "overruns: expected an integer >= 0"),
     # RobotEffort, RobotState
     (*_rep("robot_effort", tau_nm=[0.0] * 6 + [math.nan]), "tau_nm: expected a finite number, got nan at [6]"),
     (*_rep("robot_state", tip_quat_wxyz=[1.0, 0.0, 0.0, 0.01]), "tip_quat_wxyz: expected a unit vector (|norm - 1| <= 1e-06), got norm"),
     (*_rep("robot_state", tip_position_m=[0.0, 0.0]), "tip_position_m: expected length 3, got 2"),
-    (*_rep("robot_state", contacts=["ok", ""]), "contacts: expected 1..64 characters, got 0 at [1]"),
+    (*_rep("robot_state", contacts=["ok", ""]), "contacts: expected a string of length >= 1 at [1]"),
     (*_rep("robot_state", contacts="tool_frame"), "contacts: expected a list, got str"),
     # SnapshotRequest, Snapshot
-    (*_rep("snapshot_request", width_px=8), "width_px: expected an integer in 16..1920, got 8"),
-    (*_rep("snapshot_request", height_px=4000), "height_px: expected an integer in 16..1080, got 4000"),
+    (*_rep("snapshot_request", width_px=8), "width_px: expected an integer >= 16"),
+    (*_rep("snapshot_request", height_px=4000), "height_px: expected an integer <= 1080"),
     (*_rep("snapshot", png="iVBORw0KGgo="), "png: expected bytes, got str"),
     (*_rep("snapshot", png=b"GIF89a" + bytes(40)), "png: expected a PNG (signature and IHDR chunk)"),
-    (*_rep("snapshot", png=b"\x89PNG"), "png: expected 33..16777216 bytes, got 4"),
+    (*_rep("snapshot", png=b"\x89PNG"), "png: expected bytes (msgpack bin) of length >= 33"),
     (*_rep("snapshot", width_px=3), "png: image is 2x2 px, width_px x height_px say 3x2"),
     # PlanReply
     (*_rep("plan_reply", time_to_goal_s=[0.5, 0.5]), "time_to_goal_s: expected strictly increasing values"),
@@ -233,7 +233,7 @@ INVALID = [
     (*_rep("latent_search_request", latent_bound=-3.0), "latent_bound: expected a number in (0, 100], got -3.0"),
     (*_rep("latent_search_request", reference_latent=[0.0, math.nan]), "reference_latent: expected a finite number, got nan at [1]"),
     (*_rep("latent_search_reply", reached=[True]), "reached: length 1 does not match K = 2"),
-    (*_rep("latent_search_reply", reached=[True, 1]), "reached: expected a bool, got int 1 at [1]"),
+    (*_rep("latent_search_reply", reached=[True, 1]), "reached: expected a bool, got an integer at [1]"),
     (*_rep("latent_search_reply", latents=[[0.0, 0.0, 0.0]]), "latents: dimension 1 does not match K = 2 set by an earlier field (axis 0)"),
     (*_rep("latent_search_reply", tilt_deg=[30.0, 181.0]), "tilt_deg: expected values in [0, 180], got 181.0 at [1]"),
     (*_rep("latent_search_reply", prong_line_deg=[0.0, 95.0]), "prong_line_deg: expected values in [-90, 90], got 95.0 at [1]"),
@@ -290,26 +290,26 @@ WIRE_INVALID = [
     ("robot_effort", _set("schema_version", "1"), "unsupported version str '1'"),
     # version 2 entries carry source and latent_stats: a version 1 list is refused, not misread
     ("model_list", _set("schema_version", 1), "ModelList.schema_version: unsupported version int 1 (this decoder reads 2)"),
-    ("robot_effort", lambda w: [w], "RobotEffort: expected a msgpack map, got list"),
-    ("robot_effort", _set("tau_nm", bin_array(np.zeros(7))), "RobotEffort.tau_nm: expected a msgpack array of numbers, got dict"),
-    ("robot_effort", _set("tau_nm", [0.0] * 65), "RobotEffort.tau_nm: expected at most 64 numbers, got 65"),
-    ("robot_effort", _set("tau_nm", [None] * 7), "RobotEffort.tau_nm: expected a number, got NoneType None at [0]"),
-    ("robot_effort", _set("stamp_s", None), "RobotEffort.stamp_s: expected a number, got NoneType"),
-    ("trajectory_request", _set("latents", [[0.0, 1.0]]), "TrajectoryRequest.latents: expected a typed array map {dtype, shape, data}, got list"),
-    ("trajectory_request", _set_bin("latents", "dtype", "<i4"), "TrajectoryRequest.latents.dtype: expected dtype '<f8' or '<f4', got str '<i4'"),
-    ("trajectory_request", _set_bin("latents", "dtype", ">f8"), "latents.dtype: expected dtype"),
-    ("trajectory_request", _set_bin("latents", "dtype", ["<f8"]), "latents.dtype: expected dtype"),
+    ("robot_effort", lambda w: [w], "RobotEffort: expected a msgpack map, got an array"),
+    ("robot_effort", _set("tau_nm", bin_array(np.zeros(7))), "RobotEffort.tau_nm: expected an array, got a map"),
+    ("robot_effort", _set("tau_nm", [0.0] * 65), "RobotEffort.tau_nm: expected an array of length <= 64"),
+    ("robot_effort", _set("tau_nm", [None] * 7), "RobotEffort.tau_nm: expected a number, got nil at [0]"),
+    ("robot_effort", _set("stamp_s", None), "RobotEffort.stamp_s: expected a number, got nil"),
+    ("trajectory_request", _set("latents", [[0.0, 1.0]]), "TrajectoryRequest.latents: expected a map, got an array"),
+    ("trajectory_request", _set_bin("latents", "dtype", "<i4"), "TrajectoryRequest.latents.dtype: expected one of '<f8', '<f4', got '<i4'"),
+    ("trajectory_request", _set_bin("latents", "dtype", ">f8"), "latents.dtype: expected one of '<f8', '<f4', got '>f8'"),
+    ("trajectory_request", _set_bin("latents", "dtype", ["<f8"]), "latents.dtype: expected a string, got an array"),
     ("trajectory_request", _set_bin("latents", "shape", [2, 2]), "TrajectoryRequest.latents.data: expected 32 bytes for shape [2, 2] <f8, got 48"),
     ("trajectory_request", _set_bin("latents", "shape", [6]), "latents.shape: expected a shape of 2 non-negative integers"),
     ("trajectory_request", _set_bin("latents", "shape", [-2, -3]), "latents.shape: expected a shape of 2 non-negative integers"),
-    ("trajectory_request", _set_bin("latents", "shape", [2.0, 3.0]), "latents.shape: expected a shape"),
-    ("trajectory_request", _set_bin("latents", "data", "abc"), "latents.data: expected bytes, got str"),
-    ("trajectory_request", _set_bin("latents", "order", "C"), "latents: expected a typed array map"),
+    ("trajectory_request", _set_bin("latents", "shape", [2.0, 3.0]), "latents.shape[0]: expected an integer, got a number"),
+    ("trajectory_request", _set_bin("latents", "data", "abc"), "latents.data: expected bytes (msgpack bin), got a string"),
+    ("trajectory_request", _set_bin("latents", "order", "C"), "latents: unknown field(s) 'order'"),
     ("trajectory_request", _set("latents", bin_array([[0.0, np.nan]])), "TrajectoryRequest.latents: expected a finite number, got nan at [0][1]"),
-    ("latent_command", _set("duration_s", "6.4"), "LatentCommand.duration_s: expected a number, got str"),
-    ("snapshot", _set("png", "not bin"), "Snapshot.png: expected msgpack bin, got str"),
-    ("latent_search_request", _set("tilt_deg", bin_array([30.0])), "LatentSearchRequest.tilt_deg: expected a msgpack array of numbers, got dict"),
-    ("latent_search_reply", _set("latents", [[0.0, 0.0, 0.0]] * 2), "LatentSearchReply.latents: expected a typed array map"),
+    ("latent_command", _set("duration_s", "6.4"), "LatentCommand.duration_s: expected a number or nil, got a string"),
+    ("snapshot", _set("png", "not bin"), "Snapshot.png: expected bytes (msgpack bin), got a string"),
+    ("latent_search_request", _set("tilt_deg", bin_array([30.0])), "LatentSearchRequest.tilt_deg: expected an array, got a map"),
+    ("latent_search_reply", _set("latents", [[0.0, 0.0, 0.0]] * 2), "LatentSearchReply.latents: expected a map, got an array"),
 ]
 
 
@@ -321,16 +321,23 @@ def test_decode_rejects(name, breaker, fragment):
     assert fragment in str(e.value)
 
 
+def _with_duplicate_seq() -> bytes:
+    """robot_state's bytes with a second 'seq' entry: one more in the map header, the pair appended."""
+    data = EXAMPLES["robot_state"].encode()
+    assert 0x80 <= data[0] < 0x8f
+    return bytes([data[0] + 1]) + data[1:] + pack("seq") + pack(1)
+
+
 @pytest.mark.parametrize("data,fragment", [
     (EXAMPLES["robot_state"].encode()[:-3], "not a valid msgpack payload"),          # truncated
     (EXAMPLES["robot_state"].encode() + b"\x00", "not a valid msgpack payload"),     # trailing bytes
     (b"", "not a valid msgpack payload"),
     (b"\xc1", "not a valid msgpack payload"),                                          # never-used byte
-    (pack(msgpack.ExtType(5, b"x")), "extension type 5"),
-    (pack(msgpack.Timestamp(1, 0)), "expected a msgpack map, got Timestamp"),
-    (b"\x82\xa1a\x01\xa1a\x02", "duplicate map key str 'a'"),                          # {"a": 1, "a": 2}
-    (b"\x81\x01\x01", "not a valid msgpack payload"),                                  # int map key
-    (b"\x81\xa1a\xa2\xff\xfe", "not a valid msgpack payload"),                         # invalid UTF-8 str
+    (pack(msgpack.ExtType(5, b"x")), "expected a msgpack map, got a msgpack extension type"),
+    (pack(msgpack.Timestamp(1, 0)), "expected a msgpack map, got a msgpack extension type"),
+    (_with_duplicate_seq(), "duplicate map key str 'seq'"),
+    (b"\x81\x01\x01", "expected a string, got an integer (a map key)"),               # int map key
+    (EXAMPLES["robot_state"].encode().replace(b"tool_frame", b"\xff\xfeol_frame"), "not a valid msgpack payload"),  # bad UTF-8
     (b"\x80" , "RobotState.schema_version: missing"),
     ("a string", "expected bytes, got str"),
     (None, "expected bytes, got NoneType"),
@@ -397,9 +404,3 @@ def test_what_trusted_sends_is_still_checked_by_the_receiver():
     bad = ErrorReply.trusted(code="not a code!", message="m")  # the producer broke its promise
     with pytest.raises(ProtoError, match="ErrorReply.code"):
         ErrorReply.decode(bad.encode())
-
-
-def test_trajectory_reply_fast_encode_writes_the_generic_bytes():
-    from curvvae_proto.codec import Message
-    msg = EXAMPLES["trajectory_reply"]
-    assert msg.encode() == Message.encode(msg)

@@ -17,7 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from curvvae_proto.messages import TrajectoryRequest, _fast_trajectory_request
+from curvvae_proto.messages import TrajectoryRequest
 from services.model_server.core import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
                                         ModelService, ServiceConfig)
 from services.model_server.fast_path import FastTrajectory
@@ -41,8 +41,7 @@ def check_agrees(service: ModelService, data: bytes, model: str = "curvvae") -> 
     fast = service.trajectory_bytes(data, model)
     if fast is None:
         return False
-    request = _fast_trajectory_request(data)
-    assert request is not None, data  # never more lenient than the Python decoder
+    request = TrajectoryRequest.decode(data)  # never more lenient than the decoder
     reply = service.trajectory(request, model)
     assert bytes(fast[0]) == reply.encode(), data
     assert [list(fast[1])] == reply.flags
