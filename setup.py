@@ -25,6 +25,10 @@ def _module(name: str, source: str, flags: list[str], libraries: tuple[str, ...]
 ext_modules = [
     # idle-priority spinners (services/runtime/realtime.py: KeepAwake)
     _module("services.runtime._awake", "services/runtime/_awake.c", ["-O2", "-pthread"], ("pthread",)),
+    # the realtime controller's tick (services/rt_controller/kernel.py): no FMA contraction, so it matches its
+    # numpy oracle (tests/services/rt_controller/oracle.py) to the last bit
+    _module("services.rt_controller._tick", "services/rt_controller/_tick.c",
+            ["-O2", "-ffp-contract=off", "-fno-math-errno"], ("m",)),
 ]
 
 setup(ext_modules=ext_modules)

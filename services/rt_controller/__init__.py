@@ -9,7 +9,7 @@ One file per concern; only `adapter` and `main` import zenoh:
 - `safety`        trajectory and measured-state limit checks, errors naming waypoint/joint/value/limit
 - `core`          the state machine (IDLE, TRACKING, HOLD, FAULT; one way into holding; safe hold)
 - `inputs`        trajectory intake, the single-slot mailbox, reject labels and rate limiting
-- `fasttick`      the steady tick, the RobotState decode and the RobotEffort encode in C (`_tick.c`)
+- `kernel`        the tick's arithmetic in C (`_tick.c`, built at install time) and the one block of memory it owns
 - `loop`          one tick from payload bytes to effort bytes, realtime or lockstep clock
 - `timing`        absolute-deadline timer (sleep then spin, overruns) and tick statistics
 - `metrics`       Prometheus metrics

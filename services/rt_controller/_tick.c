@@ -1,158 +1,221 @@
-/* The controller's steady tick in C: what runs 500 times a second when nothing changes.
+/* services.rt_controller._tick — the controller's per-tick arithmetic and the memory it works on.
+ * Built when the project is installed (setup.py); kernel.py wraps it.
  *
- * Why: on a small (virtual) CPU the tick's cost is not arithmetic, it is the
- * number of Python and numpy operations, and each of them runs several times
- * slower after the loop thread slept between ticks (caches and predictors go
- * cold). The numpy version of the tick is ~60 small array operations; this file
- * does the same arithmetic in four calls. The Python modules (interpolation.py,
- * pid.py, safety.py, core.py) remain the reference and the general path:
- * every transition (a new trajectory, arrival, a fault, a hold request, the
- * first state) runs there, and the tests hold this file to the same numbers.
+ * `State` owns one `ctl_t`: every array and scalar the tick reads or writes (measured state,
+ * reference, follower, PID, checks, Pinocchio's configuration vector), inline, no pointers. It
+ * exports that block through the buffer protocol, and `layout()` says where each field is (name,
+ * offset, type, shape, from offsetof/sizeof); the Python objects (core.py, interpolation.py, pid.py,
+ * safety.py) are numpy views onto it, after kernel.py checked the layout field by field. The
+ * trajectory being followed is the one thing not copied in: `bind` holds its two arrays' buffers
+ * (a reference each, released by the next `bind` or when the State goes).
  *
- *   ctl_decode_state   RobotState bytes -> the controller's q and dq (when its seq is new), stamp, seq;
- *                      only the canonical encoding that curvvae_proto writes, every field checked as
- *                      its decoder checks it; anything else returns -1 and the generic decoder
- *                      decides (and words the error)
- *   ctl_reference      the reference at t (the paper's segment from the measured angles, re-basing
- *                      the PID's hand-over), the state check, the path tolerance, e = q_ref - q and
- *                      Pinocchio's configuration vector; returns non-zero *before changing anything*
- *                      when the tick needs a transition, so Python can run the general tick instead
- *   ctl_effort         the PID scaled by M(q) plus g(q) (read from Pinocchio's data), anti-windup,
- *                      clipping, saturation counts
- *   ctl_encode_effort  RobotEffort's canonical bytes (identical to RobotEffort.encode)
+ * Methods (each one step of Controller.tick; the transitions between them stay in Python):
  *
- * Operations are written in the order of the numpy code with no contraction
- * into FMAs (-ffp-contract=off), so results match it to the last bit except
- * where numpy's own kernels (matmul, cos/sin) round differently.
- * No allocation, no locks, no system calls.
+ *   bind(q_rad, time_to_goal_s) / bind(None, None)
+ *                     the trajectory to follow ((n, 7) and (n,) C-contiguous float64), or none
+ *   start(t)          begin the bound trajectory at control time t: segment 0 from the measured angles
+ *   sample(t)         the paper's reference at t (crossing a waypoint's time starts the next segment from
+ *                     the measured angles, and re-bases the PID's hand-over), progress; True once arrived
+ *   rebase()          the reference jumped by `jump`: hand-over -= kp * jump (when handover_s != 0)
+ *   check_state()     -1, j (joint j's angle outside [lo, hi]) or 7 + j (|dq| above vfault, j the fastest)
+ *   path_check()      -1, or j: |q_ref - q| is largest at joint j and above path_tol
+ *   configure()       Pinocchio's configuration vector qp from q (cos/sin for continuous joints)
+ *   effort(dt, g, M)  e = q_ref - q, the PID scaled by M(q) plus g(q) (g: 7 float64, M: 7x7 float64,
+ *                     symmetric), anti-windup, clipping, saturation counts; True when every effort is finite
+ *
+ * Operations are written in the order of the numpy oracle (tests/services/rt_controller/oracle.py)
+ * with no contraction into FMAs (-ffp-contract=off), so the two agree to the last bit.
+ * The tick's methods allocate nothing, take no locks, make no system calls, and keep the GIL.
  */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 #include <string.h>
 
 #define NJ 7
+#define NQ_MAX (2 * NJ)
 
-/* follower scalars (interpolation.py: WaypointFollower._s) */
-enum { F_T0, F_T_START, F_T_GOAL, F_INDEX, F_ARRIVED, F_REBASED, F_N };
-
-/* Field order and types must match fasttick._Ctl. */
 typedef struct {
-    /* controller (core.py) */
-    double *q, *dq, *q_ref, *dq_ref, *err, *tau, *tau_ff;
-    int64_t *sat_ticks;
-    /* follower (interpolation.py) */
-    double *fs, *jump, *q_start, *q_goal, *slope;
-    const double *traj_q, *traj_t; /* the trajectory being followed: (n, 7) and (n,), or NULL */
-    int64_t traj_n;
-    /* PID (pid.py) */
-    const double *kp, *ki, *kd, *ilim, *elim;
+    /* the controller (core.py); err, q_ref, tau, q adjacent: Controller.reported's four rows */
+    double err[NJ], q_ref[NJ], tau[NJ], q[NJ];
+    double dq[NJ], dq_ref[NJ], tau_ff[NJ];
+    int64_t sat_ticks[NJ];
+    double progress;
+    /* the follower (interpolation.py) */
+    double t0, t_start, t_goal;
+    int64_t index, traj_n;
+    uint8_t arrived, rebased;
+    double jump[NJ], q_start[NJ], q_goal[NJ], slope[NJ];
+    /* the PID (pid.py): gains, then state */
+    double kp[NJ], ki[NJ], kd[NJ], ilim[NJ], elim[NJ];
     double vff, handover_s, ff_filter_s;
-    double *integral, *handover, *dq_ff, *u, *raw;
-    uint8_t *saturated;
-    /* state check (safety.py) and path tolerance */
-    const double *lo, *hi;
-    double vfault, path_tol;
-    /* Pinocchio: configuration vector and where its data keeps g(q) and M(q) */
-    double *qp;
-    int64_t n_cont, n_rev;
-    int64_t cont_j[NJ], cos_k[NJ], sin_k[NJ], rev_j[NJ], rev_k[NJ];
-    const double *g, *M; /* M: 7x7, symmetric */
+    double integral[NJ], handover[NJ], dq_ff[NJ], u[NJ], raw[NJ];
+    uint8_t saturated[NJ];
+    /* the state check (safety.py) and the path tolerance */
+    double lo[NJ], hi[NJ], vfault, path_tol;
+    /* Pinocchio's configuration vector and where the angles go in it (Kinematics.configuration_layout) */
+    double qp[NQ_MAX];
+    int64_t n_cont, n_rev, cont_j[NJ], cos_k[NJ], sin_k[NJ], rev_j[NJ], rev_k[NJ];
 } ctl_t;
 
-enum { OK = 0, BAIL_STATE = 1, BAIL_ARRIVED = 2, BAIL_PATH = 3 };
+_Static_assert(offsetof(ctl_t, q_ref) == offsetof(ctl_t, err) + sizeof(double[NJ]), "reported rows adjacent");
+_Static_assert(offsetof(ctl_t, tau) == offsetof(ctl_t, q_ref) + sizeof(double[NJ]), "reported rows adjacent");
+_Static_assert(offsetof(ctl_t, q) == offsetof(ctl_t, tau) + sizeof(double[NJ]), "reported rows adjacent");
 
-int ctl_abi(void) { return (int)sizeof(ctl_t); }
+/* -- the layout table ---------------------------------------------------------------------- */
 
-/* -- the tick ------------------------------------------------------------------------------ */
+typedef struct {
+    const char *name;
+    size_t offset, size;
+    const char *type; /* numpy's kind and item size */
+    size_t item;
+    Py_ssize_t n; /* -1: a scalar */
+} field_t;
 
-int ctl_reference(ctl_t *c, double t, int tracking, double *progress)
+#define F(name, type, item) {#name, offsetof(ctl_t, name), sizeof(((ctl_t *)0)->name), type, item, \
+                             sizeof(((ctl_t *)0)->name) / (item)}
+#define S(name, type, item) {#name, offsetof(ctl_t, name), sizeof(((ctl_t *)0)->name), type, item, -1}
+
+static const field_t FIELDS[] = {
+    F(err, "f8", 8), F(q_ref, "f8", 8), F(tau, "f8", 8), F(q, "f8", 8),
+    F(dq, "f8", 8), F(dq_ref, "f8", 8), F(tau_ff, "f8", 8), F(sat_ticks, "i8", 8), S(progress, "f8", 8),
+    S(t0, "f8", 8), S(t_start, "f8", 8), S(t_goal, "f8", 8), S(index, "i8", 8), S(traj_n, "i8", 8),
+    S(arrived, "b1", 1), S(rebased, "b1", 1),
+    F(jump, "f8", 8), F(q_start, "f8", 8), F(q_goal, "f8", 8), F(slope, "f8", 8),
+    F(kp, "f8", 8), F(ki, "f8", 8), F(kd, "f8", 8), F(ilim, "f8", 8), F(elim, "f8", 8),
+    S(vff, "f8", 8), S(handover_s, "f8", 8), S(ff_filter_s, "f8", 8),
+    F(integral, "f8", 8), F(handover, "f8", 8), F(dq_ff, "f8", 8), F(u, "f8", 8), F(raw, "f8", 8),
+    F(saturated, "b1", 1),
+    F(lo, "f8", 8), F(hi, "f8", 8), S(vfault, "f8", 8), S(path_tol, "f8", 8),
+    F(qp, "f8", 8), S(n_cont, "i8", 8), S(n_rev, "i8", 8),
+    F(cont_j, "i8", 8), F(cos_k, "i8", 8), F(sin_k, "i8", 8), F(rev_j, "i8", 8), F(rev_k, "i8", 8),
+};
+
+/* -- the arithmetic ------------------------------------------------------------------------ */
+
+typedef struct {
+    const double *q, *t; /* (n, 7) and (n,), or NULL */
+} traj_t;
+
+/* the segment to waypoint i, from the measured angles at t (WaypointFollower's segment rule) */
+static void begin_segment(ctl_t *c, const traj_t *tr, int64_t i, double t)
 {
     int j;
-    /* the state check first: it reads only the measured state (StateCheck.check; NaN bails too) */
-    for (j = 0; j < NJ; j++)
-        if (!(c->q[j] >= c->lo[j] && c->q[j] <= c->hi[j]) || !(fabs(c->dq[j]) <= c->vfault)) return BAIL_STATE;
+    memcpy(c->q_start, c->q, sizeof c->q_start);
+    memcpy(c->q_goal, tr->q + NJ * i, sizeof c->q_goal);
+    c->t_start = t;
+    c->t_goal = c->t0 + tr->t[i];
+    double span = c->t_goal - t;
+    if (span > 1e-9) {
+        for (j = 0; j < NJ; j++) {
+            double d = c->q_goal[j] - c->q_start[j];
+            c->slope[j] = d / span;
+        }
+    } else { /* a goal at this very instant: the reference is the goal itself */
+        memcpy(c->q_start, c->q_goal, sizeof c->q_start);
+        memset(c->slope, 0, sizeof c->slope);
+    }
+}
 
-    /* WaypointFollower.sample, into locals until nothing can bail */
-    double *fs = c->fs;
-    int rebased = 0;
-    int64_t index = (int64_t)fs[F_INDEX];
-    double t_start = fs[F_T_START], t_goal = fs[F_T_GOAL];
-    double q_start[NJ], q_goal[NJ], slope[NJ], jump[NJ], q_ref[NJ], dq_ref[NJ];
-    memcpy(q_start, c->q_start, sizeof q_start);
-    memcpy(q_goal, c->q_goal, sizeof q_goal);
-    memcpy(slope, c->slope, sizeof slope);
-    int arrived = fs[F_ARRIVED] != 0.0;
-    if (c->traj_q != NULL && !arrived && t >= t_goal) {
-        int64_t n = c->traj_n, i = index + 1;
-        double rel = t - fs[F_T0];
-        while (i < n && c->traj_t[i] <= rel) i++;
-        if (i >= n) return BAIL_ARRIVED; /* holding at the end is a transition */
-        for (j = 0; j < NJ; j++) jump[j] = c->q[j] - q_goal[j];
-        index = i;
-        memcpy(q_start, c->q, sizeof q_start);
-        memcpy(q_goal, c->traj_q + NJ * i, sizeof q_goal);
-        t_start = t;
-        t_goal = fs[F_T0] + c->traj_t[i];
-        double span = t_goal - t;
-        if (span > 1e-9) {
-            for (j = 0; j < NJ; j++) slope[j] = (q_goal[j] - q_start[j]) / span;
+static void rebase(ctl_t *c)
+{
+    if (c->handover_s == 0.0) return; /* the effort then steps with the reference */
+    for (int j = 0; j < NJ; j++) {
+        double a = c->kp[j] * c->jump[j];
+        c->handover[j] = c->handover[j] - a;
+    }
+}
+
+static int sample(ctl_t *c, const traj_t *tr, double t)
+{
+    int j;
+    c->rebased = 0;
+    if (tr->q != NULL && !c->arrived && t >= c->t_goal) {
+        int64_t n = c->traj_n, i = c->index + 1;
+        double rel = t - c->t0;
+        while (i < n && tr->t[i] <= rel) i++; /* skip waypoints whose time already passed */
+        if (i >= n) {
+            c->index = n - 1;
+            c->arrived = 1;
+            memcpy(c->q_goal, tr->q + NJ * (n - 1), sizeof c->q_goal);
+            memset(c->slope, 0, sizeof c->slope);
         } else {
-            memcpy(q_start, q_goal, sizeof q_start);
-            memset(slope, 0, sizeof slope);
+            /* the reference at this instant was the old goal (its time has passed) */
+            for (j = 0; j < NJ; j++) c->jump[j] = c->q[j] - c->q_goal[j];
+            c->index = i;
+            begin_segment(c, tr, i, t);
+            c->rebased = 1;
+            rebase(c);
         }
-        rebased = 1;
     }
-    if (arrived || c->traj_q == NULL) {
-        memcpy(q_ref, q_goal, sizeof q_ref);
-        memset(dq_ref, 0, sizeof dq_ref);
+    if (c->arrived || tr->q == NULL) {
+        memcpy(c->q_ref, c->q_goal, sizeof c->q_ref);
+        memset(c->dq_ref, 0, sizeof c->dq_ref);
     } else {
-        double dt = t - t_start;
+        double dt = t - c->t_start;
         for (j = 0; j < NJ; j++) {
-            double d = slope[j] * dt;
-            q_ref[j] = q_start[j] + d;
+            double d = c->slope[j] * dt;
+            c->q_ref[j] = c->q_start[j] + d;
         }
-        memcpy(dq_ref, slope, sizeof dq_ref);
+        memcpy(c->dq_ref, c->slope, sizeof c->dq_ref);
     }
-    /* the path tolerance (Controller.tick), on the new reference */
-    if (tracking && c->path_tol > 0.0) {
-        double emax = 0.0;
-        for (j = 0; j < NJ; j++) {
-            double e = fabs(q_ref[j] - c->q[j]);
-            if (e > emax) emax = e;
-        }
-        if (emax > c->path_tol) return BAIL_PATH;
+    if (tr->q == NULL) {
+        c->progress = c->arrived ? 1.0 : 0.0;
+    } else {
+        double p = (t - c->t0) / tr->t[c->traj_n - 1];
+        c->progress = p > 0.0 ? (p < 1.0 ? p : 1.0) : 0.0;
     }
+    return c->arrived != 0;
+}
 
-    /* commit */
-    fs[F_REBASED] = rebased;
-    if (rebased) {
-        fs[F_INDEX] = (double)index;
-        fs[F_T_START] = t_start;
-        fs[F_T_GOAL] = t_goal;
-        memcpy(c->jump, jump, sizeof jump);
-        memcpy(c->q_start, q_start, sizeof q_start);
-        memcpy(c->q_goal, q_goal, sizeof q_goal);
-        memcpy(c->slope, slope, sizeof slope);
-        if (c->handover_s != 0.0) /* JointPid.rebase */
-            for (j = 0; j < NJ; j++) c->handover[j] = c->handover[j] - c->kp[j] * jump[j];
+static int check_state(const ctl_t *c)
+{
+    int j, jm = 0;
+    for (j = 0; j < NJ; j++)
+        if (!(c->q[j] >= c->lo[j] && c->q[j] <= c->hi[j])) return j; /* NaN is out of bounds too */
+    for (j = 0; j < NJ; j++)
+        if (isnan(c->dq[j])) return NJ + j;
+    double m = fabs(c->dq[0]);
+    for (j = 1; j < NJ; j++) {
+        double a = fabs(c->dq[j]);
+        if (a > m) { m = a; jm = j; }
     }
-    memcpy(c->q_ref, q_ref, sizeof q_ref);
-    memcpy(c->dq_ref, dq_ref, sizeof dq_ref);
-    if (tracking && c->traj_q != NULL) {
-        double p = (t - fs[F_T0]) / c->traj_t[c->traj_n - 1];
-        *progress = p < 0.0 ? 0.0 : (p > 1.0 ? 1.0 : p);
+    return m > c->vfault ? NJ + jm : -1;
+}
+
+static int path_check(const ctl_t *c)
+{
+    int j, jm = 0;
+    double m = fabs(c->q_ref[0] - c->q[0]);
+    for (j = 1; j < NJ; j++) {
+        double a = fabs(c->q_ref[j] - c->q[j]);
+        if (a > m) { m = a; jm = j; }
     }
-    for (j = 0; j < NJ; j++) c->err[j] = c->q_ref[j] - c->q[j];
-    for (int64_t k = 0; k < c->n_cont; k++) {
+    return m > c->path_tol ? jm : -1;
+}
+
+static int configure(ctl_t *c)
+{
+    int64_t k;
+    if (c->n_cont < 0 || c->n_cont > NJ || c->n_rev < 0 || c->n_rev > NJ) return 0;
+    for (k = 0; k < c->n_cont; k++)
+        if (c->cont_j[k] < 0 || c->cont_j[k] >= NJ || c->cos_k[k] < 0 || c->cos_k[k] >= NQ_MAX || c->sin_k[k] < 0
+            || c->sin_k[k] >= NQ_MAX) return 0;
+    for (k = 0; k < c->n_rev; k++)
+        if (c->rev_j[k] < 0 || c->rev_j[k] >= NJ || c->rev_k[k] < 0 || c->rev_k[k] >= NQ_MAX) return 0;
+    for (k = 0; k < c->n_cont; k++) {
         double a = c->q[c->cont_j[k]];
         c->qp[c->cos_k[k]] = cos(a);
         c->qp[c->sin_k[k]] = sin(a);
     }
-    for (int64_t k = 0; k < c->n_rev; k++) c->qp[c->rev_k[k]] = c->q[c->rev_j[k]];
-    return OK;
+    for (k = 0; k < c->n_rev; k++) c->qp[c->rev_k[k]] = c->q[c->rev_j[k]];
+    return 1;
 }
 
-static void pid_output(ctl_t *c)
+static void pid_output(ctl_t *c, const double *g, const double *M)
 {
     int i, j;
     for (j = 0; j < NJ; j++) {
@@ -166,17 +229,20 @@ static void pid_output(ctl_t *c)
     }
     for (i = 0; i < NJ; i++) {
         double s = 0.0;
-        for (j = 0; j < NJ; j++) s += c->M[i + NJ * j] * c->u[j];
-        c->raw[i] = s + c->g[i];
+        for (j = 0; j < NJ; j++) {
+            double p = M[i + NJ * j] * c->u[j];
+            s += p;
+        }
+        c->raw[i] = s + g[i];
     }
 }
 
-/* JointPid.update + the controller's bookkeeping; returns 1 when every effort is finite */
-int ctl_effort(ctl_t *c, double dt)
+static int effort(ctl_t *c, double dt, const double *g, const double *M)
 {
     int j;
     double prev_i[NJ];
-    if (c->ff_filter_s > 0.0) {
+    for (j = 0; j < NJ; j++) c->err[j] = c->q_ref[j] - c->q[j];
+    if (c->ff_filter_s > 0.0) { /* the fed-forward slope through a first-order low-pass */
         double k = -expm1(-dt / c->ff_filter_s);
         for (j = 0; j < NJ; j++) {
             double a = c->dq_ref[j] - c->dq_ff[j];
@@ -184,16 +250,18 @@ int ctl_effort(ctl_t *c, double dt)
             c->dq_ff[j] += a;
         }
     } else {
-        memcpy(c->dq_ff, c->dq_ref, sizeof prev_i);
+        memcpy(c->dq_ff, c->dq_ref, sizeof c->dq_ff);
     }
     memcpy(prev_i, c->integral, sizeof prev_i);
-    for (j = 0; j < NJ; j++) {
+    for (j = 0; j < NJ; j++) { /* I += Ki e dt, clamped */
         double a = c->ki[j] * c->err[j];
         a *= dt;
         double v = c->integral[j] + a, l = c->ilim[j];
         c->integral[j] = v < -l ? -l : (v > l ? l : v);
     }
-    pid_output(c);
+    pid_output(c, g, M);
+    /* conditional integration: where the effort is clipped and the error pushes further into the limit,
+     * that joint keeps its previous integral (and the output is computed again) */
     int any = 0;
     for (j = 0; j < NJ; j++) {
         int hi = c->raw[j] > c->elim[j] && c->err[j] > 0.0;
@@ -203,7 +271,7 @@ int ctl_effort(ctl_t *c, double dt)
             any = 1;
         }
     }
-    if (any) pid_output(c);
+    if (any) pid_output(c, g, M);
     double sum = 0.0;
     for (j = 0; j < NJ; j++) {
         double r = c->raw[j], l = c->elim[j];
@@ -211,172 +279,253 @@ int ctl_effort(ctl_t *c, double dt)
         c->tau[j] = v;
         c->saturated[j] = v != r;
         c->sat_ticks[j] += v != r;
-        c->tau_ff[j] = c->g[j];
+        c->tau_ff[j] = g[j];
         sum += v;
     }
-    if (c->handover_s > 0.0) {
+    if (c->handover_s > 0.0) { /* fades from the next tick on */
         double k = exp(-dt / c->handover_s);
         for (j = 0; j < NJ; j++) c->handover[j] *= k;
     }
     return isfinite(sum) ? 1 : 0;
 }
 
-/* -- the wire ------------------------------------------------------------------------------ */
+/* -- the Python type ----------------------------------------------------------------------- */
 
-static void put_f64(uint8_t *p, double v)
-{
-    uint64_t u;
-    memcpy(&u, &v, 8);
-    for (int k = 7; k >= 0; k--) { p[k] = (uint8_t)u; u >>= 8; }
-}
-
-static double get_f64(const uint8_t *p)
-{
-    uint64_t u = 0;
-    for (int k = 0; k < 8; k++) u = (u << 8) | p[k];
-    double v;
-    memcpy(&v, &u, 8);
-    return v;
-}
-
-/* msgpack's smallest encoding of an unsigned integer, as msgpack-python writes it */
-static int put_uint(uint8_t *p, uint64_t v)
-{
-    if (v < 128) { p[0] = (uint8_t)v; return 1; }
-    int n, tag;
-    if (v <= 0xff) { n = 1; tag = 0xcc; }
-    else if (v <= 0xffff) { n = 2; tag = 0xcd; }
-    else if (v <= 0xffffffffu) { n = 4; tag = 0xce; }
-    else { n = 8; tag = 0xcf; }
-    p[0] = (uint8_t)tag;
-    for (int k = n; k >= 1; k--) { p[k] = (uint8_t)v; v >>= 8; }
-    return n + 1;
-}
-
-static int put_key(uint8_t *p, const char *s)
-{
-    int n = (int)strlen(s);
-    p[0] = (uint8_t)(0xa0 | n);
-    memcpy(p + 1, s, (size_t)n);
-    return n + 1;
-}
-
-#define EFFORT_MAX_BYTES 128
-
-int ctl_encode_effort(const double *tau, double stamp_s, uint64_t seq, uint8_t *out)
-{
-    uint8_t *p = out;
-    *p++ = 0x84;
-    p += put_key(p, "schema_version");
-    *p++ = 0x01;
-    p += put_key(p, "tau_nm");
-    *p++ = 0x90 | NJ;
-    for (int j = 0; j < NJ; j++) { *p++ = 0xcb; put_f64(p, tau[j]); p += 8; }
-    p += put_key(p, "stamp_s");
-    *p++ = 0xcb; put_f64(p, stamp_s); p += 8;
-    p += put_key(p, "seq");
-    p += put_uint(p, seq);
-    return (int)(p - out);
-}
-
-typedef struct { const uint8_t *p, *end; } rd_t;
-
-static int expect(rd_t *r, const uint8_t *bytes, size_t n)
-{
-    if ((size_t)(r->end - r->p) < n || memcmp(r->p, bytes, n) != 0) return 0;
-    r->p += n;
-    return 1;
-}
-
-static int key(rd_t *r, const char *s)
-{
-    uint8_t buf[32];
-    int n = put_key(buf, s);
-    return expect(r, buf, (size_t)n);
-}
-
-/* a fixarray of n float64 (0xcb), all finite */
-static int floats(rd_t *r, int n, double *out)
-{
-    if (r->end - r->p < 1 + 9 * n || r->p[0] != (0x90 | n)) return 0;
-    r->p++;
-    for (int k = 0; k < n; k++) {
-        if (r->p[0] != 0xcb) return 0;
-        double v = get_f64(r->p + 1);
-        if (!isfinite(v)) return 0;
-        out[k] = v;
-        r->p += 9;
-    }
-    return 1;
-}
-
-/* msgpack uint in its smallest encoding (a longer one is valid msgpack, but not ours: generic path) */
-static int uint_canonical(rd_t *r, uint64_t *out)
-{
-    if (r->p >= r->end) return 0;
-    uint8_t tag = r->p[0];
-    if (tag < 0x80) { *out = tag; r->p++; return 1; }
-    int n = tag == 0xcc ? 1 : tag == 0xcd ? 2 : tag == 0xce ? 4 : tag == 0xcf ? 8 : 0;
-    if (n == 0 || r->end - r->p < 1 + n) return 0;
-    uint64_t v = 0;
-    for (int k = 1; k <= n; k++) v = (v << 8) | r->p[k];
-    uint64_t min = n == 1 ? 0x80 : n == 2 ? 0x100 : n == 4 ? 0x10000 : 0x100000000ull;
-    if (v < min) return 0;
-    r->p += 1 + n;
-    *out = v;
-    return 1;
-}
-
-/* Where ctl_decode_state puts a state (field order must match fasttick._Rd). */
 typedef struct {
-    double *q, *dq;     /* the controller's measured state, written only for a new seq */
-    double stamp_s;
-    uint64_t seq, last_seq;
-    int64_t have_last;  /* last_seq is valid */
-} rd_t_out;
+    PyObject_HEAD
+    ctl_t c;
+    Py_buffer q_buf, t_buf; /* the bound trajectory's arrays (obj NULL when none) */
+    traj_t tr;
+} State;
 
-int ctl_rd_abi(void) { return (int)sizeof(rd_t_out); }
-
-/* RobotState (curvvae_proto.messages): 0 = a new state (seq differs from last_seq: q and dq written,
- * last_seq = seq), 1 = the state already taken (same seq: nothing written), -1 = not decoded here, ask
- * the generic decoder (nothing written). stamp_s and seq are set for 0 and 1.
- * Accepted: exactly the bytes RobotState.encode writes (keys in order, float64 arrays, finite values,
- * stamp >= 0, a unit quaternion with margin, at most 15 printable-ASCII contact names of 1..31 bytes). */
-int ctl_decode_state(const uint8_t *buf, int64_t len, rd_t_out *out)
+static void unbind(State *s)
 {
-    static const uint8_t head[] = {0x89};
-    rd_t r = {buf, buf + len};
-    double tmp_q[NJ], tmp_dq[NJ], other[NJ], stamp;
-    uint64_t s;
-    if (!expect(&r, head, 1) || !key(&r, "schema_version") || r.p >= r.end || *r.p++ != 0x01) return -1;
-    if (!key(&r, "q_rad") || !floats(&r, NJ, tmp_q)) return -1;
-    if (!key(&r, "dq_rad_s") || !floats(&r, NJ, tmp_dq)) return -1;
-    if (!key(&r, "tau_nm") || !floats(&r, NJ, other)) return -1;
-    if (!key(&r, "tip_position_m") || !floats(&r, 3, other)) return -1;
-    if (!key(&r, "tip_quat_wxyz") || !floats(&r, 4, other)) return -1;
-    double nn = other[0] * other[0] + other[1] * other[1] + other[2] * other[2] + other[3] * other[3];
-    if (!(fabs(sqrt(nn) - 1.0) <= 0.9e-6)) return -1; /* the decoder's tolerance is 1e-6: a margin for rounding */
-    if (!key(&r, "contacts") || r.p >= r.end || (r.p[0] & 0xf0) != 0x90) return -1;
-    int nc = *r.p++ & 0x0f;
-    for (int k = 0; k < nc; k++) {
-        if (r.p >= r.end || (r.p[0] & 0xe0) != 0xa0) return -1;
-        int n = r.p[0] & 0x1f;
-        if (n < 1 || r.end - r.p < 1 + n) return -1;
-        for (int b = 1; b <= n; b++)
-            if (r.p[b] < 0x20 || r.p[b] > 0x7e) return -1;
-        r.p += 1 + n;
+    if (s->q_buf.obj != NULL) PyBuffer_Release(&s->q_buf);
+    if (s->t_buf.obj != NULL) PyBuffer_Release(&s->t_buf);
+    s->q_buf.obj = s->t_buf.obj = NULL;
+    s->tr.q = s->tr.t = NULL;
+    s->c.traj_n = 0;
+}
+
+static PyObject *State_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
+{
+    if (PyTuple_GET_SIZE(args) != 0 || (kwds != NULL && PyDict_GET_SIZE(kwds) != 0)) {
+        PyErr_SetString(PyExc_TypeError, "State() takes no arguments");
+        return NULL;
     }
-    if (!key(&r, "stamp_s") || r.end - r.p < 9 || r.p[0] != 0xcb) return -1;
-    stamp = get_f64(r.p + 1);
-    if (!isfinite(stamp) || !(stamp >= 0.0)) return -1;
-    r.p += 9;
-    if (!key(&r, "seq") || !uint_canonical(&r, &s) || r.p != r.end) return -1;
-    out->stamp_s = stamp;
-    out->seq = s;
-    if (out->have_last && s == out->last_seq) return 1;
-    memcpy(out->q, tmp_q, sizeof tmp_q);
-    memcpy(out->dq, tmp_dq, sizeof tmp_dq);
-    out->last_seq = s;
-    out->have_last = 1;
-    return 0;
+    State *s = (State *)type->tp_alloc(type, 0); /* zeroed */
+    return (PyObject *)s;
+}
+
+static void State_dealloc(State *s)
+{
+    unbind(s);
+    Py_TYPE(s)->tp_free((PyObject *)s);
+}
+
+static int State_getbuffer(State *s, Py_buffer *view, int flags)
+{
+    return PyBuffer_FillInfo(view, (PyObject *)s, &s->c, sizeof s->c, 0, flags);
+}
+
+static PyBufferProcs State_as_buffer = {(getbufferproc)State_getbuffer, NULL};
+
+static int float_arg(PyObject *o, double *out)
+{
+    *out = PyFloat_AsDouble(o);
+    return !(*out == -1.0 && PyErr_Occurred());
+}
+
+/* a C-contiguous float64 buffer of `ndim` dimensions, the last one `last` long (0: any) */
+static int float_buffer(PyObject *o, Py_buffer *b, int ndim, Py_ssize_t last, const char *what)
+{
+    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) return 0;
+    if (b->ndim != ndim || strcmp(b->format, "d") != 0 || (last && b->shape[ndim - 1] != last)) {
+        PyErr_Format(PyExc_ValueError, "%s: expected a C-contiguous float64 array of %d dimensions%s, got format "
+                     "%s with %d dimensions", what, ndim, last ? " ending in 7" : "", b->format, b->ndim);
+        PyBuffer_Release(b);
+        return 0;
+    }
+    return 1;
+}
+
+static PyObject *State_bind(State *s, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "bind(q_rad, time_to_goal_s) takes two arguments");
+        return NULL;
+    }
+    if (args[0] == Py_None && args[1] == Py_None) {
+        unbind(s);
+        Py_RETURN_NONE;
+    }
+    Py_buffer qb, tb;
+    if (!float_buffer(args[0], &qb, 2, NJ, "q_rad")) return NULL;
+    if (!float_buffer(args[1], &tb, 1, 0, "time_to_goal_s")) {
+        PyBuffer_Release(&qb);
+        return NULL;
+    }
+    if (qb.shape[0] < 1 || tb.shape[0] != qb.shape[0]) {
+        PyErr_Format(PyExc_ValueError, "a trajectory needs n >= 1 waypoints and n times, got %zd and %zd",
+                     qb.shape[0], tb.shape[0]);
+        PyBuffer_Release(&qb);
+        PyBuffer_Release(&tb);
+        return NULL;
+    }
+    unbind(s);
+    s->q_buf = qb;
+    s->t_buf = tb;
+    s->tr.q = qb.buf;
+    s->tr.t = tb.buf;
+    s->c.traj_n = qb.shape[0];
+    Py_RETURN_NONE;
+}
+
+static PyObject *State_start(State *s, PyObject *t_obj)
+{
+    double t;
+    if (!float_arg(t_obj, &t)) return NULL;
+    if (s->tr.q == NULL) {
+        PyErr_SetString(PyExc_ValueError, "start: no trajectory bound");
+        return NULL;
+    }
+    s->c.t0 = t;
+    s->c.arrived = 0;
+    s->c.index = 0;
+    begin_segment(&s->c, &s->tr, 0, t);
+    Py_RETURN_NONE;
+}
+
+static PyObject *State_sample(State *s, PyObject *t_obj)
+{
+    double t;
+    if (!float_arg(t_obj, &t)) return NULL;
+    return PyBool_FromLong(sample(&s->c, &s->tr, t));
+}
+
+static PyObject *State_rebase(State *s, PyObject *unused)
+{
+    rebase(&s->c);
+    Py_RETURN_NONE;
+}
+
+static PyObject *State_check_state(State *s, PyObject *unused)
+{
+    return PyLong_FromLong(check_state(&s->c));
+}
+
+static PyObject *State_path_check(State *s, PyObject *unused)
+{
+    return PyLong_FromLong(path_check(&s->c));
+}
+
+static PyObject *State_configure(State *s, PyObject *unused)
+{
+    if (!configure(&s->c)) {
+        PyErr_SetString(PyExc_ValueError, "configure: the configuration layout (n_cont, n_rev, *_j, *_k) is out "
+                        "of range");
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
+static PyObject *State_effort(State *s, PyObject *const *args, Py_ssize_t nargs)
+{
+    double dt;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "effort(dt, g, M) takes three arguments");
+        return NULL;
+    }
+    if (!float_arg(args[0], &dt)) return NULL;
+    Py_buffer gb, mb;
+    if (PyObject_GetBuffer(args[1], &gb, PyBUF_ANY_CONTIGUOUS | PyBUF_FORMAT) != 0) return NULL;
+    if (PyObject_GetBuffer(args[2], &mb, PyBUF_ANY_CONTIGUOUS | PyBUF_FORMAT) != 0) {
+        PyBuffer_Release(&gb);
+        return NULL;
+    }
+    int ok = gb.len == NJ * 8 && mb.len == NJ * NJ * 8 && strcmp(gb.format, "d") == 0 && strcmp(mb.format, "d") == 0;
+    int finite = ok ? effort(&s->c, dt, gb.buf, mb.buf) : 0;
+    PyBuffer_Release(&gb);
+    PyBuffer_Release(&mb);
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "effort: g must be 7 float64 and M 7x7 float64, contiguous");
+        return NULL;
+    }
+    return PyBool_FromLong(finite);
+}
+
+static PyMethodDef State_methods[] = {
+    {"bind", (PyCFunction)(void (*)(void))State_bind, METH_FASTCALL,
+     "bind(q_rad, time_to_goal_s): the trajectory to follow (held until the next bind); bind(None, None): none"},
+    {"start", (PyCFunction)State_start, METH_O, "start(t): begin the bound trajectory at t from the measured angles"},
+    {"sample", (PyCFunction)State_sample, METH_O, "sample(t): the reference at t; True once arrived"},
+    {"rebase", (PyCFunction)State_rebase, METH_NOARGS, "rebase(): the PID's hand-over absorbs the reference's jump"},
+    {"check_state", (PyCFunction)State_check_state, METH_NOARGS,
+     "check_state(): -1, j (angle out of bounds) or 7 + j (speed above the fault threshold)"},
+    {"path_check", (PyCFunction)State_path_check, METH_NOARGS,
+     "path_check(): -1, or the joint whose |q_ref - q| is largest and above path_tol"},
+    {"configure", (PyCFunction)State_configure, METH_NOARGS, "configure(): Pinocchio's configuration vector qp from q"},
+    {"effort", (PyCFunction)(void (*)(void))State_effort, METH_FASTCALL,
+     "effort(dt, g, M): the PID effort into tau; True when it is finite"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject StateType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "services.rt_controller._tick.State",
+    .tp_basicsize = sizeof(State),
+    .tp_dealloc = (destructor)State_dealloc,
+    .tp_as_buffer = &State_as_buffer,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "The controller's state, one block of memory (buffer protocol; layout() says where each field is).",
+    .tp_methods = State_methods,
+    .tp_new = State_new,
+};
+
+static PyObject *layout(PyObject *module, PyObject *unused)
+{
+    size_t n = sizeof FIELDS / sizeof FIELDS[0];
+    PyObject *out = PyTuple_New((Py_ssize_t)n);
+    if (out == NULL) return NULL;
+    for (size_t k = 0; k < n; k++) {
+        const field_t *f = &FIELDS[k];
+        PyObject *row = f->n < 0 ? Py_BuildValue("(sns())", f->name, (Py_ssize_t)f->offset, f->type)
+                                 : Py_BuildValue("(sns(n))", f->name, (Py_ssize_t)f->offset, f->type, f->n);
+        if (row == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(out, (Py_ssize_t)k, row);
+    }
+    return out;
+}
+
+static PyMethodDef module_methods[] = {
+    {"layout", layout, METH_NOARGS, "layout(): State's fields, in order, as (name, offset, type, shape)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module_def = {
+    PyModuleDef_HEAD_INIT, "_tick", "The realtime controller's per-tick arithmetic (kernel.py wraps it).", -1,
+    module_methods,
+};
+
+PyMODINIT_FUNC PyInit__tick(void)
+{
+    for (size_t k = 0; k < sizeof FIELDS / sizeof FIELDS[0]; k++) /* the table describes whole fields */
+        if ((FIELDS[k].n < 0 ? 1 : (size_t)FIELDS[k].n) * FIELDS[k].item != FIELDS[k].size) {
+            PyErr_Format(PyExc_ImportError, "_tick: field %s's size does not match its table row", FIELDS[k].name);
+            return NULL;
+        }
+    if (PyType_Ready(&StateType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&module_def);
+    if (m == NULL) return NULL;
+    Py_INCREF(&StateType);
+    if (PyModule_AddObject(m, "State", (PyObject *)&StateType) < 0
+        || PyModule_AddIntConstant(m, "SIZE", (long)sizeof(ctl_t)) < 0) {
+        Py_DECREF(&StateType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
 }

@@ -76,9 +76,6 @@ class RtControllerSettings(ServiceSettings):
     cpu_affinity: tuple[int, ...] = setting((), help="CPUs the loop thread may run on (empty = any)", check=_cpus)
     keep_cpu_awake: bool = setting(False, help="spin an idle-priority (SCHED_IDLE) thread on each CPU of cpu_affinity, so those CPUs never halt between periods: on a virtual machine a halted vCPU wakes late and runs cold (the user-space stand-in for the kernel's idle=poll). Uses the rest of those CPUs at idle priority; needs cpu_affinity")
     mlockall: bool = setting(False, help="lock the process's memory (mlockall) so the loop never page-faults")
-    native_tick: bool = setting(True, help="run the steady tick, the RobotState decode and the RobotEffort "
-                                "encode in C (_tick.c, compiled once per machine; falls back to numpy without a C "
-                                "compiler); false = numpy only")
     gil_switch_interval_us: float = setting(100.0, help="CPython GIL switch interval while the loop runs (µs; "
                                             "CPython's default is 5000)", min=10.0, max=100000.0)
 

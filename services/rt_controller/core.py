@@ -29,9 +29,10 @@ off the loop: safety.check_trajectory). An accepted one replaces whatever was
 running, starting from the measured angles with a bumpless PID. A refusal
 leaves the current motion or hold untouched.
 
-The steady tick — nothing but time moved on — runs in C (fasttick.py: the same
-steps on the same arrays); `tick` falls back to the numpy steps below for every
-transition and where the C library is unavailable.
+Every tick's arithmetic — the reference along the segment, the state check,
+the path tolerance, the PID effort with M(q) and g(q) — is C (`_tick.c`,
+through kernel.py), on one block of C memory that every array here is a view
+of; this module decides the transitions between those steps.
 
 `tick` never allocates arrays, logs or blocks: events are appended, as
 `(level, code, message, details)`, to `events` (a bounded deque) for a non-
@@ -46,14 +47,13 @@ import dataclasses
 import math
 import numpy as np
 
-from curvvae.native import NativeUnavailable
 from curvvae.robot.gen3 import GEN3_LIMITS, JointLimits
 from curvvae_proto.messages import CONTROLLER_MODES
 
 from .config import RtControllerSettings
 from .dynamics import ArmDynamics
-from .fasttick import OK as KERNEL_OK, TickKernel
 from .interpolation import PreparedTrajectory, WaypointFollower
+from .kernel import NJ, Kernel
 from .pid import JointPid, PidGains
 from .safety import StateCheck, Violation, check_start
 
@@ -104,24 +104,40 @@ class Controller:
     """One instance per loop. Call `observe` on each new state, `offer`/`request_hold` as
     commands arrive, then `tick` once per period; publish `tau_nm` when it returns True."""
 
-    def __init__(self, config: ControllerConfig, dynamics: ArmDynamics, native: bool = True) -> None:
+    def __init__(self, config: ControllerConfig, dynamics: ArmDynamics, kernel: Kernel | None = None) -> None:
+        """`kernel`: the state block and its per-tick arithmetic (default: a new `kernel.Kernel`, the C one;
+        the tests also run the numpy oracle's)."""
         self.config = config
         self.limits = config.limits
         self.dynamics = dynamics  # g(q) and M(q) from Pinocchio, for this thread only
-        self.pid = JointPid(config.gains)
-        self.follower = WaypointFollower(len(config.limits.names))
+        if len(config.limits.names) != NJ:
+            raise ValueError(f"the controller's tick is for {NJ} joints, the limits name {len(config.limits.names)}")
+        # every array of the tick lives in the kernel's one block of C memory; these are views of it
+        self.kernel = k = kernel if kernel is not None else Kernel()
+        self.pid = JointPid(config.gains, k)
+        self.follower = WaypointFollower(k)
         self.state_check = StateCheck(config.limits, config.state_position_tolerance_rad,
-                                      config.state_velocity_fault_rad_s)
-        n = len(config.limits.names)
-        # measured, reference, error and command: preallocated, read by the loop after each tick. The
-        # four the status reports are rows of one block (`reported`), copied in one go (loop.StatusBoard).
-        self.reported = np.zeros((len(REPORTED), n))
+                                      config.state_velocity_fault_rad_s, k)
+        k.path_tol[0] = config.path_tolerance_rad
+        # measured, reference, error and command, read by the loop after each tick. The four the status
+        # reports are rows of one block (`reported`), copied in one go (loop.StatusBoard).
+        self.reported = k.reported
         self.error_rad, self.q_ref_rad, self.tau_nm, self.q_rad = self.reported  # e = q_ref - q; tau: applied
-        self.dq_rad_s = np.zeros(n)
-        self.dq_ref_rad_s = np.zeros(n)
-        self.tau_ff_nm = np.zeros(n)
-        self._jump = np.zeros(n)
-        self._absbuf = np.zeros(n)
+        self.dq_rad_s = k.dq
+        self.dq_ref_rad_s = k.dq_ref
+        self.tau_ff_nm = k.tau_ff
+        self.saturated_ticks = k.sat_ticks  # ticks in which each joint's effort was clipped
+        self._jump = np.zeros(NJ)
+        # Pinocchio's configuration vector, written by the kernel (its layout from the arm's model)
+        layout = dynamics.kinematics.configuration_layout()
+        nq = dynamics.kinematics.model.nq
+        if nq > len(k.qp):
+            raise ValueError(f"the arm's configuration has {nq} entries, the kernel room for {len(k.qp)}")
+        k.n_cont[0], k.n_rev[0] = len(layout["cont_j"]), len(layout["rev_j"])
+        for name, idx in layout.items():
+            getattr(k, name)[:len(idx)] = idx
+        self._qp = k.qp[:nq]
+        self._g, self._M = dynamics.gravity_nm, dynamics.inertia  # views into Pinocchio's data, fixed addresses
 
         self.mode = IDLE
         self.reason_code = "waiting_for_state"
@@ -139,17 +155,6 @@ class Controller:
         self.events: collections.deque = collections.deque(maxlen=256)
         self.ticks = 0
         self.stale_faults = 0  # watchdog trips
-        self.saturated_ticks = np.zeros(n, dtype=np.int64)  # ticks in which each joint's effort was clipped
-        # the steady tick in C (fasttick.py), sharing every array above; None: numpy only
-        self.kernel: TickKernel | None = None
-        self.kernel_unavailable: str | None = "not asked for (native=False)"
-        if native:
-            try:
-                self.kernel = TickKernel(self)
-                self.kernel_unavailable = None
-            except NativeUnavailable as e:
-                self.kernel_unavailable = str(e)
-        self.native_ticks = 0  # ticks the kernel ran
 
     # -- inputs ------------------------------------------------------------------------------
 
@@ -180,21 +185,6 @@ class Controller:
         self._t_prev = t_s
         self.t_s = t_s
         self.ticks += 1
-        kernel = self.kernel
-        if (kernel is not None and self.mode != FAULT and self._pending is None and self._hold_request is None
-                and state_age_s < cfg.stale_timeout_s and self.have_state and self.reason_code != "waiting_for_state"):
-            # nothing but time moved on: steps 2-4 below in C, unless it finds a transition (it then
-            # changes nothing, and the general tick runs)
-            tracking = self.mode == TRACKING
-            if kernel.reference(t_s, tracking) == KERNEL_OK:
-                if tracking:
-                    self.progress = kernel.progress
-                kernel.dynamics()
-                self.native_ticks += 1
-                if kernel.effort(dt):
-                    self._non_finite = False
-                    return True
-                return self._checked_output()
         if not self.have_state:
             if self._pending is not None:
                 self._refuse(self._pending, "refused_no_state", "no robot state received yet", {})
@@ -203,6 +193,7 @@ class Controller:
         if self.reason_code == "waiting_for_state":  # first state: IDLE holds the pose found
             self._enter_hold(IDLE, "holding_start_pose", "holding the pose found at start-up", _AT_ACTUAL, {},
                              reset=True)
+        k = self.kernel
 
         # 1. stale state: safe hold, nothing else
         if state_age_s >= cfg.stale_timeout_s:
@@ -215,26 +206,25 @@ class Controller:
             if self._pending is not None:
                 self._refuse(self._pending, "refused_in_fault", f"controller in FAULT: {self.reason}", {})
                 self._pending = None
-            self.dynamics.update(self.q_rad)
-            np.copyto(self.tau_ff_nm, self.dynamics.gravity_nm)
+            k.configure()
+            self.dynamics.compute(self._qp)
+            np.copyto(self.tau_ff_nm, self._g)
             np.clip(self.tau_ff_nm, -self.pid.gains.effort_limit_nm, self.pid.gains.effort_limit_nm, out=self.tau_nm)
-            return self._checked_output()
+            return self._checked_output(math.isfinite(float(self.tau_nm.sum())))
         if self.mode == FAULT and self.fault_kind == "stale":
             self._enter_hold(HOLD, "state_restored", "robot state is back: holding the current pose",
                              _AT_ACTUAL, {}, reset=True)
 
         # 2. the reference at t (may start the next segment from the measured angles)
-        arrived = self.follower.sample(t_s, self.q_rad, self.q_ref_rad, self.dq_ref_rad_s)
-        if self.follower.rebased:
-            self.pid.rebase(self.follower.jump)
+        arrived = k.sample(t_s)
         if self.mode == TRACKING:
-            self.progress = self.follower.progress(t_s)
+            self.progress = float(k.progress[0])
             if arrived:
                 self._enter_hold(HOLD, "trajectory_done", f"holding at the end of {self.trajectory_id!r}",
                                  _AT_END, {"trajectory_id": self.trajectory_id})
 
         # 3. what changes the reference now: an implausible state, a new trajectory, a hold request
-        violation = self.state_check.check(self.q_rad, self.dq_rad_s)
+        violation = self.state_check.check()
         if violation is not None:
             if not (self.mode == FAULT and self.fault_kind == "state"):
                 self._enter_hold(FAULT, violation.code, f"measured state out of bounds: {violation.message()}: "
@@ -250,27 +240,20 @@ class Controller:
             if self.mode != FAULT:
                 self._enter_hold(HOLD, "hold_requested", reason, _AT_ACTUAL, {})
         if self.mode == TRACKING and cfg.path_tolerance_rad > 0.0:
-            np.subtract(self.q_ref_rad, self.q_rad, out=self._absbuf)
-            np.abs(self._absbuf, out=self._absbuf)
-            if float(self._absbuf.max()) > cfg.path_tolerance_rad:
-                j = int(np.argmax(self._absbuf))
+            j = k.path_check()
+            if j >= 0:
                 name = self.limits.names[j]
-                err = float(self._absbuf[j])
+                err = abs(float(self.q_ref_rad[j]) - float(self.q_rad[j]))
                 self._enter_hold(HOLD, "path_tolerance", (
                     f"{name} is {err:.4g} rad from its reference (tolerance {cfg.path_tolerance_rad:g} rad): "
                     f"{self.trajectory_id!r} aborted, holding the current pose"), _AT_ACTUAL,
                     {"joint": name, "error_rad": err, "tolerance_rad": cfg.path_tolerance_rad,
                      "trajectory_id": self.trajectory_id})
 
-        # 4. the effort
-        np.subtract(self.q_ref_rad, self.q_rad, out=self.error_rad)
-        dyn = self.dynamics
-        dyn.update(self.q_rad)
-        np.copyto(self.tau_ff_nm, dyn.gravity_nm)
-        self.pid.update(self.error_rad, self.dq_ref_rad_s, self.dq_rad_s, dyn.gravity_nm, dyn.inertia, dt,
-                        self.tau_nm)
-        self.saturated_ticks += self.pid.saturated
-        return self._checked_output()
+        # 4. the effort: e = q_ref - q, the PID scaled by M(q) plus g(q), clipped
+        k.configure()
+        self.dynamics.compute(self._qp)
+        return self._checked_output(k.effort(dt, self._g, self._M))
 
     # -- transitions (rare: these may build strings) -------------------------------------------
 
@@ -285,8 +268,8 @@ class Controller:
         # bumpless: the reference jumps from where it is now to the measured angles
         np.subtract(self.q_rad, self.q_ref_rad, out=self._jump)
         self.pid.rebase(self._jump)
-        self.follower.start(traj, t_s, self.q_rad)
-        self.follower.sample(t_s, self.q_rad, self.q_ref_rad, self.dq_ref_rad_s)
+        self.follower.start(traj, t_s)
+        self.follower.sample(t_s)
         previous = self.trajectory_id if self.mode == TRACKING else ""
         self.trajectory_id = traj.trajectory_id
         self.progress = 0.0
@@ -307,7 +290,7 @@ class Controller:
             traj = self.follower.trajectory
             if traj is not None:
                 self.follower.hold(traj.q_rad[-1])  # the reference arrived there: continuous, no jump
-            self.follower.sample(self.t_s, self.q_rad, self.q_ref_rad, self.dq_ref_rad_s)
+            self.follower.sample(self.t_s)
             self.progress = 1.0
         else:  # _AT_ACTUAL: hold the measured pose, bumplessly
             if reset:
@@ -336,9 +319,9 @@ class Controller:
     def _refuse_violation(self, traj: PreparedTrajectory, v: Violation) -> None:
         self._refuse(traj, f"refused_{v.code}", v.message(), v.details())
 
-    def _checked_output(self) -> bool:
+    def _checked_output(self, finite: bool) -> bool:
         # belt and braces: a non-finite effort is never published (the robot's own watchdog then brakes)
-        if math.isfinite(float(self.tau_nm.sum())):
+        if finite:
             self._non_finite = False
             return True
         if not self._non_finite:

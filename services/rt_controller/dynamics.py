@@ -2,10 +2,10 @@
 
 One `ArmDynamics` per loop thread (Pinocchio's data workspace is reused, so it
 must not be shared). `update(q)` computes g(q) and M(q) into Pinocchio's data
-in about 10 µs; `gravity_nm` (7,) and `inertia` (7, 7) are views of them, so
-the C tick (fasttick.py), which calls Pinocchio itself, updates the same
-arrays. Nothing else is computed (no Coriolis: at the arm's speeds it is below
-the PID's reach).
+in about 10 µs; `gravity_nm` (7,) and `inertia` (7, 7) are views of them
+(fixed addresses), handed to the C tick's effort (kernel.py); `compute(qp)`
+does the same at a configuration vector the kernel wrote. Nothing else is
+computed (no Coriolis: at the arm's speeds it is below the PID's reach).
 
 Never imports zenoh.
 """
@@ -34,7 +34,11 @@ class ArmDynamics:
         self.inertia.fill(0.0)
 
     def update(self, q_rad: np.ndarray) -> None:
+        """g and M at seven joint angles."""
+        self.compute(self.kinematics.configuration(q_rad))
+
+    def compute(self, qp: np.ndarray) -> None:
+        """g and M at Pinocchio's configuration vector `qp` (the controller's kernel writes its own)."""
         kin = self.kinematics
-        qp = kin.configuration(q_rad)
         pin.computeGeneralizedGravity(kin.model, kin.data, qp)
         pin.crba(kin.model, kin.data, qp)  # Pinocchio >= 3's binding fills both triangles (tested)

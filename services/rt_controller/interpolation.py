@@ -18,8 +18,8 @@ Every re-basing onto the measured angles makes the reference jump by the
 tracking error at that instant; the follower reports that jump (`jump`,
 `rebased`) so the PID can absorb it bumplessly.
 
-Never allocates in `sample` (all buffers are preallocated), never raises in
-the loop, never imports zenoh.
+The per-tick step is C (`_tick.c`, through kernel.py); this module holds the
+trajectory and the transitions. Never imports zenoh.
 """
 
 from __future__ import annotations
@@ -73,117 +73,46 @@ class PreparedTrajectory:
         return float(self.time_to_goal_s[-1])
 
 
-# WaypointFollower's scalars live in one float64 array so the C tick (_tick.c) reads and advances
-# the same state: (control time the trajectory started, segment start time, segment goal time,
-# waypoint index headed for, arrived, rebased)
-_T0, _T_START, _T_GOAL, _INDEX, _ARRIVED, _REBASED = range(6)
-
-
-def _scalar(slot: int, kind: type = float, doc: str = "") -> property:
-    def get(self):
-        return kind(self._s[slot])
-
-    def set(self, value) -> None:
-        self._s[slot] = value
-
-    return property(get, set, doc=doc)
-
-
 class WaypointFollower:
-    """Samples the reference of one trajectory, or of a fixed hold pose, tick by tick."""
+    """The reference of one trajectory, or of a fixed hold pose, tick by tick.
 
-    t0_s = _scalar(_T0, doc="control time at which the trajectory started")
-    index = _scalar(_INDEX, int, "the waypoint being headed for")
-    arrived = _scalar(_ARRIVED, bool, "past the last waypoint's time (or holding)")
-    rebased = _scalar(_REBASED, bool, "the last sample() started a new segment from the measured angles")
-    _t_start = _scalar(_T_START)
-    _t_goal = _scalar(_T_GOAL)
+    Its state (segment start, goal and slope, the waypoint headed for, the times) lives in the
+    controller's kernel (kernel.py), and so does its per-tick step: `sample(t_s)` is `_tick.c`'s, which
+    reads the measured angles `kernel.q` and writes `kernel.q_ref` / `kernel.dq_ref` and `kernel.progress`;
+    it returns True once the last waypoint's time has passed. Crossing waypoint i-1's time starts the
+    segment to waypoint i from the measured angles; `rebased` and `jump` then say so (`jump` = new
+    reference minus the old one at this instant) and the PID's hand-over has absorbed the jump.
+    Here: the transitions (`hold`, `start`).
+    """
 
-    def __init__(self, n_joints: int = N_JOINTS) -> None:
-        self._s = np.zeros(6)
+    def __init__(self, kernel) -> None:
+        self._k = kernel
         self.trajectory: PreparedTrajectory | None = None
-        self.arrived = True
-        self.jump = np.zeros(n_joints)  # how far the reference jumped at that re-basing (rad)
-        self._q_start = np.zeros(n_joints)  # segment start: measured angles
-        self._q_goal = np.zeros(n_joints)  # copy of the waypoint headed for (or the hold pose)
-        self._slope = np.zeros(n_joints)  # rad/s along the segment
-        self._tmp = np.zeros(n_joints)
+        self.jump = kernel.jump  # how far the reference jumped at the last re-basing (rad)
+        self.sample = kernel.sample
+        kernel.bind(None, None)
+        kernel.arrived[0] = True
 
-    # -- what the state machine calls on transitions ----------------------------------------
+    t0_s = property(lambda self: float(self._k.t0[0]), doc="control time at which the trajectory started")
+    index = property(lambda self: int(self._k.index[0]), doc="the waypoint being headed for")
+    arrived = property(lambda self: bool(self._k.arrived[0]), doc="past the last waypoint's time (or holding)")
+    rebased = property(lambda self: bool(self._k.rebased[0]),
+                       doc="the last sample() started a new segment from the measured angles")
+    progress = property(lambda self: float(self._k.progress[0]),
+                        doc="fraction of the trajectory's time elapsed at the last sample(), 0..1 (1 while holding "
+                        "after it)")
 
     def hold(self, q_rad: np.ndarray) -> None:
         """Reference = `q_rad`, still, until the next `start`."""
+        k = self._k
         self.trajectory = None
-        self.arrived = True
-        self.rebased = False
-        np.copyto(self._q_goal, q_rad)
-        self._slope.fill(0.0)
+        k.bind(None, None)
+        k.arrived[0], k.rebased[0] = True, False
+        np.copyto(k.q_goal, q_rad)
+        k.slope.fill(0.0)
 
-    def start(self, trajectory: PreparedTrajectory, t_s: float, q_actual: np.ndarray) -> None:
-        """Begin `trajectory` at control time `t_s` from the measured angles `q_actual`."""
+    def start(self, trajectory: PreparedTrajectory, t_s: float) -> None:
+        """Begin `trajectory` at control time `t_s` from the measured angles (`kernel.q`)."""
+        self._k.bind(trajectory.q_rad, trajectory.time_to_goal_s)
         self.trajectory = trajectory
-        self.t0_s = t_s
-        self.arrived = False
-        self.index = 0
-        self._begin_segment(0, t_s, q_actual)
-
-    # -- the tick ------------------------------------------------------------------------------
-
-    def sample(self, t_s: float, q_actual: np.ndarray, q_ref_out: np.ndarray, dq_ref_out: np.ndarray) -> bool:
-        """Write the reference at `t_s` into the outputs; True once the last waypoint's time has passed.
-
-        Crossing waypoint i-1's time starts the segment to waypoint i from
-        `q_actual`; `rebased` and `jump` then say so (`jump` = new reference minus
-        the old one at this instant).
-        """
-        self.rebased = False
-        traj = self.trajectory
-        if traj is not None and not self.arrived and t_s >= self._t_goal:
-            times = traj.time_to_goal_s
-            n = times.shape[0]
-            i = self.index + 1
-            rel = t_s - self.t0_s
-            while i < n and times[i] <= rel:  # skip waypoints whose time already passed (dense or late)
-                i += 1
-            if i >= n:
-                self.index = n - 1
-                self.arrived = True
-                np.copyto(self._q_goal, traj.q_rad[n - 1])
-                self._slope.fill(0.0)
-            else:
-                # the reference at this instant was the old goal (its time has passed): jump = q_actual - old goal
-                np.subtract(q_actual, self._q_goal, out=self.jump)
-                self.index = i
-                self._begin_segment(i, t_s, q_actual)
-                self.rebased = True
-        if self.arrived or traj is None:
-            np.copyto(q_ref_out, self._q_goal)
-            dq_ref_out.fill(0.0)
-            return self.arrived
-        # q_ref = q_start + slope * (t - t_start)
-        np.multiply(self._slope, t_s - self._t_start, out=self._tmp)
-        np.add(self._q_start, self._tmp, out=q_ref_out)
-        np.copyto(dq_ref_out, self._slope)
-        return False
-
-    def progress(self, t_s: float) -> float:
-        """Fraction of the trajectory's time elapsed, 0..1 (1 while holding after it)."""
-        traj = self.trajectory
-        if traj is None:
-            return 1.0 if self.arrived else 0.0
-        return min(1.0, max(0.0, (t_s - self.t0_s) / traj.duration_s))
-
-    def _begin_segment(self, i: int, t_s: float, q_actual: np.ndarray) -> None:
-        traj = self.trajectory
-        assert traj is not None
-        np.copyto(self._q_start, q_actual)
-        np.copyto(self._q_goal, traj.q_rad[i])
-        self._t_start = t_s
-        self._t_goal = self.t0_s + float(traj.time_to_goal_s[i])
-        span = self._t_goal - t_s
-        if span > 1e-9:
-            np.subtract(self._q_goal, self._q_start, out=self._slope)
-            np.divide(self._slope, span, out=self._slope)
-        else:  # a goal at this very instant: the reference is the goal itself
-            np.copyto(self._q_start, self._q_goal)
-            self._slope.fill(0.0)
+        self._k.start(t_s)

@@ -22,11 +22,10 @@ Two clocks (setting `clock`):
   the sim is idle, so our effort was lost) is answered by re-sending the last
   effort, at most once per `resend_after_s`.
 
-Undecodable payloads change nothing; they are counted by reason
-(`bad_states`, `bad_state_errors`) for the adapter to report. With the C tick
-(fasttick.py), canonical RobotState bytes are read straight into the core's
-arrays and the RobotEffort bytes are written in C; anything else goes through
-the codec, which words the errors.
+Payloads are decoded and efforts encoded by the wire's one declaration of each
+message (`curvvae_proto.messages`). Undecodable payloads change nothing; they
+are counted by reason (`bad_states`, `bad_state_errors`) for the adapter to
+report.
 
 The effort's `stamp_s` is the tick's control time (monotonic in realtime,
 simulated in lockstep); `seq` counts efforts from 0.
@@ -48,7 +47,6 @@ from curvvae_proto.messages import RobotEffort, RobotState
 from services.runtime.events import reject_reason
 
 from .core import FAULT, REPORTED, Controller
-from .fasttick import NEW, SEEN, EffortEncoder, StateReader
 from .inputs import Mailbox
 
 __all__ = ["ControlLoop", "StatusBoard", "Status"]
@@ -132,9 +130,6 @@ class ControlLoop:
         self._last_effort: bytes | None = None
         self._effort_wall_s = -math.inf
         self._stamp_s = 0.0  # of the newest state
-        # the wire's C fast paths, with the controller's kernel (canonical bytes; the codec does the rest)
-        self._reader = StateReader(core.q_rad, core.dq_rad_s) if core.kernel is not None else None
-        self._effort_encoder = EffortEncoder(core.tau_nm) if core.kernel is not None else None
 
     # -- the tick ----------------------------------------------------------------------------
 
@@ -161,14 +156,6 @@ class ControlLoop:
     def _receive(self, payload: bytes, wall_s: float) -> str:
         """Decode `payload`; a state with a new seq goes to the core. _NEW, _SEEN (the seq last taken) or
         _NONE (undecodable: counted)."""
-        reader = self._reader
-        if reader is not None:
-            r = reader.read(payload)  # canonical bytes: straight into the core's arrays
-            if r == NEW:
-                self._took(reader.seq, reader.stamp_s, wall_s)
-                return _NEW
-            if r == SEEN:
-                return _SEEN
         try:
             state = RobotState.decode(payload)
         except ProtoError as e:  # garbage changes nothing: counted, reported outside the tick
@@ -179,8 +166,6 @@ class ControlLoop:
         if state.seq == self._last_seq:
             return _SEEN
         self.core.observe(state.q_rad, state.dq_rad_s)
-        if reader is not None:
-            reader.taken(state.seq)
         self._took(state.seq, state.stamp_s, wall_s)
         return _NEW
 
@@ -211,11 +196,7 @@ class ControlLoop:
         if not publish:
             return None
         # valid by construction: clipped to the limits, finite (core checked), stamp >= 0
-        if self._effort_encoder is not None:
-            self._last_effort = self._effort_encoder.encode(max(t_s, 0.0), self.efforts)
-        else:
-            self._last_effort = RobotEffort.trusted(tau_nm=core.tau_nm.copy(), stamp_s=max(t_s, 0.0),
-                                                    seq=self.efforts).encode()
+        self._last_effort = RobotEffort(tau_nm=core.tau_nm.copy(), stamp_s=max(t_s, 0.0), seq=self.efforts).encode()
         self.efforts += 1
         self._effort_wall_s = wall_s
         return self._last_effort

@@ -6,9 +6,10 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from curvvae.native import NativeUnavailable
 from curvvae.robot.gen3 import GEN3_LIMITS
 from services.runtime.config import load_settings
-from services.runtime.lifecycle import Service, run_service
+from services.runtime.lifecycle import Service, StartupError, run_service
 
 from .adapter import RtControllerAdapter
 from .config import RtControllerSettings
@@ -39,9 +40,10 @@ def controller_config(s: RtControllerSettings) -> ControllerConfig:
 def build_loop(s: RtControllerSettings) -> tuple[ControlLoop, TrajectoryIntake]:
     """The controller without its network: the loop (state machine inside) and the trajectory intake."""
     mailbox = Mailbox()
-    core = Controller(controller_config(s), ArmDynamics(s.robot.mount()), native=s.native_tick)
-    if s.native_tick and core.kernel is None:
-        log.warning("the C tick is unavailable (%s): running the numpy tick", core.kernel_unavailable)
+    try:
+        core = Controller(controller_config(s), ArmDynamics(s.robot.mount()))
+    except NativeUnavailable as e:  # the tick's C module is not built: refuse to start, naming it
+        raise StartupError(str(e)) from None
     loop = ControlLoop(core, mailbox, clock=s.clock, resend_after_s=s.lockstep_resend_s)
     return loop, TrajectoryIntake(GEN3_LIMITS, mailbox)
 

@@ -17,8 +17,8 @@ enough for the heavy modes make the light ones unstable at 500 Hz, and gains
 stable for the light ones leave the heavy ones sluggish (measured: > 0.2 rad
 errors on the 64-waypoint test trajectory). Scaling the per-joint PID outputs
 by M(q) from Pinocchio gives every joint the same closed-loop dynamics at every
-pose, so one set of gains holds everywhere. `inertia=None` gives the textbook
-per-joint torque PID (identity inertia; gains are then in N·m units).
+pose, so one set of gains holds everywhere. The identity for M gives the textbook
+per-joint torque PID (gains are then in N·m units).
 
 - Derivative on measurement: the D term acts on the measured joint velocity
   `dq`, never on a differentiated reference, so reference steps (a new segment
@@ -40,13 +40,11 @@ per-joint torque PID (identity inertia; gains are then in N·m units).
   reference smoothly. (Not into the integral: it would stay there, and the
   integral's clamp would cut it.)
 
-Never allocates in `update` (preallocated buffers, numpy `out=`), never raises
-in the loop, never imports zenoh.
+The per-tick step is C (`_tick.c`, through kernel.py); this module holds the
+gains and the transitions. Never imports zenoh.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
@@ -57,7 +55,7 @@ class PidGains:
     """Per-joint gains and limits as float64 arrays (index i = joint_{i+1}); validated once, at load.
 
     Units with an inertia: kp 1/s², ki 1/s³, kd 1/s, i_limit rad/s² (the PID's output is an
-    acceleration). Without one (`inertia=None` in `update`), multiply by N·m·s²/rad.
+    acceleration). With the identity for M, multiply by N·m·s²/rad.
     """
 
     def __init__(self, kp, ki, kd, i_limit, effort_limit_nm, velocity_feedforward: float = 1.0,
@@ -93,21 +91,29 @@ class PidGains:
 
 
 class JointPid:
-    """The controller's effort law; one instance per loop, state in preallocated arrays."""
+    """The controller's effort law. Its gains (copied in once) and its state (integral, hand-over, fed-forward
+    slope, output) live in the controller's kernel (kernel.py), and so does its per-tick step:
+    `update(dt_s, g, M)` is `_tick.c`'s effort (e = kernel.q_ref - kernel.q, the law above, into
+    `kernel.tau`; M (7, 7) symmetric, the identity for a plain torque PID); it returns False when the
+    effort is not finite. Here: the transitions (`reset`, `rebase`)."""
 
-    def __init__(self, gains: PidGains) -> None:
+    def __init__(self, gains: PidGains, kernel) -> None:
+        if gains.n_joints != len(kernel.kp):
+            raise ValueError(f"{gains.n_joints} PID gains for the kernel's {len(kernel.kp)} joints")
         self.gains = gains
-        n = gains.n_joints
-        self.integral = np.zeros(n)  # the I term (rad/s² with an inertia)
-        self.handover = np.zeros(n)  # P action carried over a reference jump, fading out (rad/s²)
-        self.dq_ff = np.zeros(n)  # the filtered reference slope fed forward (rad/s)
-        self.u = np.zeros(n)  # the PID's output before the inertia
-        self.raw_nm = np.zeros(n)  # g + M·u before clipping
-        self.saturated = np.zeros(n, dtype=bool)
-        self._a = np.zeros(n)
-        self._prev_i = np.zeros(n)
-        self._m = [np.zeros(n, dtype=bool) for _ in range(3)]
-        self._neg_limit = -gains.effort_limit_nm
+        self._k = k = kernel
+        for name, values in (("kp", gains.kp), ("ki", gains.ki), ("kd", gains.kd), ("ilim", gains.i_limit),
+                             ("elim", gains.effort_limit_nm)):
+            np.copyto(getattr(k, name), values)
+        k.vff[0], k.handover_s[0], k.ff_filter_s[0] = (gains.velocity_feedforward, gains.handover_s,
+                                                       gains.feedforward_filter_s)
+        self.integral = k.integral  # the I term (rad/s² with an inertia)
+        self.handover = k.handover  # P action carried over a reference jump, fading out (rad/s²)
+        self.dq_ff = k.dq_ff  # the filtered reference slope fed forward (rad/s)
+        self.u = k.u  # the PID's output before the inertia
+        self.raw_nm = k.raw  # g + M·u before clipping
+        self.saturated = k.saturated
+        self.update = k.effort
 
     def reset(self, dq_ref_rad_s: np.ndarray | None = None) -> None:
         """Forget the integral and any hand-over (a fault, a fresh start); the feed-forward restarts at
@@ -120,65 +126,7 @@ class JointPid:
             np.copyto(self.dq_ff, dq_ref_rad_s)
 
     def rebase(self, jump_rad: np.ndarray) -> None:
-        """The reference jumped by `jump_rad`: Kp·e + hand-over stays continuous across the jump
-        (a no-op when `handover_s` is 0: the effort then steps with the reference)."""
-        if self.gains.handover_s == 0.0:
-            return
-        np.multiply(self.gains.kp, jump_rad, out=self._a)
-        np.subtract(self.handover, self._a, out=self.handover)
-
-    def update(self, error_rad: np.ndarray, dq_ref_rad_s: np.ndarray, dq_rad_s: np.ndarray,
-               gravity_nm: np.ndarray, inertia: np.ndarray | None, dt_s: float,
-               tau_out: np.ndarray) -> np.ndarray:
-        """One step: write the clipped effort into `tau_out` and return it.
-
-        `inertia` is M(q) (n, n), or None for identity.
-        """
-        g = self.gains
-        # the feed-forward follows the reference slope through a first-order filter
-        if g.feedforward_filter_s > 0.0:
-            np.subtract(dq_ref_rad_s, self.dq_ff, out=self._a)
-            self._a *= -math.expm1(-dt_s / g.feedforward_filter_s)
-            self.dq_ff += self._a
-        else:
-            np.copyto(self.dq_ff, dq_ref_rad_s)
-        np.copyto(self._prev_i, self.integral)
-        np.multiply(g.ki, error_rad, out=self._a)  # I += Ki * e * dt, clamped
-        self._a *= dt_s
-        self.integral += self._a
-        np.clip(self.integral, -g.i_limit, g.i_limit, out=self.integral)
-        self._output(error_rad, dq_ref_rad_s, dq_rad_s, gravity_nm, inertia)
-        # conditional integration: where the effort is clipped and the error pushes further into the limit,
-        # keep that joint's previous integral (then recompute the output with it)
-        hi, lo, tmp = self._m
-        np.greater(self.raw_nm, g.effort_limit_nm, out=hi)
-        np.greater(error_rad, 0.0, out=tmp)
-        np.logical_and(hi, tmp, out=hi)
-        np.less(self.raw_nm, self._neg_limit, out=lo)
-        np.less(error_rad, 0.0, out=tmp)
-        np.logical_and(lo, tmp, out=lo)
-        np.logical_or(hi, lo, out=hi)
-        if hi.any():
-            np.copyto(self.integral, self._prev_i, where=hi)
-            self._output(error_rad, dq_ref_rad_s, dq_rad_s, gravity_nm, inertia)
-        np.clip(self.raw_nm, self._neg_limit, g.effort_limit_nm, out=tau_out)
-        np.not_equal(tau_out, self.raw_nm, out=self.saturated)
-        if g.handover_s > 0.0:  # fades from the next tick on
-            self.handover *= math.exp(-dt_s / g.handover_s)
-        return tau_out
-
-    def _output(self, error_rad, dq_ref_rad_s, dq_rad_s, gravity_nm, inertia) -> None:
-        g = self.gains
-        u, a = self.u, self._a
-        np.multiply(g.kp, error_rad, out=u)  # P
-        u += self.handover
-        u += self.integral  # I
-        np.multiply(self.dq_ff, g.velocity_feedforward, out=a)  # D on measurement + velocity feed-forward
-        np.subtract(a, dq_rad_s, out=a)
-        a *= g.kd
-        u += a
-        if inertia is None:
-            np.copyto(self.raw_nm, u)
-        else:
-            np.matmul(inertia, u, out=self.raw_nm)
-        self.raw_nm += gravity_nm
+        """The reference jumped by `jump_rad` (written to `kernel.jump`): Kp·e + hand-over stays continuous
+        across the jump (a no-op when `handover_s` is 0: the effort then steps with the reference)."""
+        np.copyto(self._k.jump, jump_rad)
+        self._k.rebase()

@@ -6,8 +6,9 @@
   (it is O(N)), when a trajectory arrives.
 - `check_start(traj, q, limits)`: the speed from the current measured angles to
   the first waypoint. Runs in the tick that picks the trajectory up (7 values).
-- `StateCheck.check(q, dq)`: the measured state is plausible (angles within
-  the limits plus a tolerance, speeds below a fault threshold). Runs every tick.
+- `StateCheck.check()`: the measured state is plausible (angles within the
+  limits plus a tolerance, speeds below a fault threshold). Runs every tick, in
+  C (`_tick.c`); this side names what failed.
 
 A failed check returns a `Violation` naming the waypoint, the joint, the
 quantity, the value and the limit (Ruckig's habit), never raises in the loop,
@@ -107,31 +108,32 @@ def check_start(traj: PreparedTrajectory, q_rad: np.ndarray, limits: JointLimits
 
 class StateCheck:
     """Is the measured state plausible? Angles within the limits ± `position_tolerance_rad`, speeds
-    below `velocity_fault_rad_s`. Preallocated; `check` does no allocation on the good path."""
+    below `velocity_fault_rad_s`. The bounds live in the controller's kernel (kernel.py) and the check
+    is `_tick.c`'s (on `kernel.q` and `kernel.dq`, every tick); here: the Violation that names what failed."""
 
-    def __init__(self, limits: JointLimits, position_tolerance_rad: float, velocity_fault_rad_s: float) -> None:
+    def __init__(self, limits: JointLimits, position_tolerance_rad: float, velocity_fault_rad_s: float,
+                 kernel) -> None:
         lim = limits.arrays()
         self.limits = limits
-        self.lo = lim["position_lo_rad"] - position_tolerance_rad
-        self.hi = lim["position_hi_rad"] + position_tolerance_rad
+        self._k = kernel
+        self.lo, self.hi = kernel.lo, kernel.hi
+        np.subtract(lim["position_lo_rad"], position_tolerance_rad, out=self.lo)
+        np.add(lim["position_hi_rad"], position_tolerance_rad, out=self.hi)
         self.velocity_fault_rad_s = float(velocity_fault_rad_s)
-        n = len(limits.names)
-        self._bad = np.zeros(n, dtype=bool)
-        self._bad2 = np.zeros(n, dtype=bool)
-        self._abs = np.zeros(n)
+        kernel.vfault[0] = self.velocity_fault_rad_s
+        self._check = kernel.check_state
 
-    def check(self, q_rad: np.ndarray, dq_rad_s: np.ndarray) -> Violation | None:
-        np.less(q_rad, self.lo, out=self._bad)
-        np.greater(q_rad, self.hi, out=self._bad2)
-        np.logical_or(self._bad, self._bad2, out=self._bad)
-        if self._bad.any():
-            j = int(np.flatnonzero(self._bad)[0])
-            low = bool(q_rad[j] < self.lo[j])
-            return Violation("state_position", self.limits.names[j], "position", float(q_rad[j]),
+    def check(self) -> Violation | None:
+        """The measured state (kernel.q, kernel.dq): None, or what is implausible."""
+        j = self._check()
+        if j < 0:
+            return None
+        k, n = self._k, len(self.limits.names)
+        if j < n:
+            q = float(k.q[j])
+            low = bool(q < self.lo[j])  # (a NaN angle is out of bounds too, named against the upper limit)
+            return Violation("state_position", self.limits.names[j], "position", q,
                              float(self.lo[j] if low else self.hi[j]), "rad", bound="lower" if low else "upper")
-        np.abs(dq_rad_s, out=self._abs)
-        if float(self._abs.max()) > self.velocity_fault_rad_s:
-            j = int(np.argmax(self._abs))
-            return Violation("state_velocity", self.limits.names[j], "speed", float(dq_rad_s[j]),
-                             self.velocity_fault_rad_s, "rad/s")
-        return None
+        j -= n
+        return Violation("state_velocity", self.limits.names[j], "speed", float(k.dq[j]), self.velocity_fault_rad_s,
+                         "rad/s")

@@ -14,10 +14,14 @@ import dataclasses
 
 import numpy as np
 
-from curvvae.robot.gen3 import HOME_Q_RAD
+from curvvae.robot.gen3 import GEN3_LIMITS, HOME_Q_RAD
 from curvvae_proto.messages import JointTrajectory, RobotEffort
 from services.rt_controller.config import RtControllerSettings
-from services.rt_controller.main import build_loop
+from services.rt_controller.core import Controller
+from services.rt_controller.dynamics import ArmDynamics
+from services.rt_controller.inputs import Mailbox, TrajectoryIntake
+from services.rt_controller.loop import ControlLoop
+from services.rt_controller.main import build_loop, controller_config
 from services.sim_robot.arm import SimArm
 
 HOME = np.array(HOME_Q_RAD)
@@ -54,9 +58,16 @@ class Record:
 
 
 class LockstepRig:
-    def __init__(self, settings: RtControllerSettings | None = None, q0_rad=HOME, **arm_options) -> None:
-        self.settings = settings or RtControllerSettings(clock="lockstep")
-        self.loop, self.intake = build_loop(self.settings)
+    def __init__(self, settings: RtControllerSettings | None = None, q0_rad=HOME, kernel=None, **arm_options) -> None:
+        """`kernel`: the controller's tick (default the C one, as the service builds it; e.g. the numpy oracle)."""
+        self.settings = s = settings or RtControllerSettings(clock="lockstep")
+        if kernel is None:
+            self.loop, self.intake = build_loop(s)
+        else:
+            mailbox = Mailbox()
+            core = Controller(controller_config(s), ArmDynamics(s.robot.mount()), kernel)
+            self.loop = ControlLoop(core, mailbox, clock=s.clock, resend_after_s=s.lockstep_resend_s)
+            self.intake = TrajectoryIntake(GEN3_LIMITS, mailbox)
         self.core = self.loop.core
         self.arm = SimArm(q0_rad=q0_rad, **arm_options)
         self.seq = 0

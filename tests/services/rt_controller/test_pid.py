@@ -1,4 +1,6 @@
-"""The effort law: per-joint PID (D on measurement, clamping anti-windup, bumpless), gravity, inertia, clipping."""
+"""The effort law: per-joint PID (D on measurement, clamping anti-windup, bumpless), gravity, inertia, clipping.
+
+Each test runs on the C tick and on its numpy oracle."""
 
 from __future__ import annotations
 
@@ -7,24 +9,36 @@ import pytest
 
 from curvvae.robot.gen3 import GEN3_LIMITS, HOME_Q_RAD
 from services.rt_controller.dynamics import ArmDynamics
+from services.rt_controller.kernel import Kernel
 from services.rt_controller.pid import JointPid, PidGains
+
+from .oracle import NumpyKernel
 
 Z = np.zeros(7)
 LIMIT = np.array(GEN3_LIMITS.effort_nm)
 BIG = np.full(7, 1e9)
+_KERNEL = [Kernel]  # the kernel class of the running test
+
+
+@pytest.fixture(autouse=True, params=[Kernel, NumpyKernel], ids=["c", "oracle"])
+def _kernel(request):
+    _KERNEL[0] = request.param
+    yield
+    _KERNEL[0] = Kernel
 
 
 def _pid(kp=0.0, ki=0.0, kd=0.0, i_limit=BIG, limit=BIG, ff=1.0, handover_s=0.0, ff_filter_s=0.0) -> JointPid:
     full = lambda v: np.broadcast_to(np.asarray(v, float), (7,)).copy()  # noqa: E731
     return JointPid(PidGains(full(kp), full(ki), full(kd), full(i_limit), full(limit), ff, handover_s=handover_s,
-                             feedforward_filter_s=ff_filter_s))
+                             feedforward_filter_s=ff_filter_s), _KERNEL[0]())
 
 
 def _update(pid, e=Z, dq_ref=Z, dq=Z, g=Z, inertia=None, dt=0.002):
-    tau = np.zeros(7)
-    pid.update(np.asarray(e, float), np.asarray(dq_ref, float), np.asarray(dq, float), np.asarray(g, float),
-               inertia, dt, tau)
-    return tau
+    """One step with error `e` (as reference e, measured 0); `inertia` None: the identity."""
+    k = pid._k
+    k.q_ref[:], k.q[:], k.dq_ref[:], k.dq[:] = e, 0.0, dq_ref, dq
+    pid.update(dt, np.asarray(g, float), np.eye(7) if inertia is None else np.asarray(inertia, float))
+    return k.tau.copy()
 
 
 def test_each_term_is_the_textbook_one():

@@ -7,7 +7,10 @@ import pytest
 
 from curvvae.robot.gen3 import GEN3_LIMITS, HOME_Q_RAD
 from services.rt_controller.interpolation import PreparedTrajectory
+from services.rt_controller.kernel import Kernel
 from services.rt_controller.safety import StateCheck, check_start, check_trajectory
+
+from .oracle import NumpyKernel
 
 HOME = np.array(HOME_Q_RAD)
 VMAX = GEN3_LIMITS.velocity_rad_s[0]
@@ -68,17 +71,29 @@ def test_the_speed_from_the_current_position_to_the_first_waypoint_is_checked():
     assert check_start(traj, HOME + np.array([0, 0, 0, 0, 0, 0, 0.15]), GEN3_LIMITS) is None
 
 
-def test_implausible_measured_states_are_named():
-    check = StateCheck(GEN3_LIMITS, position_tolerance_rad=0.05, velocity_fault_rad_s=2.0)
-    assert check.check(HOME, np.zeros(7)) is None
+@pytest.mark.parametrize("kernel", [Kernel, NumpyKernel], ids=["c", "oracle"])
+def test_implausible_measured_states_are_named(kernel):
+    k = kernel()
+    check = StateCheck(GEN3_LIMITS, position_tolerance_rad=0.05, velocity_fault_rad_s=2.0, kernel=k)
+
+    def at(q, dq):
+        k.q[:], k.dq[:] = q, dq
+        return check.check()
+
+    assert at(HOME, np.zeros(7)) is None
     q = HOME.copy()
     q[3] = -2.72  # joint_4 lower limit -2.66, tolerance 0.05
-    v = check.check(q, np.zeros(7))
+    v = at(q, np.zeros(7))
     assert (v.code, v.joint, v.bound) == ("state_position", "joint_4", "lower")
     assert v.limit == pytest.approx(-2.71)
     q[3] = -2.70  # within the tolerance
-    assert check.check(q, np.zeros(7)) is None
+    assert at(q, np.zeros(7)) is None
+    q[5] = 2.4  # joint_6 upper limit 2.23
+    v = at(q, np.zeros(7))
+    assert (v.code, v.joint, v.bound, v.value) == ("state_position", "joint_6", "upper", 2.4)
     dq = np.zeros(7)
     dq[4] = -2.5
-    v = check.check(HOME, dq)
+    dq[1] = 2.1  # above the threshold too, but joint_5 is the fastest
+    v = at(HOME, dq)
     assert (v.code, v.joint, v.value, v.limit) == ("state_velocity", "joint_5", -2.5, 2.0)
+    assert v.message() == "joint_5 speed -2.5 rad/s exceeds the limit 2 rad/s"
