@@ -49,15 +49,14 @@ class ModelServerAdapter:
         self._queryables = []
 
     def _answer(self, query, endpoint: str, handle) -> None:
-        """Run `handle(key, payload) -> message` (or its encoded bytes), reply, and account for the outcome."""
+        """Run `handle(key, payload) -> message`, reply, and account for the outcome."""
         t0 = time.perf_counter()
         key_expr = query.key_expr
         key = str(key_expr)
         outcome = "ok"
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            reply = handle(key, payload)
-            query.reply(key_expr, reply if type(reply) is bytearray else reply.encode())
+            query.reply(key_expr, handle(key, payload).encode())
         except (ProtoError, RequestError) as e:
             code = e.code if isinstance(e, RequestError) else "bad_request"
             outcome = code
@@ -86,28 +85,20 @@ class ModelServerAdapter:
         self._answer(query, "trajectory", self._trajectory)
 
     def _trajectory(self, key: str, payload: bytes):
-        # The commonest query (one latent, on a key seen before) first tries the C fast path, which
-        # answers in one call or declines; everything else, errors included, takes the Python path.
-        name = self._names.get(key)  # only keys already parsed: a bad key gets its error in its turn below
-        fast = self.service.trajectory_bytes(payload, name) if name is not None else None
-        if fast is not None:
-            data, flags = fast
-            self._count_served([list(flags)], name, lambda: TrajectoryRequest.decode(payload).request_id)
-            return data
         request = TrajectoryRequest.decode(payload)
         reply = self.service.trajectory(request, self._model_name(key))
-        self._count_served(reply.flags, reply.model, lambda: request.request_id)
+        self._count_served(reply.flags, reply.model, request.request_id)
         return reply
 
-    def _count_served(self, flags: list[list[str]], model: str, request_id) -> None:
-        """Metrics and the flag event for served trajectories; `request_id()` is only called for the event."""
+    def _count_served(self, flags: list[list[str]], model: str, request_id: str) -> None:
+        """Metrics and the flag event for served trajectories."""
         self.metrics.trajectories.inc(len(flags))
         flagged = [f for fl in flags for f in fl]
         if flagged:
             for f in set(flagged):
                 self.metrics.flagged.labels(f).inc(flagged.count(f))
             self.events.accept("latent_flagged", f"served {len(flags)} trajectories from {model}; "
-                               f"flags: {sorted(set(flagged))}", model=model, request_id=request_id())
+                               f"flags: {sorted(set(flagged))}", model=model, request_id=request_id)
 
     def _on_latent_search(self, query) -> None:
         self._answer(query, "latent_search", self._latent_search)

@@ -42,7 +42,6 @@ from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import (LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, TrajectoryReply,
                                     TrajectoryRequest)
 
-from .fast_path import FastTrajectory
 
 log = logging.getLogger(__name__)
 
@@ -74,9 +73,6 @@ class Served:
     latent_min: np.ndarray  # -inf where there is no training range (prior statistics)
     latent_max: np.ndarray
     latent_source: str = "training"  # what latent_stats describe: "training" or "prior" (module docstring)
-    # the same as plain Python lists: one latent (the common query) is cheaper in floats than in numpy
-    _scalar: tuple = ()
-    fast: FastTrajectory | None = None  # one latent -> reply bytes in one C call; None: Python path only
 
     @property
     def far_flag(self) -> str:
@@ -97,15 +93,11 @@ class Served:
         ranged = source == "training"  # the prior has no range: its bounds never flag
         lo = np.asarray(stats.get("min", [-np.inf] * L) if ranged else [-np.inf] * L, dtype=np.float64)
         hi = np.asarray(stats.get("max", [np.inf] * L) if ranged else [np.inf] * L, dtype=np.float64)
-        scalar = (mean.tolist(), prec.tolist(), lo.tolist(), hi.tolist())
         if model.is_trajectory_model and L:
-            # decode once now: builds (and, first time on a machine, compiles) the fused decoder, so the
-            # first real query is as fast as the rest instead of paying seconds for it
+            # decode once now: builds the decoder (the fused kernel's weight copies), so the first real
+            # query is as fast as the rest
             model.decode(mean[None, :], 2)
-        far = FLAG_OUTSIDE_PRIOR if source == "prior" else FLAG_OUTSIDE_DISTRIBUTION
-        fast = (FastTrajectory.build(name, model, mean, prec, lo, hi, flags=(far, FLAG_OUTSIDE_RANGE))
-                if model.is_trajectory_model and L else None)
-        return cls(name, path, model, signature, mean, prec, lo, hi, source, scalar, fast)
+        return cls(name, path, model, signature, mean, prec, lo, hi, source)
 
 
 def _signature(path: Path) -> tuple:
@@ -223,19 +215,6 @@ class ModelService:
                                        pose_names=m.names, flags=self._flags(served, z, dist),
                                        latent_mahalanobis=dist, request_id=request.request_id)
 
-    def trajectory_bytes(self, payload: bytes, model_name: str) -> tuple[bytearray, tuple[str, ...]] | None:
-        """`trajectory` for a one-latent request, from its bytes to the reply's, in one C call.
-
-        (reply bytes, the latent's flags), or None where the fast path does not answer: then
-        `TrajectoryRequest.decode` + `trajectory` give the answer or the error, as for any request.
-        Only for a model the key names (a request's own `model` field is then ignored, as there).
-        """
-        served = self.store.models.get(model_name) if model_name else None
-        if served is None or served.fast is None or self.config.max_latents < 1:
-            return None
-        out = served.fast(payload, self.ood_limit(served))
-        return None if out is None else (out[0], served.fast.flag_names(out[1]))
-
     def latent_search(self, request: LatentSearchRequest, model_name: str = "") -> LatentSearchReply:
         """Latents for target start tilts (curvvae.latent_search), one answer per target, misses included."""
         served = self._served(model_name or request.model)
@@ -283,28 +262,12 @@ class ModelService:
 
     @staticmethod
     def _mahalanobis(served: Served, z: np.ndarray) -> np.ndarray:
-        if len(z) == 1:
-            # plain loops, left to right: the order the C fast path repeats bit for bit
-            mean, prec = served._scalar[0], served._scalar[1]
-            d = [a - b for a, b in zip(z[0].tolist(), mean)]
-            q = 0.0
-            for di, row in zip(d, prec):
-                s = 0.0
-                for p, dj in zip(row, d):
-                    s += p * dj
-                q += di * s
-            return np.array([math.sqrt(q) if q > 0.0 else 0.0])
         d = z - served.latent_mean  # (K, L)
         return np.sqrt(np.maximum(((d @ served.latent_prec) * d).sum(axis=1), 0.0))
 
     def _flags(self, served: Served, z: np.ndarray, dist: np.ndarray) -> list[list[str]]:
         """Per latent: the warnings it earns (most latents earn none, hence the one-test fast paths)."""
         limit, far_flag = self.ood_limit(served), served.far_flag
-        if len(z) == 1:
-            lo, hi = served._scalar[2], served._scalar[3]
-            far = float(dist[0]) > limit
-            outside = any(v < a or v > b for v, a, b in zip(z[0].tolist(), lo, hi))
-            return [[f for f, on in ((far_flag, far), (FLAG_OUTSIDE_RANGE, outside)) if on]]
         far = dist > limit
         outside = ((z < served.latent_min) | (z > served.latent_max)).any(axis=1)
         if not (far.any() or outside.any()):

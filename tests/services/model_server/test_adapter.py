@@ -2,9 +2,9 @@
 
 Scenario: the adapter declares its queryables on a recording session; latent-search queries (good, with an
 unreachable target, undecodable, for an unknown model) are answered with a reply or a reply_err, counted
-by endpoint and outcome, and unreachable targets are counted and reported as an event. One-latent
-trajectory queries are answered by the C fast path once their key is known, with the Python path's bytes,
-metrics and flag events; bad ones still get the Python path's errors.
+by endpoint and outcome, and unreachable targets are counted and reported as an event. Trajectory
+queries are answered with the service's reply, counted, flagged latents reported; bad ones get an error
+naming the problem.
 """
 
 from __future__ import annotations
@@ -134,26 +134,23 @@ def _traj(session, model: str, payload: bytes | None) -> FakeQuery:
     return query
 
 
-def test_one_latent_is_answered_by_the_fast_path_with_the_python_bytes(wired, served, monkeypatch):
+def test_one_latent_is_answered_with_the_services_reply_and_counted(wired, served):
     session, events, metrics = wired
-    request = TrajectoryRequest(latents=[[0.0, -1.2, 0.1]], request_id="t1").encode()
-    first = _traj(session, "curvvae", request)  # a key not seen yet: the Python path, which parses it
-    calls = []
-    fast = served.trajectory_bytes
-    monkeypatch.setattr(served, "trajectory_bytes", lambda *a: calls.append(a) or fast(*a))
-    second = _traj(session, "curvvae", request)
-    assert calls and served.store.models["curvvae"].fast is not None
-    assert bytes(second.ok) == first.ok and TrajectoryReply.decode(first.ok).request_id == "t1"
+    request = TrajectoryRequest(latents=[[0.0, -1.2, 0.1]], request_id="t1")
+    for _ in range(2):  # the key parsed the first time, remembered the second
+        q = _traj(session, "curvvae", request.encode())
+        assert bytes(q.ok) == served.trajectory(request, "curvvae").encode()
+    assert TrajectoryReply.decode(q.ok).request_id == "t1"
     assert _count(metrics, "curvvae_model_server_requests_total", endpoint="trajectory", outcome="ok") == 2
     assert _count(metrics, "curvvae_model_server_trajectories_total") == 2
     assert _count(metrics, "curvvae_model_server_request_seconds_count", endpoint="trajectory") == 2
     assert events.seen == []
 
 
-def test_a_flagged_latent_is_counted_and_reported_on_both_paths(wired, served):
+def test_a_flagged_latent_is_counted_and_reported(wired, served):
     session, events, metrics = wired
     far = served.store.models["curvvae"].latent_max + 10.0
-    for i in range(2):  # the first through the Python path, the second through the fast path
+    for i in range(2):
         q = _traj(session, "curvvae", TrajectoryRequest(latents=far[None], request_id=f"far{i}").encode())
         assert TrajectoryReply.decode(q.ok).flags == [["latent_outside_training_distribution",
                                                        "latent_outside_training_range"]]
@@ -167,9 +164,9 @@ def test_a_flagged_latent_is_counted_and_reported_on_both_paths(wired, served):
     (b"\x93garbage", "bad_request", "TrajectoryRequest"),
     (None, "bad_request", "TrajectoryRequest"),
     (TrajectoryRequest(latents=[[0.0, 1.0]]).encode(), "bad_request", "3 entries each"),
-    (TrajectoryRequest(latents=[[0.0, 1.0, 2.0]], request_id="é").encode(), None, None),  # declined, answered
+    (TrajectoryRequest(latents=[[0.0, 1.0, 2.0]], request_id="é").encode(), None, None),  # answered
 ])
-def test_requests_the_fast_path_declines_get_the_python_answer_or_error(wired, payload, code, words):
+def test_bad_requests_get_an_error_naming_the_problem_and_others_an_answer(wired, payload, code, words):
     session, events, metrics = wired
     _traj(session, "curvvae", TrajectoryRequest(latents=[[0.0, 0.0, 0.0]]).encode())  # the key is known now
     q = _traj(session, "curvvae", payload)

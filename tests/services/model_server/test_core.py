@@ -126,7 +126,22 @@ def test_info_shows_the_stored_tilt_latents(service):
     assert sorted(service.info("curvvae").info["tilt_latents"]) == ["30", "45", "60"]
 
 
-def test_one_latent_takes_the_scalar_path_with_the_same_answer_as_a_batch(service):
+def test_queries_on_many_threads_get_the_replies_of_one_thread(service):
+    # query callbacks run on several Zenoh threads at once, through the same decoder
+    from concurrent.futures import ThreadPoolExecutor
+    rng = np.random.default_rng(3)
+    requests = [TrajectoryRequest(latents=rng.normal(size=(int(k), 3)), n_waypoints=int(n)).encode()
+                for k, n in zip(rng.integers(1, 4, 64), rng.integers(2, 400, 64))]
+
+    def answer(data: bytes) -> bytes:
+        return service.trajectory(TrajectoryRequest.decode(data), "curvvae").encode()
+
+    expected = [answer(r) for r in requests]
+    with ThreadPoolExecutor(4) as pool:
+        assert list(pool.map(answer, requests * 4)) == expected * 4
+
+
+def test_one_latent_gets_the_same_answer_as_in_a_batch(service):
     s = service.store.models["curvvae"]
     for z in (s.latent_mean + 0.3, s.latent_max + 5.0, s.latent_min - 0.01):
         one = service.trajectory(TrajectoryRequest(latents=z[None, :]))
@@ -165,6 +180,13 @@ def test_a_prior_model_keeps_the_papers_latents_and_flags_far_ones_against_n01(m
     assert c.latent_source == "training" and mixed.ood_limit(c) == mixed.config.ood_mahalanobis == 5.0
     reply = mixed.trajectory(TrajectoryRequest(latents=(c.latent_max + 10.0)[None]), "curvvae")
     assert reply.flags == [[FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_RANGE]]
+
+
+def test_the_configured_limit_decides_the_flag(mixed):
+    z = np.array([PAPER_LATENTS[0]])  # |z| = 1.2
+    for limit, flags in ((1.0, [[FLAG_OUTSIDE_PRIOR]]), (1.25, [[]])):
+        strict = ModelService(mixed.store, ServiceConfig(ood_prior_mahalanobis=limit))
+        assert strict.trajectory(TrajectoryRequest(latents=z), "banana-authors").flags == flags
 
 
 def test_info_and_list_show_provenance_and_latent_statistics(mixed):
