@@ -11,6 +11,8 @@ except where a module picks an instruction-set variant at run time (the training
 curvvae/models/fused.py), which changes rounding only.
 """
 
+import platform
+
 from setuptools import Extension, setup
 
 # warnings that are bugs in this code base: a prototype, a pointer or an integer that does not fit
@@ -18,8 +20,19 @@ _STRICT = ["-std=c11", "-Wall", "-Werror=implicit-function-declaration", "-Werro
            "-Werror=int-conversion", "-Werror=return-type"]
 
 
-def _module(name: str, source: str, flags: list[str], libraries: tuple[str, ...] = ()) -> Extension:
-    return Extension(name, [source], extra_compile_args=_STRICT + flags, libraries=list(libraries))
+def _module(name: str, source: str, flags: list[str], libraries: tuple[str, ...] = (),
+            depends: tuple[str, ...] = ()) -> Extension:
+    return Extension(name, [source], extra_compile_args=_STRICT + flags, libraries=list(libraries),
+                     depends=list(depends))
+
+
+# The training and decoding kernels (curvvae/models/fused.py): GCC vector extensions, 8 floats wide. Built
+# once for the architecture's baseline and, on x86-64, again through two one-line wrappers for x86-64-v3
+# (AVX2 + FMA) and x86-64-v4 (AVX-512); fused.py imports the best one the CPU runs. -ffp-contract=fast:
+# -std=c11 alone turns multiply-add contraction off. No -fassociative-math: it bought nothing measurable.
+_FUSED = ["-O3", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-Wno-psabi", "-pthread"]
+_FUSED_C = "curvvae/models/_fused_vae.c"
+_FUSED_LEVELS = {"_fused_vae_v3": "x86-64-v3", "_fused_vae_v4": "x86-64-v4"}
 
 
 ext_modules = [
@@ -29,6 +42,11 @@ ext_modules = [
     # numpy oracle (tests/services/rt_controller/oracle.py) to the last bit
     _module("services.rt_controller._tick", "services/rt_controller/_tick.c",
             ["-O2", "-ffp-contract=off", "-fno-math-errno"], ("m",)),
+    # the training and decoding kernels, baseline build (fused.py)
+    _module("curvvae.models._fused_vae", _FUSED_C, _FUSED, ("m", "pthread")),
 ]
+if platform.machine().lower() in ("x86_64", "amd64"):
+    ext_modules += [_module(f"curvvae.models.{name}", f"curvvae/models/{name}.c", _FUSED + [f"-march={level}"],
+                            ("m", "pthread"), depends=(_FUSED_C,)) for name, level in _FUSED_LEVELS.items()]
 
 setup(ext_modules=ext_modules)

@@ -132,7 +132,7 @@ def main() -> int:
     best = {k: min(v) for k, v in runs.items()}
     print(f"Fig. 4 pose CurvVAE: 256 poses/batch, 512 curvature samples, 1000 hidden; {args.models} models x "
           f"{args.batches} batches per measurement, {args.rounds} rounds, {cores} cores"
-          + ("" if fused.available() else "; fused kernels UNAVAILABLE (autograd)"))
+          + f"; kernels built for {fused.variant()}")
     print(f"{'trainer':<40}{'ms / model-batch':>18}  rounds")
     labels = {"single": "single-model, one after another", "sweep": f"sweep: {min(cores, args.models)} "
               "single-threaded workers", "ensemble": "vectorised ensemble on the CPU"}
@@ -154,7 +154,7 @@ def main() -> int:
           "the cores)")
     print(json.dumps({"bench": "sweep_speed", "models": args.models, "batches": args.batches, "cores": cores,
                       "ms_per_model_batch": best, "rounds": runs, "goal_ms": GOAL_MS, "met": met,
-                      "authors_ms": AUTHORS_MS, "fused_available": fused.available(), "gpu": gpu,
+                      "authors_ms": AUTHORS_MS, "kernels": fused.variant(), "gpu": gpu,
                       "loadavg_before": load_before[0], "loadavg_after": load_after[0]}))
     return 0
 

@@ -79,7 +79,7 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
                    help="trajectory setting: share of demonstrations held out for testing")
     p.add_argument("--train-points", type=int, default=200, help="pose setting: poses drawn for training")
     p.add_argument("--fused", choices=("auto", "on", "off"), default="auto",
-                   help="fused C training kernels (auto: when a C compiler is available)")
+                   help="fused C training kernels (auto: for the one-hidden-layer VAEs they run; off: autograd)")
 
 
 def add_library_commands(sub) -> None:

@@ -135,16 +135,11 @@ class LatentModel:
                 return self._grid(self._check_latents(z), self._waypoint_times(n), self._metric)
         return self.to_metric(self.decode_normalised(z, n))
 
-    def fused_decoder(self) -> tuple[fused.GridDecoder, np.ndarray] | None:
-        """(the fused C decoder, its de-normalisation parameters) where `decode` runs it, else None."""
-        if not (self.is_trajectory_model and self.family != "pca"):
-            return None
-        self._trajectory_decoder()
-        return (self._grid, self._metric) if isinstance(self._grid, fused.GridDecoder) else None
-
     def _trajectory_decoder(self):
-        if self._grid is None:  # the fused C decoder where it can run, torch otherwise
-            if fused.available() and fused.supports(self.net):
+        # The fused C decoder for the architecture it supports (NativeUnavailable where it is not built);
+        # torch for any other.
+        if self._grid is None:
+            if fused.supports(self.net):
                 self._grid = fused.GridDecoder(self.net)
                 q = self.quat_slice
                 self._metric = fused.GridDecoder.metric_params(

@@ -19,7 +19,7 @@ synthetic set). The authors' Fig. 4 notebook also fixes the curvature step at 0.
 
 Training: on a GPU the models of one family train as vectorised ensembles
 (`curvvae.models.ensemble`). On a CPU the single-model trainer (`curvvae.train.train_vae`, the
-fused C trainer where it builds) trains one model per core, single-threaded, in worker
+fused C trainer) trains one model per core, single-threaded, in worker
 processes: no thread ever waits on another, so other load on the machine slows the sweep in
 proportion instead of stalling it. A short calibration times that against the ensemble on the
 Fig. 4 CurvVAE and the sweep uses the faster (docs/benchmarks.md has both rates). Writes only
@@ -47,7 +47,7 @@ from curvvae.model import LatentModel
 from curvvae.models import fused as fused_kernels
 from curvvae.models.ensemble import train_ensemble
 from curvvae.models.pca import PCA, PCAConfig
-from curvvae.models.vae import VAEConfig
+from curvvae.models.vae import VAE, VAEConfig
 from curvvae.train import TrainConfig, train_vae
 
 # The authors' Fig. 4 grids (notebook "Pre-calculations Required for Figure 4"). Their beta list has
@@ -298,7 +298,7 @@ def calibrate(cfg: SweepConfig, data: PoseData, device: str, pool: "WorkerPool |
     ens_s = (time.perf_counter() - t0) / (batches * k)
     return {"sequential_ms_per_model_batch": 1000 * seq_s, "ensemble_ms_per_model_batch": 1000 * ens_s,
             "ensemble_members": k, "workers": pool.workers if pool else 1, "batches": batches,
-            "fused_kernels": fused_kernels.available(), "chosen": "ensemble" if ens_s < seq_s else "sequential"}
+            "fused_kernels": fused_kernels.variant(), "chosen": "ensemble" if ens_s < seq_s else "sequential"}
 
 
 def _timed_training(job, train_data: np.ndarray | None = None) -> float:
@@ -398,7 +398,7 @@ def _vae_row(row: dict, result, data: PoseData, units: str, trainer: str) -> dic
 
 
 def _train_row(cfg: SweepConfig, row: dict, data: PoseData) -> dict:
-    trainer = "fused" if fused_kernels.available() else "autograd"
+    trainer = "fused" if fused_kernels.supports(VAE(cfg.vae_config(row))) else "autograd"
     try:
         result = train_vae(cfg.vae_config(row), cfg.train_config(row), data.train, None, progress=False)
     except FloatingPointError as e:

@@ -5,13 +5,14 @@ The two data settings of the paper:
     (x_a, t_a), decode the noisy embedding at t_b, compare with x_b;
   * "pose": all poses of all demonstrations as a point cloud (Fig. 4).
 
-Every random draw of a run comes from one seeded sampler, so the same seed on
-the same machine gives the same weights. The step runs in the fused C trainer
+Every random draw of a run comes from one seeded sampler (the C sampler,
+`curvvae.models.fused.CSampler`, for both trainers), so a seed gives the same
+weights every time on a machine, and on machines of the same instruction-set
+level (other levels differ by rounding). The step runs in the fused C trainer
 (`curvvae.models.fused`) when the model has the paper's single hidden layer
-and a C compiler exists, and through autograd and torch's Adam otherwise;
-both compute the same losses (tested) from the same batches (the C sampler
-serves both whenever the library loads; `BatchSampler` is the numpy
-fallback).
+(fused="auto"; the choice depends on the model only), and through autograd
+and torch's Adam for other architectures or with fused="off"; both compute
+the same losses (tested) from the same batches.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import torch
 
 from curvvae.models import fused as fused_kernels
 from curvvae.models.vae import VAE, VAEConfig, curvature_penalty, kl_term, reconstruction_loss
-from curvvae.sampling import BatchSampler
+from curvvae.sampling import SampleBuffers
 
 
 @dataclass
@@ -37,7 +38,7 @@ class TrainConfig:
     batch_size: int = 256
     lr: float = 1e-3  # Adam; the paper does not state it for the trajectory model
     seed: int = 0
-    fused: str = "auto"  # "auto": fused C trainer when possible; "on": require it; "off": autograd
+    fused: str = "auto"  # "auto": the fused C trainer where the architecture allows; "on": require it; "off": autograd
     log_every: int = 25  # loss-curve resolution, in batches
 
     def __post_init__(self) -> None:
@@ -95,7 +96,7 @@ class Progress:
         self.stream.flush()
 
 
-def _autograd_recon(model: VAE, s: BatchSampler):
+def _autograd_recon(model: VAE, s: SampleBuffers):
     """recon and KL terms through autograd for the sampler's current batch; z_noisy as numpy."""
     xin = torch.from_numpy(s.xin)
     x_a, t_a = (xin, None) if s.n_t == 0 else (xin[:, :-1], xin[:, -1])
@@ -106,7 +107,7 @@ def _autograd_recon(model: VAE, s: BatchSampler):
     return recon, kl_term(mu, logvar), z.detach().numpy()
 
 
-def _autograd_curvature(model: VAE, s: BatchSampler) -> torch.Tensor:
+def _autograd_curvature(model: VAE, s: SampleBuffers) -> torch.Tensor:
     pts = torch.from_numpy(s.points)
     L = s.latent_dim
     return curvature_penalty(model.decode, pts[:, :L], torch.from_numpy(s.steps),
@@ -135,7 +136,8 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
               progress: bool = True) -> TrainResult:
     """Train a CurvVAE (gamma > 0) or beta-VAE (gamma = 0) on normalised data.
 
-    data/times as in BatchSampler; model_config.time_input must match the setting.
+    data/times as in `curvvae.sampling.SampleBuffers`; model_config.time_input must match the setting.
+    NativeUnavailable where the native kernels (the sampler, the fused trainer) are not built.
     """
     mc, tc = model_config, train_config
     if mc.time_input != (times is not None):
@@ -144,14 +146,10 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
         raise ValueError(f"data has {data.shape[-1]} pose dimensions, the model expects {mc.data_dim}")
     torch.manual_seed(tc.seed)  # parameter initialisation
     model = VAE(mc)
-    use_fused = tc.fused != "off" and fused_kernels.supports(model) and fused_kernels.available()
+    use_fused = tc.fused != "off" and fused_kernels.supports(model)
     if tc.fused == "on" and not use_fused:
-        raise ValueError("fused training requested (fused='on') but unusable: "
-                         + (fused_kernels.unavailable_reason() or "encoder/decoder are not Linear-ReLU-Linear "
-                            f"with a hidden width that is a multiple of {fused_kernels.VECTOR_WIDTH}"))
-    # The C sampler whenever the library loads, so fused and autograd runs draw the same batches.
-    Sampler = fused_kernels.CSampler if fused_kernels.available() else BatchSampler
-    sampler = Sampler(data, times, tc.batch_size, mc.latent_dim, mc.curv_samples, tc.seed)
+        raise ValueError(f"fused training requested (fused='on') but unusable: {fused_kernels.unsupported_reason()}")
+    sampler = fused_kernels.CSampler(data, times, tc.batch_size, mc.latent_dim, mc.curv_samples, tc.seed)
     fused = fused_kernels.FusedTrainer(model, sampler, tc.lr) if use_fused else None
     opt = None if use_fused else torch.optim.Adam(model.parameters(), lr=tc.lr)
 
@@ -186,6 +184,7 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
         if fused is not None:
             fused.export()
             fused.close()
+        sampler.close()
     seconds = time.perf_counter() - t0
     final = {k: curve[k][-1] for k in names}
     return TrainResult(model=model.eval(), curve=curve, seconds=seconds, fused=fused is not None, final=final)

@@ -4,11 +4,9 @@ import numpy as np
 import pytest
 
 from curvvae.models import fused
-from curvvae.sampling import BatchSampler
+from tests.sampling_oracle import BatchSampler
 
-needs_fused = pytest.mark.skipif(not fused.available(), reason="no C compiler for the fused kernels")
-
-SAMPLERS = [BatchSampler, pytest.param("c", marks=needs_fused)]
+SAMPLERS = [BatchSampler, "c"]  # the numpy oracle and the C sampler training draws through
 
 
 def _sampler(kind, data, times, batch, m, seed=0):

@@ -3,12 +3,10 @@
 import pytest
 import torch
 
-from curvvae.models import fused
 from curvvae.models.vae import VAEConfig
 from curvvae.train import TrainConfig, train_vae
 
-needs_fused = pytest.mark.skipif(not fused.available(), reason="no C compiler for the fused kernels")
-FUSED = ["off", pytest.param("on", marks=needs_fused)]
+FUSED = ["off", "on"]
 
 
 def _cfg(**kw):
@@ -30,18 +28,44 @@ def test_a_short_run_clearly_reduces_the_reconstruction_loss(small_demos, fused)
     assert r.fused == (fused == "on") and r.final["recon"] == recon[-1]
 
 
-@pytest.mark.parametrize("fused", FUSED)
-def test_the_same_seed_gives_bitwise_identical_weights(small_demos, fused):
+# Every path train_vae takes: (fused setting, model changes, trajectory setting), with which trainer it picks.
+SEED_PATHS = [
+    pytest.param("on", {}, True, True, id="fused-trajectory-curvvae"),
+    pytest.param("on", {}, False, True, id="fused-pose-curvvae"),
+    pytest.param("on", {"gamma": 0.0}, True, True, id="fused-trajectory-betavae"),
+    pytest.param("off", {}, True, False, id="autograd-trajectory-curvvae"),
+    pytest.param("off", {"gamma": 0.0}, False, False, id="autograd-pose-betavae"),
+    pytest.param("auto", {"hidden": (16, 16)}, True, False, id="auto-autograd-two-hidden-layers"),
+]
+
+
+@pytest.mark.parametrize("fused,kw,trajectory,picks_fused", SEED_PATHS)
+def test_the_same_seed_gives_bitwise_identical_weights(small_demos, fused, kw, trajectory, picks_fused):
+    """Covered: the fused trainer (trajectory and pose settings, CurvVAE and beta-VAE), the autograd trainer
+    (fused="off", both settings) and the autograd trainer "auto" picks for an architecture the kernels do not
+    run. Every one draws through the C sampler, so nothing here depends on what else is installed. They run
+    on this machine's kernel build (fused.variant()); another instruction-set level gives the same draws and
+    weights up to rounding (tests/models/test_fused.py compares the builds)."""
     x, t = small_demos.normalised(), small_demos.t
-    a, b = _train(x, t, fused), _train(x, t, fused)
+    x, t = (x, t) if trajectory else (x.reshape(-1, 7), None)
+    a, b = _train(x, t, fused, **kw), _train(x, t, fused, **kw)
+    assert a.fused == b.fused == picks_fused
     for (name, p), q in zip(a.model.state_dict().items(), b.model.state_dict().values()):
         assert torch.equal(p, q), name
     assert a.curve == b.curve
-    c = _train(x, t, fused, seed=1)
+    c = _train(x, t, fused, seed=1, **kw)
     assert not torch.equal(a.model.decoder[0].weight, c.model.decoder[0].weight)
 
 
-@needs_fused
+@pytest.mark.parametrize("kw,picks_fused", [({}, True), ({"hidden": (16, 16)}, False)])
+def test_auto_picks_the_trainer_by_the_model_alone(small_demos, kw, picks_fused):
+    x, t = small_demos.normalised(), small_demos.t
+    auto, explicit = _train(x, t, "auto", **kw), _train(x, t, "on" if picks_fused else "off", **kw)
+    assert auto.fused == explicit.fused == picks_fused
+    for (name, p), q in zip(auto.model.state_dict().items(), explicit.model.state_dict().values()):
+        assert torch.equal(p, q), name
+
+
 @pytest.mark.parametrize("pose", [False, True])
 def test_fused_and_autograd_first_batch_losses_agree(small_demos, pose):
     x = small_demos.normalised()

@@ -1,5 +1,7 @@
-/* Fused forward + backward of the CurvVAE training losses for one-hidden-layer
- * ReLU networks (the paper's architecture). Called from curvvae/models/fused.py.
+/* curvvae.models._fused_vae — fused forward + backward of the CurvVAE training losses for
+ * one-hidden-layer ReLU networks (the paper's architecture), the batch sampler, the whole training
+ * step, and the trajectory decoder. Built when the project is installed (setup.py); the Python side
+ * is curvvae/models/fused.py, and the module's functions are listed at the bottom of this file.
  *
  * Why C: on a small CPU the training step is memory-bound. The straightforward
  * implementation evaluates the decoder at z, z+h, z-h for 512 samples and
@@ -11,13 +13,21 @@
  * The loops run over hidden units in SIMD chunks of VW floats (GCC/Clang
  * vector extensions, so no intrinsics and no ISA lock-in) with the small
  * dimensions (inputs, latents, outputs) innermost. Those are compile-time
- * constants in the instances for the paper's sizes at the bottom, so they
- * unroll into registers; other sizes run the same code with runtime bounds.
- * The hidden width must be a multiple of VW (fused.py checks).
+ * constants in the instances for the paper's sizes, so they unroll into
+ * registers; other sizes run the same code with runtime bounds. The hidden
+ * width must be a multiple of VW.
  *
- * Never allocates and never calls back into Python; the caller splits rows
- * across threads and gives each call its own gradient accumulators.
+ * One source, several builds: setup.py compiles this file as the baseline module (the
+ * architecture's default instruction set) and, on x86-64, again through _fused_vae_v3.c and
+ * _fused_vae_v4.c with -march=x86-64-v3 / -v4, which define FUSED_VARIANT; fused.py imports the
+ * best one the CPU runs (see its docstring).
+ *
+ * The kernels never allocate and never call back into Python; the trainer splits rows across its
+ * own threads and gives each its own gradient accumulators. Every call keeps the GIL.
  */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
 #include <math.h>
 #include <stddef.h>
 #include <string.h>
@@ -35,8 +45,6 @@ INLINE vf vsplat(float x) { return (vf){0} + x; }
 INLINE vf vmask(vf x, vi m) { return (vf)((vi)x & m); } /* x where m, else 0 */
 INLINE vf vrelu(vf x) { return vmask(x, x > (vf){0}); }
 INLINE float vsum(vf v) { float s = 0.f; for (int i = 0; i < VW; ++i) s += v[i]; return s; }
-
-int fused_vector_width(void) { return VW; }
 
 /* ---- curvature ------------------------------------------------------------------------------
  *   g(u) = W2 relu(W1 u + b1) + b2,  u = (z, t)
@@ -246,7 +254,7 @@ INLINE double recon_impl(
 
 #define CURV_ARGS w1t, b1, w2, pts, steps, coef, div_eps, g_w1t, g_b1, g_w2, scratch
 
-double curv_fused(int rows, int n_in, int n_lat, int hidden, int out_dim,
+static double curv_fused(int rows, int n_in, int n_lat, int hidden, int out_dim,
                   const float *w1t, const float *b1, const float *w2, const float *pts, const float *steps,
                   float coef, float div_eps, float *g_w1t, float *g_b1, float *g_w2, float *scratch)
 {
@@ -261,7 +269,7 @@ double curv_fused(int rows, int n_in, int n_lat, int hidden, int out_dim,
 #define RECON_ARGS we_t, be, wh, bh, wd_t, bd, wo, bo, xin, tb, xb, eps, beta, z_out, \
     g_we_t, g_be, g_wh, g_bh, g_wd_t, g_bd, g_wo, g_bo, scratch, kl_sum
 
-double recon_fused(int rows, int batch, int n_ein, int n_lat, int n_t, int hidden, int out_dim,
+static double recon_fused(int rows, int batch, int n_ein, int n_lat, int n_t, int hidden, int out_dim,
                    const float *we_t, const float *be, const float *wh, const float *bh,
                    const float *wd_t, const float *bd, const float *wo, const float *bo,
                    const float *xin, const float *tb, const float *xb, const float *eps, float beta,
@@ -358,7 +366,7 @@ typedef struct {
     Rng rng;
 } Sampler;
 
-Sampler *sampler_new(const float *table, const float *times, int n_rows, int T, int dim, int n_t,
+static Sampler *sampler_new(const float *table, const float *times, int n_rows, int T, int dim, int n_t,
                      int batch, int n_lat, int m, float *xin, float *xb, float *tb, float *eps,
                      float *points, float *steps, uint64_t seed)
 {
@@ -370,11 +378,11 @@ Sampler *sampler_new(const float *table, const float *times, int n_rows, int T, 
     return s;
 }
 
-void sampler_free(Sampler *s) { free(s); }
+static void sampler_free(Sampler *s) { free(s); }
 
 /* Trajectory setting: a demonstration and two of its time indices a (encode) and b (decode);
  * pose setting: one pose, x_a = x_b. Then the reparameterisation noise. */
-void sampler_batch(Sampler *s)
+static void sampler_batch(Sampler *s)
 {
     const int width = s->dim + s->n_t;
     for (int i = 0; i < s->batch; ++i) {
@@ -396,7 +404,7 @@ void sampler_batch(Sampler *s)
 /* Curvature points from a Gaussian fitted to the batch's noisy embeddings z (with their times,
  * as in the authors' code), and steps of length step * U(lo, hi) uniform on the sphere.
  * Returns 0, or -1 if the fitted covariance is not positive definite. */
-int sampler_curvature(Sampler *s, const float *z, double step, double lo, double hi, double cov_jitter)
+static int sampler_curvature(Sampler *s, const float *z, double step, double lo, double hi, double cov_jitter)
 {
     const int K = s->n_lat + s->n_t, B = s->batch, width = s->dim + s->n_t;
     double mean[MAX_D] = {0}, cov[MAX_D * MAX_D] = {0}, chol[MAX_D * MAX_D] = {0}, e[MAX_D];
@@ -585,7 +593,7 @@ static void dispatch(Trainer *tr, int job)
 }
 
 /* dims: n_ein, n_lat, n_t, hidden, out_dim, threads; hyper: beta, gamma, div_eps, lr, adam b1, b2, eps. */
-Trainer *trainer_new(Sampler *s, const int *dims, const float *hyper, float *w, float *m1, float *m2,
+static Trainer *trainer_new(Sampler *s, const int *dims, const float *hyper, float *w, float *m1, float *m2,
                      float *acc, float *scratch, float *z)
 {
     const int n_ein = dims[0], n_lat = dims[1], n_t = dims[2], hidden = dims[3], out_dim = dims[4];
@@ -620,7 +628,7 @@ Trainer *trainer_new(Sampler *s, const int *dims, const float *hyper, float *w, 
     return tr;
 }
 
-void trainer_free(Trainer *tr)
+static void trainer_free(Trainer *tr)
 {
     if (!tr) return;
     dispatch(tr, JOB_STOP);
@@ -630,10 +638,10 @@ void trainer_free(Trainer *tr)
     free(tr);
 }
 
-int trainer_threads(const Trainer *tr) { return tr->threads; }
+static int trainer_threads(const Trainer *tr) { return tr->threads; }
 
 /* Loss terms of the sampler's current batch into the accumulators; out: sse mean, kl mean. */
-void trainer_recon(Trainer *tr, double *out)
+static void trainer_recon(Trainer *tr, double *out)
 {
     dispatch(tr, JOB_RECON);
     double sse = 0.0, kl = 0.0;
@@ -643,7 +651,7 @@ void trainer_recon(Trainer *tr, double *out)
 }
 
 /* gamma * curvature penalty at the sampler's current points, into the accumulators. */
-double trainer_curvature(Trainer *tr)
+static double trainer_curvature(Trainer *tr)
 {
     dispatch(tr, JOB_CURV);
     double c = 0.0;
@@ -652,7 +660,7 @@ double trainer_curvature(Trainer *tr)
 }
 
 /* The summed gradients (kernel layout) into out, accumulators zeroed; for tests and inspection. */
-void trainer_gradients(Trainer *tr, float *out)
+static void trainer_gradients(Trainer *tr, float *out)
 {
     tr->grad_out = out;
     dispatch(tr, JOB_REDUCE);
@@ -661,7 +669,7 @@ void trainer_gradients(Trainer *tr, float *out)
 
 /* One full training step. out: sse mean, kl mean, curvature penalty (without gamma).
  * Returns 0, or -1 when the curvature points could not be drawn (degenerate embeddings). */
-int trainer_step(Trainer *tr, const double *curv_sampling, double *out)
+static int trainer_step(Trainer *tr, const double *curv_sampling, double *out)
 {
     sampler_batch(tr->s);
     trainer_recon(tr, out);
@@ -746,7 +754,7 @@ INLINE void decode_grid_impl(const int K, const int n, const int n_lat, const in
     }
 }
 
-void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
+static void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
                  const float *wz_t, const float *wt, const float *b1, const float *w2, const float *b2,
                  const float *z, const float *t, double *out, float *scratch, const double *metric)
 {
@@ -755,4 +763,454 @@ void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
         decode_grid_impl(K, n, 3, hidden, 7, wz_t, wt, b1, w2, b2, z, t, out, scratch, metric);
     else
         decode_grid_impl(K, n, n_lat, hidden, out_dim, wz_t, wt, b1, w2, b2, z, t, out, scratch, metric);
+}
+
+/* =============================================================================================
+ * The Python module. Every array comes in through the buffer protocol and is checked here (type,
+ * C order, element count) before a kernel sees it; a sampler, trainer or decoder keeps the views of
+ * the arrays it points into (so they outlive it) and is handed to Python as a capsule, freed when
+ * the capsule is (or at close). fused.py wraps these in its classes.
+ * ============================================================================================= */
+
+#ifndef FUSED_MODULE /* the baseline build; _fused_vae_v3.c / _fused_vae_v4.c define both first */
+#define FUSED_MODULE _fused_vae
+#define FUSED_VARIANT "baseline"
+#endif
+#define STR_(x) #x
+#define STR(x) STR_(x)
+#define CAT_(a, b) a##b
+#define CAT(a, b) CAT_(a, b)
+#define MODULE_NAME "curvvae.models." STR(FUSED_MODULE)
+#define SAMPLER_CAPSULE MODULE_NAME ".Sampler"
+#define TRAINER_CAPSULE MODULE_NAME ".Trainer"
+#define DECODER_CAPSULE MODULE_NAME ".Decoder"
+
+/* A view of `obj` as `count` C-ordered float32 ('f') or float64 ('d') numbers (count < 0: any). */
+static int get_view(PyObject *obj, Py_buffer *v, char kind, Py_ssize_t count, int writable, const char *what)
+{
+    if (PyObject_GetBuffer(obj, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0) {
+        PyErr_Format(PyExc_TypeError, "%s must be a %sC-contiguous %s array", what, writable ? "writable " : "",
+                     kind == 'f' ? "float32" : "float64");
+        return -1;
+    }
+    const char *f = v->format ? v->format : "B";
+#if __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__
+    if (*f == '<') ++f;
+#endif
+    if (*f == '=' || *f == '@') ++f;
+    const Py_ssize_t item = kind == 'f' ? 4 : 8;
+    if (f[0] != kind || f[1] != '\0' || v->itemsize != item) {
+        PyErr_Format(PyExc_TypeError, "%s must be %s, got buffer format '%s'", what,
+                     kind == 'f' ? "float32" : "float64", v->format ? v->format : "B");
+        PyBuffer_Release(v);
+        return -1;
+    }
+    if (count >= 0 && v->len != count * item) {
+        PyErr_Format(PyExc_ValueError, "%s has %zd numbers, expected %zd", what, v->len / item, count);
+        PyBuffer_Release(v);
+        return -1;
+    }
+    return 0;
+}
+
+static void release_views(Py_buffer *views, int n)
+{
+    for (int i = 0; i < n; ++i) PyBuffer_Release(&views[i]);
+}
+
+/* ---- sampler ---------------------------------------------------------------------------------- */
+
+enum { SV_TABLE, SV_TIMES, SV_XIN, SV_XB, SV_TB, SV_EPS, SV_POINTS, SV_STEPS, SV_N };
+typedef struct { Sampler *s; Py_buffer views[SV_N]; } SamplerBox;
+
+static void sampler_box_free(SamplerBox *box)
+{
+    if (box->s) {
+        sampler_free(box->s);
+        box->s = NULL;
+        release_views(box->views, SV_N);
+    }
+}
+
+static void sampler_capsule_destructor(PyObject *cap)
+{
+    SamplerBox *box = PyCapsule_GetPointer(cap, SAMPLER_CAPSULE);
+    if (box) { sampler_box_free(box); PyMem_Free(box); }
+}
+
+static Sampler *get_sampler(PyObject *cap)
+{
+    SamplerBox *box = PyCapsule_GetPointer(cap, SAMPLER_CAPSULE);
+    if (!box) return NULL;
+    if (!box->s) PyErr_SetString(PyExc_ValueError, "the sampler is closed");
+    return box->s;
+}
+
+/* sampler_new(table, times, T, dim, n_t, batch, latent_dim, curv_samples, xin, xb, tb, eps, points, steps, seed) */
+static PyObject *py_sampler_new(PyObject *self, PyObject *args)
+{
+    PyObject *obj[SV_N];
+    int T, dim, n_t, batch, n_lat, m;
+    unsigned long long seed;
+    if (!PyArg_ParseTuple(args, "OOiiiiiiOOOOOOK:sampler_new", &obj[SV_TABLE], &obj[SV_TIMES], &T, &dim, &n_t,
+                          &batch, &n_lat, &m, &obj[SV_XIN], &obj[SV_XB], &obj[SV_TB], &obj[SV_EPS],
+                          &obj[SV_POINTS], &obj[SV_STEPS], &seed))
+        return NULL;
+    if (T < 1 || dim < 1 || n_t < 0 || n_t > 1 || batch < 2 || n_lat < 1 || m < 1 || n_lat + n_t > MAX_D) {
+        PyErr_Format(PyExc_ValueError, "sampler: unsupported sizes (T %d, dim %d, n_t %d, batch %d, latent %d, "
+                     "%d curvature samples; batch >= 2, latent + n_t <= %d)", T, dim, n_t, batch, n_lat, m, MAX_D);
+        return NULL;
+    }
+    const int width = dim + n_t;
+    const Py_ssize_t counts[SV_N] = {-1, T, (Py_ssize_t)batch * width, (Py_ssize_t)batch * dim, (Py_ssize_t)batch * n_t,
+                                     (Py_ssize_t)batch * n_lat, (Py_ssize_t)m * (n_lat + n_t), (Py_ssize_t)m * n_lat};
+    static const char *names[SV_N] = {"table", "times", "xin", "xb", "tb", "eps", "points", "steps"};
+    SamplerBox *box = PyMem_Calloc(1, sizeof *box);
+    if (!box) return PyErr_NoMemory();
+    int got = 0;
+    for (; got < SV_N; ++got)
+        if (get_view(obj[got], &box->views[got], 'f', counts[got], got >= SV_XIN, names[got]) < 0) break;
+    if (got < SV_N) { release_views(box->views, got); PyMem_Free(box); return NULL; }
+    const Py_ssize_t cells = box->views[SV_TABLE].len / 4;
+    const Py_ssize_t n_rows = cells / width;
+    if (n_rows < 1 || n_rows * width != cells || n_rows > INT32_MAX || n_rows % T) {
+        PyErr_Format(PyExc_ValueError, "table: %zd numbers are not whole rows of %d for %d times", cells, width, T);
+        release_views(box->views, SV_N); PyMem_Free(box);
+        return NULL;
+    }
+    float *buf[SV_N];
+    for (int i = 0; i < SV_N; ++i) buf[i] = box->views[i].buf;
+    /* the pose setting has T = 1: any number of rows */
+    box->s = sampler_new(buf[SV_TABLE], buf[SV_TIMES], (int)n_rows, T, dim, n_t, batch, n_lat, m, buf[SV_XIN],
+                         buf[SV_XB], buf[SV_TB], buf[SV_EPS], buf[SV_POINTS], buf[SV_STEPS], (uint64_t)seed);
+    if (!box->s) { release_views(box->views, SV_N); PyMem_Free(box); return PyErr_NoMemory(); }
+    PyObject *cap = PyCapsule_New(box, SAMPLER_CAPSULE, sampler_capsule_destructor);
+    if (!cap) { sampler_box_free(box); PyMem_Free(box); }
+    return cap;
+}
+
+static PyObject *py_sampler_batch(PyObject *self, PyObject *cap)
+{
+    Sampler *s = get_sampler(cap);
+    if (!s) return NULL;
+    sampler_batch(s);
+    Py_RETURN_NONE;
+}
+
+static PyObject *degenerate(void)
+{
+    PyErr_SetString(PyExc_FloatingPointError, "the batch's noisy embeddings have a degenerate covariance");
+    return NULL;
+}
+
+/* sampler_curvature(sampler, z (batch, latent) float32, step, jitter_lo, jitter_hi, cov_jitter) */
+static PyObject *py_sampler_curvature(PyObject *self, PyObject *args)
+{
+    PyObject *cap, *zobj;
+    double step, lo, hi, cov_jitter;
+    if (!PyArg_ParseTuple(args, "OOdddd:sampler_curvature", &cap, &zobj, &step, &lo, &hi, &cov_jitter)) return NULL;
+    Sampler *s = get_sampler(cap);
+    if (!s) return NULL;
+    Py_buffer z;
+    if (get_view(zobj, &z, 'f', (Py_ssize_t)s->batch * s->n_lat, 0, "z_noisy") < 0) return NULL;
+    const int rc = sampler_curvature(s, z.buf, step, lo, hi, cov_jitter);
+    PyBuffer_Release(&z);
+    if (rc != 0) return degenerate();
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_sampler_close(PyObject *self, PyObject *cap)
+{
+    SamplerBox *box = PyCapsule_GetPointer(cap, SAMPLER_CAPSULE);
+    if (!box) return NULL;
+    sampler_box_free(box);
+    Py_RETURN_NONE;
+}
+
+/* ---- trainer ---------------------------------------------------------------------------------- */
+
+enum { TV_W, TV_M1, TV_M2, TV_ACC, TV_SCRATCH, TV_Z, TV_N };
+typedef struct { Trainer *tr; PyObject *sampler; Py_buffer views[TV_N]; } TrainerBox;
+
+static void trainer_box_free(TrainerBox *box)
+{
+    if (box->tr) {
+        trainer_free(box->tr);
+        box->tr = NULL;
+        release_views(box->views, TV_N);
+        Py_CLEAR(box->sampler);
+    }
+}
+
+static void trainer_capsule_destructor(PyObject *cap)
+{
+    TrainerBox *box = PyCapsule_GetPointer(cap, TRAINER_CAPSULE);
+    if (box) { trainer_box_free(box); PyMem_Free(box); }
+}
+
+static Trainer *get_trainer(PyObject *cap)
+{
+    TrainerBox *box = PyCapsule_GetPointer(cap, TRAINER_CAPSULE);
+    if (!box) return NULL;
+    if (!box->tr) PyErr_SetString(PyExc_ValueError, "the trainer is closed");
+    else if (!((SamplerBox *)PyCapsule_GetPointer(box->sampler, SAMPLER_CAPSULE))->s) {
+        PyErr_SetString(PyExc_ValueError, "the trainer's sampler is closed");
+        return NULL;
+    }
+    return box->tr;
+}
+
+/* trainer_new(sampler, (n_ein, n_lat, n_t, hidden, out_dim, threads),
+ *             (beta, gamma, div_eps, lr, adam_b1, adam_b2, adam_eps), w, m1, m2, acc, scratch, z)
+ * w, m1, m2: (n_params,); acc: (threads, n_params); scratch: (threads, 4, hidden); z: (batch, latent). */
+static PyObject *py_trainer_new(PyObject *self, PyObject *args)
+{
+    PyObject *scap, *obj[TV_N];
+    int dims[6];
+    float hyper[7];
+    if (!PyArg_ParseTuple(args, "O(iiiiii)(fffffff)OOOOOO:trainer_new", &scap, &dims[0], &dims[1], &dims[2], &dims[3],
+                          &dims[4], &dims[5], &hyper[0], &hyper[1], &hyper[2], &hyper[3], &hyper[4], &hyper[5],
+                          &hyper[6], &obj[TV_W], &obj[TV_M1], &obj[TV_M2], &obj[TV_ACC], &obj[TV_SCRATCH], &obj[TV_Z]))
+        return NULL;
+    Sampler *s = get_sampler(scap);
+    if (!s) return NULL;
+    const int n_ein = dims[0], n_lat = dims[1], n_t = dims[2], hidden = dims[3], out_dim = dims[4], threads = dims[5];
+    if (threads < 1 || threads > MAX_THREADS || hidden < VW || hidden % VW || out_dim > MAX_D || 2 * n_lat > MAX_D
+        || n_ein < 1 || n_ein > MAX_D || n_lat + n_t > MAX_D || s->n_lat != n_lat || s->n_t != n_t
+        || s->dim != out_dim || n_ein != s->dim + s->n_t) {
+        PyErr_Format(PyExc_ValueError, "fused trainer: model (inputs %d, latent %d, times %d, hidden %d, outputs %d) "
+                     "and sampler (pose dim %d, latent %d, times %d) do not fit together, or %d threads is not "
+                     "in 1..%d", n_ein, n_lat, n_t, hidden, out_dim, s->dim, s->n_lat, s->n_t, threads, MAX_THREADS);
+        return NULL;
+    }
+    const Py_ssize_t n_params = (Py_ssize_t)(n_ein + 1) * hidden + 2L * n_lat * (hidden + 1)
+                                + (Py_ssize_t)(n_lat + n_t + 1) * hidden + (Py_ssize_t)out_dim * (hidden + 1);
+    const Py_ssize_t counts[TV_N] = {n_params, n_params, n_params, threads * n_params, threads * 4L * hidden,
+                                     (Py_ssize_t)s->batch * n_lat};
+    static const char *names[TV_N] = {"weights", "adam m1", "adam m2", "accumulators", "scratch", "z"};
+    TrainerBox *box = PyMem_Calloc(1, sizeof *box);
+    if (!box) return PyErr_NoMemory();
+    int got = 0;
+    for (; got < TV_N; ++got)
+        if (get_view(obj[got], &box->views[got], 'f', counts[got], 1, names[got]) < 0) break;
+    if (got < TV_N) { release_views(box->views, got); PyMem_Free(box); return NULL; }
+    float *buf[TV_N];
+    for (int i = 0; i < TV_N; ++i) buf[i] = box->views[i].buf;
+    box->tr = trainer_new(s, dims, hyper, buf[TV_W], buf[TV_M1], buf[TV_M2], buf[TV_ACC], buf[TV_SCRATCH], buf[TV_Z]);
+    if (!box->tr) { release_views(box->views, TV_N); PyMem_Free(box); return PyErr_NoMemory(); }
+    box->sampler = Py_NewRef(scap); /* the trainer draws through it: it lives as long */
+    PyObject *cap = PyCapsule_New(box, TRAINER_CAPSULE, trainer_capsule_destructor);
+    if (!cap) { trainer_box_free(box); PyMem_Free(box); }
+    return cap;
+}
+
+static PyObject *py_trainer_threads(PyObject *self, PyObject *cap)
+{
+    Trainer *tr = get_trainer(cap);
+    return tr ? PyLong_FromLong(trainer_threads(tr)) : NULL;
+}
+
+/* a (n,) float64 out-array argument */
+static double *get_out(PyObject *obj, Py_buffer *v, Py_ssize_t n)
+{
+    return get_view(obj, v, 'd', n, 1, "out") < 0 ? NULL : v->buf;
+}
+
+/* trainer_recon(trainer, out (2,) float64): the current batch's mean squared error and mean KL */
+static PyObject *py_trainer_recon(PyObject *self, PyObject *args)
+{
+    PyObject *cap, *oobj;
+    if (!PyArg_ParseTuple(args, "OO:trainer_recon", &cap, &oobj)) return NULL;
+    Trainer *tr = get_trainer(cap);
+    Py_buffer o;
+    double *out = tr ? get_out(oobj, &o, 2) : NULL;
+    if (!out) return NULL;
+    trainer_recon(tr, out);
+    PyBuffer_Release(&o);
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_trainer_curvature(PyObject *self, PyObject *cap)
+{
+    Trainer *tr = get_trainer(cap);
+    return tr ? PyFloat_FromDouble(trainer_curvature(tr)) : NULL;
+}
+
+/* trainer_gradients(trainer, out (n_params,) float32): the accumulated gradients, which are reset */
+static PyObject *py_trainer_gradients(PyObject *self, PyObject *args)
+{
+    PyObject *cap, *oobj;
+    if (!PyArg_ParseTuple(args, "OO:trainer_gradients", &cap, &oobj)) return NULL;
+    Trainer *tr = get_trainer(cap);
+    if (!tr) return NULL;
+    Py_buffer o;
+    if (get_view(oobj, &o, 'f', tr->n_params, 1, "out") < 0) return NULL;
+    trainer_gradients(tr, o.buf);
+    PyBuffer_Release(&o);
+    Py_RETURN_NONE;
+}
+
+/* trainer_step(trainer, curv_sampling (4,) float64: step, jitter lo, hi, cov_jitter; out (3,) float64) */
+static PyObject *py_trainer_step(PyObject *self, PyObject *args)
+{
+    PyObject *cap, *cobj, *oobj;
+    if (!PyArg_ParseTuple(args, "OOO:trainer_step", &cap, &cobj, &oobj)) return NULL;
+    Trainer *tr = get_trainer(cap);
+    if (!tr) return NULL;
+    Py_buffer c, o;
+    if (get_view(cobj, &c, 'd', 4, 0, "curv_sampling") < 0) return NULL;
+    if (get_view(oobj, &o, 'd', 3, 1, "out") < 0) { PyBuffer_Release(&c); return NULL; }
+    const int rc = trainer_step(tr, c.buf, o.buf);
+    PyBuffer_Release(&c);
+    PyBuffer_Release(&o);
+    if (rc != 0) return degenerate();
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_trainer_close(PyObject *self, PyObject *cap)
+{
+    TrainerBox *box = PyCapsule_GetPointer(cap, TRAINER_CAPSULE);
+    if (!box) return NULL;
+    trainer_box_free(box);
+    Py_RETURN_NONE;
+}
+
+/* ---- decoder ---------------------------------------------------------------------------------- */
+
+enum { DV_WZ_T, DV_WT, DV_B1, DV_W2, DV_B2, DV_N };
+typedef struct { int n_lat, hidden, out_dim; float *scratch; Py_buffer views[DV_N]; } DecoderBox;
+
+static void decoder_capsule_destructor(PyObject *cap)
+{
+    DecoderBox *box = PyCapsule_GetPointer(cap, DECODER_CAPSULE);
+    if (box) { release_views(box->views, DV_N); PyMem_Free(box->scratch); PyMem_Free(box); }
+}
+
+/* decoder_new(latent_dim, hidden, out_dim, wz_t (L, H), wt (H,), b1 (H,), w2 (D, H), b2 (D,)) */
+static PyObject *py_decoder_new(PyObject *self, PyObject *args)
+{
+    int L, H, D;
+    PyObject *obj[DV_N];
+    if (!PyArg_ParseTuple(args, "iiiOOOOO:decoder_new", &L, &H, &D, &obj[0], &obj[1], &obj[2], &obj[3], &obj[4]))
+        return NULL;
+    if (L < 1 || H < VW || H % VW || D < 1 || D > MAX_D) {
+        PyErr_Format(PyExc_ValueError, "decoder: latent %d, hidden %d, outputs %d: the hidden width must be a "
+                     "positive multiple of %d and the outputs at most %d", L, H, D, VW, MAX_D);
+        return NULL;
+    }
+    const Py_ssize_t counts[DV_N] = {(Py_ssize_t)L * H, H, H, (Py_ssize_t)D * H, D};
+    static const char *names[DV_N] = {"wz_t", "wt", "b1", "w2", "b2"};
+    DecoderBox *box = PyMem_Calloc(1, sizeof *box);
+    if (!box) return PyErr_NoMemory();
+    int got = 0;
+    for (; got < DV_N; ++got)
+        if (get_view(obj[got], &box->views[got], 'f', counts[got], 0, names[got]) < 0) break;
+    if (got < DV_N) { release_views(box->views, got); PyMem_Free(box); return NULL; }
+    box->n_lat = L; box->hidden = H; box->out_dim = D;
+    box->scratch = PyMem_Malloc(sizeof(float) * H); /* one per decoder: a call keeps the GIL */
+    PyObject *cap = box->scratch ? PyCapsule_New(box, DECODER_CAPSULE, decoder_capsule_destructor) : PyErr_NoMemory();
+    if (!cap) { release_views(box->views, DV_N); PyMem_Free(box->scratch); PyMem_Free(box); }
+    return cap;
+}
+
+/* decode(decoder, z (K, L) float32, t (n,) float32, out (K, n, D) float64, metric (2 D + 5) float64 | None) */
+static PyObject *py_decode(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 5) {
+        PyErr_Format(PyExc_TypeError, "decode takes 5 arguments (%zd given)", nargs);
+        return NULL;
+    }
+    DecoderBox *box = PyCapsule_GetPointer(args[0], DECODER_CAPSULE);
+    if (!box) return NULL;
+    const int L = box->n_lat, D = box->out_dim;
+    Py_buffer z, t, o, m;
+    if (get_view(args[1], &z, 'f', -1, 0, "z") < 0) return NULL;
+    const Py_ssize_t K = z.len / 4 / L;
+    if (K * L * 4 != z.len) {
+        PyErr_Format(PyExc_ValueError, "z has %zd numbers, not whole latents of %d", z.len / 4, L);
+        PyBuffer_Release(&z);
+        return NULL;
+    }
+    if (get_view(args[2], &t, 'f', -1, 0, "t") < 0) { PyBuffer_Release(&z); return NULL; }
+    const Py_ssize_t n = t.len / 4;
+    if (K > INT32_MAX || n > INT32_MAX || get_view(args[3], &o, 'd', K * n * D, 1, "out") < 0) {
+        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "decode: too many latents or times");
+        PyBuffer_Release(&z); PyBuffer_Release(&t);
+        return NULL;
+    }
+    const double *metric = NULL;
+    if (args[4] != Py_None) {
+        if (get_view(args[4], &m, 'd', 2L * D + 5, 0, "metric") < 0) {
+            PyBuffer_Release(&z); PyBuffer_Release(&t); PyBuffer_Release(&o);
+            return NULL;
+        }
+        metric = m.buf;
+    }
+    decode_grid((int)K, (int)n, L, box->hidden, D, box->views[DV_WZ_T].buf, box->views[DV_WT].buf,
+                box->views[DV_B1].buf, box->views[DV_W2].buf, box->views[DV_B2].buf, z.buf, t.buf, o.buf,
+                box->scratch, metric);
+    if (metric) PyBuffer_Release(&m);
+    PyBuffer_Release(&z); PyBuffer_Release(&t); PyBuffer_Release(&o);
+    Py_RETURN_NONE;
+}
+
+/* ---- which builds this CPU runs ---------------------------------------------------------------- */
+
+/* cpu_runs(level): whether this CPU (and OS) runs code built with -march=level ("x86-64-v3", "x86-64-v4") */
+static PyObject *py_cpu_runs(PyObject *self, PyObject *arg)
+{
+    const char *level = PyUnicode_AsUTF8(arg);
+    if (!level) return NULL;
+    int v3 = strcmp(level, "x86-64-v3") == 0, v4 = strcmp(level, "x86-64-v4") == 0;
+    if (!v3 && !v4) {
+        PyErr_Format(PyExc_ValueError, "unknown instruction-set level %R (x86-64-v3 or x86-64-v4)", arg);
+        return NULL;
+    }
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 12
+    __builtin_cpu_init(); /* GCC 12 knows the levels exactly (every feature, and the OS's register state) */
+    return PyBool_FromLong(v3 ? __builtin_cpu_supports("x86-64-v3") : __builtin_cpu_supports("x86-64-v4"));
+#elif defined(__x86_64__)
+    __builtin_cpu_init(); /* the features the kernels' instructions come from */
+    const int has_v3 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")
+                       && __builtin_cpu_supports("bmi") && __builtin_cpu_supports("bmi2");
+    return PyBool_FromLong(has_v3 && (v3 || (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl")
+                                            && __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq")
+                                            && __builtin_cpu_supports("avx512cd"))));
+#else
+    (void)v3;
+    Py_RETURN_FALSE;
+#endif
+}
+
+static PyMethodDef methods[] = {
+    {"sampler_new", py_sampler_new, METH_VARARGS, "A seeded batch sampler writing into the given float32 arrays."},
+    {"sampler_batch", py_sampler_batch, METH_O, "Draw a batch of pairs and the reparameterisation noise."},
+    {"sampler_curvature", py_sampler_curvature, METH_VARARGS, "Draw the curvature points and steps."},
+    {"sampler_close", py_sampler_close, METH_O, "Free the sampler now."},
+    {"trainer_new", py_trainer_new, METH_VARARGS, "A fused trainer over the given weights, Adam state and sampler."},
+    {"trainer_threads", py_trainer_threads, METH_O, "Threads the trainer runs on."},
+    {"trainer_recon", py_trainer_recon, METH_VARARGS, "Reconstruction and KL terms of the current batch."},
+    {"trainer_curvature", py_trainer_curvature, METH_O, "gamma * curvature at the current points."},
+    {"trainer_gradients", py_trainer_gradients, METH_VARARGS, "The accumulated gradients (reset)."},
+    {"trainer_step", py_trainer_step, METH_VARARGS, "One whole training step."},
+    {"trainer_close", py_trainer_close, METH_O, "Stop the trainer's threads and free it now."},
+    {"decoder_new", py_decoder_new, METH_VARARGS, "A trajectory decoder over the given weights."},
+    {"decode", (PyCFunction)(void (*)(void))py_decode, METH_FASTCALL, "Every latent at every time."},
+    {"cpu_runs", py_cpu_runs, METH_O, "Whether this CPU runs code built for an x86-64 level."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, MODULE_NAME, NULL, -1, methods};
+
+PyMODINIT_FUNC CAT(PyInit_, FUSED_MODULE)(void)
+{
+    PyObject *m = PyModule_Create(&module);
+    if (!m) return NULL;
+    if (PyModule_AddIntConstant(m, "VECTOR_WIDTH", VW) < 0 || PyModule_AddIntConstant(m, "MAX_DIM", MAX_D) < 0
+        || PyModule_AddIntConstant(m, "MAX_THREADS", MAX_THREADS) < 0
+        || PyModule_AddStringConstant(m, "VARIANT", FUSED_VARIANT) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
 }

@@ -1,4 +1,4 @@
-"""The paper's training step (one-hidden-layer VAE) as one call into C.
+"""The paper's training step (one-hidden-layer VAE) as one call into C, and its trajectory decoder.
 
 On a small CPU the step is memory- and overhead-bound, not FLOP-bound: the
 curvature term evaluates the decoder at z, z+h, z-h for 512 samples, and
@@ -14,23 +14,39 @@ as written in `curvvae.models.vae` (the tests compare both against autograd
 in float64), then sums them and takes torch.optim.Adam's step, with rows
 split across persistent worker threads. Python makes one call per batch.
 
-  CSampler      the batch and curvature-point draws (same interface as
-                curvvae.sampling.BatchSampler, its own generator)
+  CSampler      every random draw of a training step (batches, noise, curvature points),
+                from its own seeded generator; both trainers draw through it
   FusedTrainer  weights, Adam state and the step; `export()` writes the
                 weights back into the torch model
+  GridDecoder   every latent at every time, for a trained trajectory VAE
 
-The C file is compiled once per machine with the system C compiler and cached
-(curvvae.native: CURVVAE_CACHE_DIR, default ~/.cache/curvvae). Where that is impossible
-`available()` is False and training uses autograd and the numpy sampler.
-Each thread owns its accumulators, summed in a fixed order, so a seed
-repeats exactly on the same machine and thread count.
+The C is an extension module compiled when the project is installed (setup.py). Where it is
+missing, the first use raises `curvvae.native.NativeUnavailable` naming it: training and
+trajectory decoding need it, there is no slower stand-in.
+
+Instruction sets. The kernels are written with GCC vector extensions, 8 floats wide: a 256-bit
+register on an AVX2 CPU, two 128-bit SSE halves on a baseline x86-64 one. So setup.py builds the
+one C file up to three times on x86-64: the baseline module `_fused_vae` (runs everywhere), and
+`_fused_vae_v3` (-march=x86-64-v3: AVX2 + FMA) and `_fused_vae_v4` (-march=x86-64-v4: AVX-512,
+whose 32 vector registers hold the decoder's 21 accumulators), and this module imports the
+highest level the CPU runs, asked of the baseline module (`cpu_runs`, GCC's
+`__builtin_cpu_supports`, which also checks that the OS saves the wide registers). Other
+architectures get the baseline module only. Separate modules rather than GCC's target_clones:
+each is a plain build with one set of flags, so what a test imports is exactly what runs, and the
+tests can run every variant on the same inputs (tests/models/test_fused.py compares them). What
+is installed therefore does not depend on the build host: a level computes the same everywhere,
+and levels differ from each other by rounding only (FMA contraction, the compiler's vectorised
+reductions).
+
+Each thread owns its accumulators, summed in a fixed order, so a seed repeats exactly on the same
+variant and thread count.
 """
 
 from __future__ import annotations
 
-import ctypes
+import functools
 import os
-from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import torch
@@ -39,88 +55,61 @@ from torch import nn
 from curvvae import native
 from curvvae.sampling import SampleBuffers
 
-_SOURCE = Path(__file__).with_name("_fused_vae.c")
-_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fassociative-math", "-fno-signed-zeros",
-          "-fno-trapping-math", "-pthread"]
-MAX_DIM = 64  # the kernels keep per-row vectors on the stack
-VECTOR_WIDTH = 8  # VW in the C file: the hidden width must be a multiple of it
-MAX_THREADS = 64
-_I, _P, _D = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
+_BASELINE = "curvvae.models._fused_vae"
+# (module, the -march level it is built for), best first; setup.py builds them on x86-64
+VARIANTS = (("curvvae.models._fused_vae_v4", "x86-64-v4"), ("curvvae.models._fused_vae_v3", "x86-64-v3"))
+_WHAT = "training and decoding a VAE (the fused kernels)"
 
 
-_LIB = native.Library(_SOURCE, _FLAGS, {  # the loss kernels (recon_fused, curv_fused) are only called from C
-    "fused_vector_width": (_I, []),
-    "sampler_new": (_P, [_P, _P] + [_I] * 7 + [_P] * 6 + [ctypes.c_uint64]),
-    "sampler_free": (None, [_P]),
-    "sampler_batch": (None, [_P]),
-    "sampler_curvature": (_I, [_P, _P, _D, _D, _D, _D]),
-    "trainer_new": (_P, [_P] * 9),
-    "trainer_free": (None, [_P]),
-    "trainer_threads": (_I, [_P]),
-    "trainer_recon": (None, [_P, _P]),
-    "trainer_curvature": (_D, [_P]),
-    "trainer_gradients": (None, [_P, _P]),
-    "trainer_step": (_I, [_P, _P, _P]),
-    "decode_grid": (None, [_I] * 5 + [_P] * 10),
-}, check=lambda lib: None if lib.fused_vector_width() == VECTOR_WIDTH else
-    f"kernel vector width {lib.fused_vector_width()} != {VECTOR_WIDTH}")
+@functools.cache
+def kernels(variant: str | None = None) -> ModuleType:
+    """The native module: the best build this CPU runs, or the named one ("baseline", "x86-64-v3", ...).
+
+    NativeUnavailable when it is not built, or when this CPU cannot run the named one."""
+    base = native.require(_BASELINE, _WHAT)
+    if variant in (None, "baseline"):
+        best = next((name for name, level in VARIANTS if base.cpu_runs(level)), None) if variant is None else None
+        # a CPU that runs a level is an x86-64 one, where setup.py builds every level
+        return base if best is None else native.require(best, _WHAT)
+    for name, level in VARIANTS:
+        if variant == level:
+            if not base.cpu_runs(level):
+                raise native.NativeUnavailable(f"{_WHAT}: this CPU does not run the {level} build ({name})")
+            return native.require(name, _WHAT)
+    raise ValueError(f"unknown kernel variant {variant!r}; expected 'baseline' or one of "
+                     f"{[level for _, level in VARIANTS]}")
 
 
-def _load():
-    """Compile (once, cached) and load the library; None when impossible (`unavailable_reason()`)."""
-    return _LIB.get()
-
-
-def available() -> bool:
-    return _load() is not None
-
-
-def unavailable_reason() -> str | None:
-    return _LIB.error
-
-
-def _ptr(a: np.ndarray) -> int:
-    assert a.flags.c_contiguous and a.dtype == np.float32
-    return a.ctypes.data
+def variant() -> str:
+    """The instruction-set level the kernels run at on this machine ("baseline", "x86-64-v3", ...)."""
+    return kernels().VARIANT
 
 
 class CSampler(SampleBuffers):
-    """The batch and curvature-point draws of `curvvae.sampling.BatchSampler`, in C.
-
-    Same buffers and methods; its own random stream (xoshiro256**).
+    """Every random draw of a training step (`curvvae.sampling` says which), in C, into the
+    buffers of `SampleBuffers`. One seeded generator (xoshiro256**) drives everything.
     """
 
     def __init__(self, data: np.ndarray, times: np.ndarray | None, batch: int, latent_dim: int,
-                 curv_samples: int, seed: int):
-        lib = _load()
-        if lib is None:
-            raise RuntimeError(f"fused kernels unavailable: {_LIB.error}")
+                 curv_samples: int, seed: int, *, variant: str | None = None):
+        self.lib = kernels(variant)
         super().__init__(data, times, batch, latent_dim, curv_samples)
-        self._lib = lib
-        self.handle = lib.sampler_new(
-            _ptr(self.table), _ptr(self.times), self.table.shape[0], self.T, self.dim, self.n_t, batch,
-            latent_dim, curv_samples, _ptr(self.xin), _ptr(self.xb), _ptr(self.tb), _ptr(self.eps),
-            _ptr(self.points), _ptr(self.steps), seed & (2**64 - 1))
-        if not self.handle:
-            raise ValueError(f"sampler: unsupported sizes (batch {batch}, latent {latent_dim}, "
-                             f"{self.table.shape[0]} samples)")
+        self.handle = self.lib.sampler_new(
+            self.table, self.times, self.T, self.dim, self.n_t, batch, latent_dim, curv_samples, self.xin,
+            self.xb, self.tb, self.eps, self.points, self.steps, seed & (2**64 - 1))
 
     def sample_batch(self) -> None:
-        self._lib.sampler_batch(self.handle)
+        self.lib.sampler_batch(self.handle)
 
     def sample_curvature(self, z_noisy: np.ndarray, step: float, jitter: tuple[float, float],
                          cov_jitter: float) -> None:
+        """FloatingPointError when the embeddings' fitted covariance is not positive definite."""
         z = np.ascontiguousarray(z_noisy, dtype=np.float32)
-        if self._lib.sampler_curvature(self.handle, _ptr(z), step, jitter[0], jitter[1], cov_jitter) != 0:
-            raise FloatingPointError("the batch's noisy embeddings have a degenerate covariance")
+        self.lib.sampler_curvature(self.handle, z, step, jitter[0], jitter[1], cov_jitter)
 
     def close(self) -> None:
-        if self.handle:
-            self._lib.sampler_free(self.handle)
-            self.handle = None
-
-    def __del__(self):
-        self.close()
+        """Free the generator's state now (otherwise when the sampler is garbage-collected)."""
+        self.lib.sampler_close(self.handle)
 
 
 def _one_hidden_layer(seq: nn.Module) -> bool:
@@ -129,11 +118,19 @@ def _one_hidden_layer(seq: nn.Module) -> bool:
 
 
 def supports(model) -> bool:
-    """Whether the fused trainer can train this VAE (the paper's architecture and similar)."""
-    c = model.config
+    """Whether the fused kernels can train (and decode) this VAE: the paper's architecture and similar.
+
+    A property of the model alone (NativeUnavailable where the kernels are not built)."""
+    c, lib = model.config, kernels()
     return (_one_hidden_layer(model.encoder) and _one_hidden_layer(model.decoder)
-            and c.hidden[0] % VECTOR_WIDTH == 0
-            and max(c.data_dim + c.time_dim, 2 * c.latent_dim, c.latent_dim + c.time_dim) <= MAX_DIM)
+            and c.hidden[0] % lib.VECTOR_WIDTH == 0
+            and max(c.data_dim + c.time_dim, 2 * c.latent_dim, c.latent_dim + c.time_dim) <= lib.MAX_DIM)
+
+
+def unsupported_reason() -> str:
+    lib = kernels()
+    return ("the fused kernels need encoder and decoder of the form Linear -> ReLU -> Linear, a hidden width "
+            f"that is a multiple of {lib.VECTOR_WIDTH} and at most {lib.MAX_DIM} inputs/outputs")
 
 
 class GridDecoder:
@@ -143,13 +140,11 @@ class GridDecoder:
     (they never change after an artifact is loaded).
     """
 
-    def __init__(self, model):
+    def __init__(self, model, *, variant: str | None = None):
         c = model.config
         if not (supports(model) and c.time_input):
             raise ValueError("GridDecoder needs a one-hidden-layer trajectory VAE")
-        lib = _load()
-        if lib is None:
-            raise RuntimeError(f"fused kernels unavailable: {_LIB.error}")
+        self._lib = kernels(variant)
         first, last = model.decoder[0], model.decoder[2]
         L = c.latent_dim
         w = first.weight.detach().numpy()
@@ -159,28 +154,16 @@ class GridDecoder:
         self._w2 = np.ascontiguousarray(last.weight.detach().numpy(), dtype=np.float32)
         self._b2 = np.ascontiguousarray(last.bias.detach().numpy(), dtype=np.float32)
         self._dims = (L, c.hidden[0], c.data_dim)
-        self._fn = lib.decode_grid
-        # Fixed addresses, looked up once: ndarray.ctypes costs microseconds per call on the hot path.
-        self._weights = [_ptr(a) for a in (self._wz_t, self._wt, self._b1, self._w2, self._b2)]
-
-    def kernel(self) -> tuple[int, tuple[int, int, int], list[int]]:
-        """(address of the C `decode_grid`, (L, H, D), addresses of its five weight arrays).
-
-        For C code that runs the same kernel without a trip through Python (the model server's
-        fast path). The addresses stay valid while this decoder is alive.
-        """
-        return ctypes.cast(self._fn, ctypes.c_void_p).value, self._dims, list(self._weights)
+        self._weights = (self._wz_t, self._wt, self._b1, self._w2, self._b2)
+        self._handle = self._lib.decoder_new(*self._dims, *self._weights)
+        self._decode = self._lib.decode
 
     def __call__(self, z: np.ndarray, t: np.ndarray, metric: np.ndarray | None = None) -> np.ndarray:
         """Normalised outputs; with `metric` (see `metric_params`) metric poses, as LatentModel.to_metric."""
-        L, H, D = self._dims
         z32 = np.ascontiguousarray(z, dtype=np.float32)
         t32 = np.ascontiguousarray(t, dtype=np.float32)
-        out = np.empty((z32.shape[0], t32.shape[0], D), np.float64)  # the de-normalisation runs in double
-        # scratch per call: ctypes releases the GIL, so two callback threads may be in here at once
-        scratch = np.empty(H, np.float32)
-        self._fn(z32.shape[0], t32.shape[0], L, H, D, *self._weights, z32.ctypes.data, t32.ctypes.data,
-                 out.ctypes.data, scratch.ctypes.data, None if metric is None else metric.ctypes.data)
+        out = np.empty((z32.shape[0], t32.shape[0], self._dims[2]), np.float64)  # de-normalised in double
+        self._decode(self._handle, z32, t32, out, metric)
         return out
 
     @staticmethod
@@ -196,7 +179,7 @@ class FusedTrainer:
 
     The weights are copied in at construction and live here (first-layer
     weights transposed, as the kernels stream over hidden units) until
-    `export()` writes them back into the torch model.
+    `export()` writes them back into the torch model. Runs on the sampler's kernel variant.
     """
 
     ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults, which the autograd path uses
@@ -204,12 +187,8 @@ class FusedTrainer:
 
     def __init__(self, model, sampler: CSampler, lr: float, threads: int | None = None):
         if not supports(model):
-            raise ValueError("the fused trainer needs encoder and decoder of the form Linear -> ReLU -> Linear, "
-                             f"a hidden width that is a multiple of {VECTOR_WIDTH} and at most {MAX_DIM} "
-                             "inputs/outputs")
-        lib = _load()
-        if lib is None:
-            raise RuntimeError(f"fused kernels unavailable: {_LIB.error}")
+            raise ValueError(unsupported_reason())
+        lib = sampler.lib
         c = model.config
         self.model, self.sampler, self._lib = model, sampler, lib
         enc0, enc1, dec0, dec1 = model.encoder[0], model.encoder[2], model.decoder[0], model.decoder[2]
@@ -220,7 +199,7 @@ class FusedTrainer:
         sizes = [int(np.prod(sh)) for sh in self._shapes]
         self._offs = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
         n = int(self._offs[-1])
-        T = max(1, min(threads or len(os.sched_getaffinity(0)), MAX_THREADS))
+        T = max(1, min(threads or len(os.sched_getaffinity(0)), lib.MAX_THREADS))
         self.w = np.zeros(n, np.float32)
         self._m1, self._m2 = np.zeros(n, np.float32), np.zeros(n, np.float32)
         self._acc = np.zeros((T, n), np.float32)
@@ -229,13 +208,10 @@ class FusedTrainer:
         self._out = np.zeros(3, np.float64)
         self._curv_sampling = np.array([c.curv_step, *c.curv_step_jitter, c.cov_jitter], np.float64)
         self.import_weights()
-        dims = np.array([enc0.in_features, c.latent_dim, c.time_dim, c.hidden[0], dec1.out_features, T], np.int32)
-        hyper = np.array([c.beta, c.gamma, c.curv_div_eps, lr, *self.ADAM_BETAS, self.ADAM_EPS], np.float32)
-        self.handle = lib.trainer_new(sampler.handle, dims.ctypes.data, hyper.ctypes.data, _ptr(self.w),
-                                      _ptr(self._m1), _ptr(self._m2), _ptr(self._acc), _ptr(self._scratch),
-                                      _ptr(self.z))
-        if not self.handle:
-            raise ValueError("fused trainer: model and sampler sizes do not fit together")
+        dims = (enc0.in_features, c.latent_dim, c.time_dim, c.hidden[0], dec1.out_features, T)
+        hyper = (c.beta, c.gamma, c.curv_div_eps, lr, *self.ADAM_BETAS, self.ADAM_EPS)
+        self.handle = lib.trainer_new(sampler.handle, dims, hyper, self.w, self._m1, self._m2, self._acc,
+                                      self._scratch, self.z)
         self.threads = lib.trainer_threads(self.handle)
 
     def _views(self, flat: np.ndarray) -> list[np.ndarray]:
@@ -256,33 +232,30 @@ class FusedTrainer:
     def step(self) -> tuple[float, float, float]:
         """Sample a batch, compute every loss term and its gradients, take an Adam step.
 
-        Returns (reconstruction, KL, curvature penalty), batch means, unweighted.
+        Returns (reconstruction, KL, curvature penalty), batch means, unweighted. FloatingPointError
+        when the batch's noisy embeddings have a degenerate covariance.
         """
-        if self._lib.trainer_step(self.handle, self._curv_sampling.ctypes.data, self._out.ctypes.data) != 0:
-            raise FloatingPointError("the batch's noisy embeddings have a degenerate covariance")
+        self._lib.trainer_step(self.handle, self._curv_sampling, self._out)
         return float(self._out[0]), float(self._out[1]), float(self._out[2])
 
     # --- the step's parts, for tests and inspection (no optimizer step) --------------------------
     def recon(self) -> tuple[float, float, np.ndarray]:
         """Mean squared error and mean KL of the sampler's current batch; the noisy embeddings."""
-        self._lib.trainer_recon(self.handle, self._out.ctypes.data)
-        return float(self._out[0]), float(self._out[1]), self.z
+        out = np.zeros(2, np.float64)
+        self._lib.trainer_recon(self.handle, out)
+        return float(out[0]), float(out[1]), self.z
 
     def curvature(self) -> float:
         """gamma * curvature penalty at the sampler's current points."""
-        return float(self._lib.trainer_curvature(self.handle))
+        return self._lib.trainer_curvature(self.handle)
 
     def gradients(self) -> list[torch.Tensor]:
         """Gradients accumulated since the last step, in torch's layout; resets them."""
         flat = np.zeros_like(self.w)
-        self._lib.trainer_gradients(self.handle, _ptr(flat))
+        self._lib.trainer_gradients(self.handle, flat)
         return [torch.from_numpy(v.T.copy() if i in self._transposed else v.copy())
                 for i, v in enumerate(self._views(flat))]
 
     def close(self) -> None:
-        if self.handle:
-            self._lib.trainer_free(self.handle)
-            self.handle = None
-
-    def __del__(self):
-        self.close()
+        """Stop the trainer's threads now (otherwise when it is garbage-collected)."""
+        self._lib.trainer_close(self.handle)

@@ -1,18 +1,22 @@
-"""The fused C trainer computes the same losses, gradients and Adam steps as autograd and torch."""
+"""The fused C trainer computes the same losses, gradients and Adam steps as autograd and torch; every
+build of it computes the same up to rounding; its module checks what it is given."""
+
+import platform
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 
+from curvvae import native
 from curvvae.models import fused
 from curvvae.models.vae import VAE, VAEConfig, curvature_penalty, kl_term, reconstruction_loss
-from curvvae.sampling import BatchSampler
-
-pytestmark = pytest.mark.skipif(not fused.available(), reason="no C compiler for the fused kernels")
+from tests.sampling_oracle import BatchSampler
 
 
 def _setup(time_input: bool, batch: int = 33, samples: int = 40, seed: int = 0, threads: int = 2, gamma=0.7,
-           beta=0.3, lr=1e-3):
+           beta=0.3, lr=1e-3, variant=None):
     torch.manual_seed(seed)
     cfg = VAEConfig(data_dim=7, latent_dim=3, hidden=(64,), time_input=time_input, beta=beta, gamma=gamma,
                     curv_samples=samples)
@@ -21,9 +25,15 @@ def _setup(time_input: bool, batch: int = 33, samples: int = 40, seed: int = 0, 
     m64.load_state_dict(m32.state_dict())
     rng = np.random.default_rng(seed)
     data, times = (rng.normal(size=(5, 16, 7)), np.linspace(0, 1, 16)) if time_input else (rng.normal(size=(80, 7)), None)
-    sampler = fused.CSampler(data, times, batch, 3, samples, seed)
+    sampler = fused.CSampler(data, times, batch, 3, samples, seed, variant=variant)
     trainer = fused.FusedTrainer(m32, sampler, lr=lr, threads=threads)
     return m32, m64, sampler, trainer
+
+
+# every build of the kernels this CPU runs: the baseline, and the instruction-set levels above it
+LEVELS = ("x86-64-v3", "x86-64-v4")
+RUNNABLE = [v for v in LEVELS if fused.kernels("baseline").cpu_runs(v)]
+BUILDS = ["baseline", *RUNNABLE]
 
 
 def _f64(a, dtype=np.float64):
@@ -45,10 +55,11 @@ def _assert_close(got, want, rtol):
         assert (g.double() - w).abs().max().item() <= rtol * scale + 1e-7, (g.double() - w).abs().max().item() / scale
 
 
+@pytest.mark.parametrize("variant", BUILDS)
 @pytest.mark.parametrize("time_input", [True, False])
 @pytest.mark.parametrize("threads", [1, 2, 3])
-def test_recon_and_kl_and_their_gradients_match_autograd(time_input, threads):
-    m32, m64, s, tr = _setup(time_input, threads=threads)
+def test_recon_and_kl_and_their_gradients_match_autograd(time_input, threads, variant):
+    m32, m64, s, tr = _setup(time_input, threads=threads, variant=variant)
     s.sample_batch()
     recon, kl, z = _autograd_terms(m64, s, time_input)
     (recon + 0.3 * kl).backward()
@@ -60,9 +71,10 @@ def test_recon_and_kl_and_their_gradients_match_autograd(time_input, threads):
     tr.close()
 
 
+@pytest.mark.parametrize("variant", BUILDS)
 @pytest.mark.parametrize("time_input", [True, False])
-def test_curvature_and_its_gradients_match_autograd(time_input):
-    m32, m64, s, tr = _setup(time_input, seed=3)
+def test_curvature_and_its_gradients_match_autograd(time_input, variant):
+    m32, m64, s, tr = _setup(time_input, seed=3, variant=variant)
     s.sample_batch()
     _, _, z = tr.recon()
     tr.gradients()  # drop the reconstruction's gradients
@@ -137,3 +149,124 @@ def test_the_c_sampler_draws_what_the_numpy_sampler_draws(time_input):
         b = [src[tuple(r)] for r in c.xb.round(6)]
         assert a == b
     c.close()
+
+
+# --- the builds: one per instruction-set level, the best one the CPU runs picked at import --------
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return set()
+    return set(next((ln for ln in text.splitlines() if ln.startswith("flags")), "").split())
+
+
+@pytest.mark.skipif(platform.machine() != "x86_64" or not _cpu_flags(), reason="an x86-64 Linux CPU")
+def test_the_build_imported_is_the_highest_level_the_cpu_reports():
+    flags = _cpu_flags()
+    v3 = {"avx", "avx2", "fma", "bmi1", "bmi2", "f16c", "movbe", "abm"} <= flags  # abm: lzcnt
+    v4 = v3 and {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"} <= flags
+    assert fused.variant() == ("x86-64-v4" if v4 else "x86-64-v3" if v3 else "baseline")
+    assert [v for v in LEVELS if fused.kernels("baseline").cpu_runs(v)] == ["x86-64-v3"] * v3 + ["x86-64-v4"] * v4
+
+
+def _train_steps(variant: str, steps: int = 3):
+    torch.manual_seed(0)
+    cfg = VAEConfig(data_dim=7, latent_dim=3, hidden=(64,), time_input=True, beta=0.3, gamma=0.0, curv_samples=40)
+    model = VAE(cfg)
+    data = np.random.default_rng(0).normal(size=(5, 16, 7))
+    s = fused.CSampler(data, np.linspace(0, 1, 16), 33, 3, 40, 0, variant=variant)
+    tr = fused.FusedTrainer(model, s, lr=1e-3, threads=1)
+    losses = [tr.step() for _ in range(steps)]
+    tr.export()
+    tr.close()
+    return model, s, np.array(losses)
+
+
+@pytest.mark.parametrize("variant", RUNNABLE)
+def test_every_build_trains_and_decodes_as_the_baseline_does_up_to_rounding(variant):
+    ref_model, ref_s, ref_losses = _train_steps("baseline")
+    model, s, losses = _train_steps(variant)
+    assert fused.FusedTrainer(model, s, lr=1e-3).sampler.lib.VARIANT == variant
+    # the same batches (integer draws), the same normals up to the last bits of log and sqrt
+    assert np.array_equal(s.xb, ref_s.xb) and np.array_equal(s.xin, ref_s.xin)
+    assert np.allclose(s.eps, ref_s.eps, rtol=1e-6, atol=1e-6)
+    # Without the curvature term (whose finite differences jump where a step crosses a ReLU's kink, so
+    # that rounding can flip the sign of a whole gradient: the autograd tests above bound it per build)
+    # the builds' steps agree to rounding. Adam's first steps move a weight by about +-lr, so a
+    # gradient whose sign rounding decides may flip.
+    assert np.allclose(losses, ref_losses, rtol=1e-5)
+    diff = torch.cat([(p - q).abs().flatten() for p, q in zip(model.parameters(), ref_model.parameters())])
+    assert (diff < 1e-6).float().mean().item() > 0.999 and diff.max().item() <= 6.1e-3
+    z, t = np.random.default_rng(1).normal(size=(4, 3)), np.linspace(0, 1, 37)
+    got, want = fused.GridDecoder(ref_model, variant=variant)(z, t), fused.GridDecoder(ref_model, variant="baseline")(z, t)
+    assert np.allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_an_unknown_or_unrunnable_build_is_refused():
+    with pytest.raises(ValueError, match="unknown kernel variant 'avx9'"):
+        fused.kernels("avx9")
+    for level in set(LEVELS) - set(RUNNABLE):
+        with pytest.raises(native.NativeUnavailable, match=f"does not run the {level} build"):
+            fused.kernels(level)
+
+
+def test_the_kernels_refuse_arrays_of_the_wrong_type_or_size_naming_them():
+    lib = fused.kernels()
+    s = fused.CSampler(np.zeros((40, 7)), None, 16, 3, 10, 0)
+    with pytest.raises(TypeError, match="z_noisy must be float32, got buffer format 'd'"):
+        lib.sampler_curvature(s.handle, np.zeros((16, 3)), 1e-3, 1.0, 2.0, 1e-8)
+    with pytest.raises(ValueError, match="z_noisy has 15 numbers, expected 48"):
+        lib.sampler_curvature(s.handle, np.zeros((5, 3), np.float32), 1e-3, 1.0, 2.0, 1e-8)
+    with pytest.raises(TypeError, match="z_noisy must be a C-contiguous float32 array"):
+        lib.sampler_curvature(s.handle, np.zeros((3, 16), np.float32).T, 1e-3, 1.0, 2.0, 1e-8)
+    with pytest.raises(TypeError, match="xin must be a writable"):
+        ro = s.xin.copy()
+        ro.flags.writeable = False
+        lib.sampler_new(s.table, s.times, 1, 7, 0, 16, 3, 10, ro, s.xb, s.tb, s.eps, s.points, s.steps, 0)
+    with pytest.raises(ValueError, match="table: 20 numbers are not whole rows of 7"):
+        lib.sampler_new(np.zeros(20, np.float32), s.times, 1, 7, 0, 16, 3, 10, s.xin, s.xb, s.tb, s.eps,
+                        s.points, s.steps, 0)
+    with pytest.raises(ValueError, match="sampler: unsupported sizes .* batch 1"):
+        lib.sampler_new(s.table, s.times, 1, 7, 0, 1, 3, 10, s.xin, s.xb, s.tb, s.eps, s.points, s.steps, 0)
+    with pytest.raises(ValueError, match="do not fit together"):  # a trajectory model on pose data
+        torch.manual_seed(0)
+        fused.FusedTrainer(VAE(VAEConfig(data_dim=7, latent_dim=3, hidden=(16,), time_input=True)), s, lr=1e-3)
+    s.close()
+    with pytest.raises(ValueError, match="the sampler is closed"):
+        s.sample_batch()
+
+
+def test_a_trainer_keeps_its_sampler_and_refuses_steps_once_closed():
+    m32, _, s, tr = _setup(True)
+    del s  # the trainer holds the sampler's capsule: its buffers stay valid
+    tr.sampler = None
+    assert all(np.isfinite(tr.step()))
+    tr.close()
+    with pytest.raises(ValueError, match="the trainer is closed"):
+        tr.step()
+
+
+MISSING = """
+import sys
+sys.modules["curvvae.models._fused_vae"] = None  # as on an install whose native modules were not built
+import numpy as np
+from curvvae import native
+from curvvae.models.vae import VAEConfig
+from curvvae.train import TrainConfig, train_vae
+for fused in ("auto", "off"):
+    try:
+        train_vae(VAEConfig(data_dim=7, latent_dim=3, hidden=(16,), time_input=False), TrainConfig(batches=1, fused=fused),
+                  np.zeros((10, 7)), None, progress=False)
+    except native.NativeUnavailable as e:
+        print(e)
+"""
+
+
+def test_without_the_native_module_training_refuses_naming_it():
+    out = subprocess.run([sys.executable, "-c", MISSING], capture_output=True, text=True, timeout=120, check=True)
+    lines = out.stdout.strip().splitlines()
+    assert len(lines) == 2, out
+    for line in lines:
+        assert "needs the native module curvvae.models._fused_vae, which is not built here" in line, line
