@@ -46,7 +46,7 @@ typedef struct {
     double progress;
     /* the follower (interpolation.py) */
     double t0, t_start, t_goal;
-    int64_t index, traj_n;
+    int64_t index;
     uint8_t arrived, rebased;
     double jump[NJ], q_start[NJ], q_goal[NJ], slope[NJ];
     /* the PID (pid.py): gains, then state */
@@ -82,7 +82,7 @@ typedef struct {
 static const field_t FIELDS[] = {
     F(err, "f8", 8), F(q_ref, "f8", 8), F(tau, "f8", 8), F(q, "f8", 8),
     F(dq, "f8", 8), F(dq_ref, "f8", 8), F(tau_ff, "f8", 8), F(sat_ticks, "i8", 8), S(progress, "f8", 8),
-    S(t0, "f8", 8), S(t_start, "f8", 8), S(t_goal, "f8", 8), S(index, "i8", 8), S(traj_n, "i8", 8),
+    S(t0, "f8", 8), S(t_start, "f8", 8), S(t_goal, "f8", 8), S(index, "i8", 8),
     S(arrived, "b1", 1), S(rebased, "b1", 1),
     F(jump, "f8", 8), F(q_start, "f8", 8), F(q_goal, "f8", 8), F(slope, "f8", 8),
     F(kp, "f8", 8), F(ki, "f8", 8), F(kd, "f8", 8), F(ilim, "f8", 8), F(elim, "f8", 8),
@@ -96,8 +96,11 @@ static const field_t FIELDS[] = {
 
 /* -- the arithmetic ------------------------------------------------------------------------ */
 
+/* the bound trajectory: its length lives here, not in the exported block, so no write from Python can make
+ * the tick read past its arrays */
 typedef struct {
     const double *q, *t; /* (n, 7) and (n,), or NULL */
+    int64_t n;
 } traj_t;
 
 /* the segment to waypoint i, from the measured angles at t (WaypointFollower's segment rule) */
@@ -134,7 +137,7 @@ static int sample(ctl_t *c, const traj_t *tr, double t)
     int j;
     c->rebased = 0;
     if (tr->q != NULL && !c->arrived && t >= c->t_goal) {
-        int64_t n = c->traj_n, i = c->index + 1;
+        int64_t n = tr->n, i = c->index < 0 ? 0 : c->index + 1;
         double rel = t - c->t0;
         while (i < n && tr->t[i] <= rel) i++; /* skip waypoints whose time already passed */
         if (i >= n) {
@@ -165,7 +168,7 @@ static int sample(ctl_t *c, const traj_t *tr, double t)
     if (tr->q == NULL) {
         c->progress = c->arrived ? 1.0 : 0.0;
     } else {
-        double p = (t - c->t0) / tr->t[c->traj_n - 1];
+        double p = (t - c->t0) / tr->t[tr->n - 1];
         c->progress = p > 0.0 ? (p < 1.0 ? p : 1.0) : 0.0;
     }
     return c->arrived != 0;
@@ -304,7 +307,7 @@ static void unbind(State *s)
     if (s->t_buf.obj != NULL) PyBuffer_Release(&s->t_buf);
     s->q_buf.obj = s->t_buf.obj = NULL;
     s->tr.q = s->tr.t = NULL;
-    s->c.traj_n = 0;
+    s->tr.n = 0;
 }
 
 static PyObject *State_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
@@ -377,7 +380,7 @@ static PyObject *State_bind(State *s, PyObject *const *args, Py_ssize_t nargs)
     s->t_buf = tb;
     s->tr.q = qb.buf;
     s->tr.t = tb.buf;
-    s->c.traj_n = qb.shape[0];
+    s->tr.n = qb.shape[0];
     Py_RETURN_NONE;
 }
 

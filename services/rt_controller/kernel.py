@@ -42,7 +42,7 @@ LAYOUT = np.dtype([
     ("err", _F8, NJ), ("q_ref", _F8, NJ), ("tau", _F8, NJ), ("q", _F8, NJ),
     ("dq", _F8, NJ), ("dq_ref", _F8, NJ), ("tau_ff", _F8, NJ), ("sat_ticks", _I8, NJ), ("progress", _F8),
     # the follower (interpolation.py)
-    ("t0", _F8), ("t_start", _F8), ("t_goal", _F8), ("index", _I8), ("traj_n", _I8),
+    ("t0", _F8), ("t_start", _F8), ("t_goal", _F8), ("index", _I8),
     ("arrived", _B1), ("rebased", _B1),
     ("jump", _F8, NJ), ("q_start", _F8, NJ), ("q_goal", _F8, NJ), ("slope", _F8, NJ),
     # the PID (pid.py): gains, then state

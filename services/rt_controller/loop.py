@@ -195,8 +195,10 @@ class ControlLoop:
         self.board.write(core)
         if not publish:
             return None
-        # valid by construction: clipped to the limits, finite (core checked), stamp >= 0
-        self._last_effort = RobotEffort(tau_nm=core.tau_nm.copy(), stamp_s=max(t_s, 0.0), seq=self.efforts).encode()
+        # valid by construction (clipped to the limits, finite: the core checked, stamp >= 0), so not checked
+        # again here (RobotEffort.trusted, the codec's own path for this; the receiver's decode checks)
+        self._last_effort = RobotEffort.trusted(tau_nm=core.tau_nm.copy(), stamp_s=max(t_s, 0.0),
+                                                seq=self.efforts).encode()
         self.efforts += 1
         self._effort_wall_s = wall_s
         return self._last_effort

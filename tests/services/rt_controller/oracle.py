@@ -39,7 +39,6 @@ class NumpyKernel(Kernel):
 
     def _bind(self, q_rad, time_to_goal_s) -> None:
         self._q_traj, self._t_traj = q_rad, time_to_goal_s
-        self.traj_n[0] = 0 if q_rad is None else q_rad.shape[0]
 
     def _start(self, t_s: float) -> None:
         self.t0[0] = t_s
@@ -65,7 +64,7 @@ class NumpyKernel(Kernel):
         times = self._t_traj
         if times is not None and not self.arrived[0] and t_s >= self.t_goal[0]:
             n = times.shape[0]
-            i = int(self.index[0]) + 1
+            i = max(int(self.index[0]) + 1, 0)
             rel = t_s - self.t0[0]
             while i < n and times[i] <= rel:  # skip waypoints whose time already passed (dense or late)
                 i += 1

@@ -210,6 +210,20 @@ def test_bad_arguments_are_refused_naming_them():
         k.configure()
 
 
+def test_no_write_into_the_block_makes_the_tick_read_past_the_trajectory():
+    """The trajectory's length is not in the block; a waypoint index written from Python is clamped."""
+    c, o = _pair(np.random.default_rng(5))
+    q_traj, times = np.ones((3, NJ)), np.array([0.1, 0.2, 0.3])
+    for index in (-(2**62), -1, 2, 2**62):
+        for k in (c, o):
+            k.bind(q_traj, times)
+            k.start(0.0)
+            k.index[0] = index
+            k.t_goal[0] = 0.0  # due for the next waypoint
+        assert c.sample(0.15) == o.sample(0.15)
+        _same(c, o, f"sample with index {index}")
+
+
 # -- closed loop ----------------------------------------------------------------------------------------
 
 
