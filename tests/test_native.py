@@ -1,43 +1,57 @@
-"""curvvae.native: a C file built once, loaded once per process, or a reason why not."""
+"""The native modules: declared in setup.py, built when the project is installed, imported at run time
+without a compiler; a missing one is named, with how to build it."""
 
 from __future__ import annotations
 
-import ctypes
+import importlib
+import os
+import runpy
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
+import setuptools
 
 from curvvae import native
 
-
-@pytest.fixture
-def source(tmp_path, monkeypatch):
-    monkeypatch.setenv("CURVVAE_CACHE_DIR", str(tmp_path / "cache"))
-    path = tmp_path / "_twice.c"
-    path.write_text("int twice(int x) { return 2 * x; }\nint version(void) { return 3; }\n")
-    return path
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_a_library_is_built_declared_and_loaded_once(source):
-    lib = native.Library(source, ["-O2"], {"twice": (ctypes.c_int, [ctypes.c_int])})
-    first = lib.get()
-    assert first is not None and lib.error is None and first.twice(21) == 42
-    assert lib.get() is first
-    assert len(list((source.parent / "cache").glob("twice-*.so"))) == 1
+def _extensions() -> list[setuptools.Extension]:
+    """setup.py's ext_modules, read without running setup()."""
+    mp = pytest.MonkeyPatch()
+    mp.setattr(setuptools, "setup", lambda **kw: None)
+    try:
+        return runpy.run_path(str(ROOT / "setup.py"), run_name="setup")["ext_modules"]
+    finally:
+        mp.undo()
 
 
-def test_a_failed_check_or_compile_makes_it_unavailable_with_the_reason(source, tmp_path):
-    wrong = native.Library(source, ["-O2"], {"version": (ctypes.c_int, [])},
-                           check=lambda lib: None if lib.version() == 4 else f"version {lib.version()} != 4")
-    assert wrong.get() is None and wrong.error == "version 3 != 4"
-    broken = tmp_path / "_broken.c"
-    broken.write_text("int f( {\n")
-    bad = native.Library(broken, ["-O2"], {})
-    assert bad.get() is None and "compiling _broken.c failed" in bad.error
-    with pytest.raises(native.NativeUnavailable, match="compiling _broken.c failed"):
-        native.load(broken, ["-O2"])
+def test_every_declared_module_is_built_and_imports():
+    names = [e.name for e in _extensions()]
+    assert {"services.runtime._awake", "services.rt_controller._tick", "curvvae.models._fused_vae"} <= set(names)
+    for name in names:
+        assert native.require(name, "this test").__name__ == name
 
 
-def test_require_raises_the_reason(source):
-    lib = native.Library(source, ["-O2"], {}, check=lambda lib: "does not fit")
-    with pytest.raises(native.NativeUnavailable, match="does not fit"):
-        lib.require()
+def test_nothing_installed_is_built_for_the_build_host_alone():
+    for e in _extensions():
+        assert not any(f.startswith(("-march=native", "-mtune=native", "-mcpu=native")) for f in e.extra_compile_args), e.name
+
+
+def test_the_modules_import_with_no_compiler_on_the_path(tmp_path):
+    names = [e.name for e in _extensions()]
+    env = {**os.environ, "PATH": str(tmp_path), "CC": str(tmp_path / "no-cc")}  # an empty folder: no cc, no gcc
+    code = "import importlib, sys; [importlib.import_module(n) for n in sys.argv[1:]]; print('ok')"
+    proc = subprocess.run([sys.executable, "-c", code, *names], env=env, cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_a_missing_module_is_named_with_what_needs_it_and_how_to_build_it():
+    with pytest.raises(native.NativeUnavailable) as e:
+        native.require("services.runtime._not_built", "the loop's spinner")
+    text = str(e.value)
+    assert "services.runtime._not_built" in text and "the loop's spinner" in text and "scripts/setup.sh" in text
+    assert importlib.util.find_spec("services.runtime._not_built") is None
