@@ -29,10 +29,16 @@ def _module(name: str, source: str, flags: list[str], libraries: tuple[str, ...]
 # The training and decoding kernels (curvvae/models/fused.py): GCC vector extensions, 8 floats wide. Built
 # once for the architecture's baseline and, on x86-64, again through two one-line wrappers for x86-64-v3
 # (AVX2 + FMA) and x86-64-v4 (AVX-512); fused.py imports the best one the CPU runs. -ffp-contract=fast:
-# -std=c11 alone turns multiply-add contraction off. No -fassociative-math: it bought nothing measurable.
-_FUSED = ["-O3", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-Wno-psabi", "-pthread"]
+# -std=c11 alone turns multiply-add contraction off. -fno-wrapv undoes Python's -fwrapv (meant for CPython's
+# own code); for v4, -mprefer-vector-width=256 keeps the auto-vectorised loops (the Adam update) off 512-bit
+# registers, which downclock Skylake-AVX512 cores (the kernels' own vectors are 256-bit and get AVX-512's
+# 32 registers either way): together they took the single-threaded paper step from 7.3-8.2 ms to 6.6-6.8 ms
+# (medians, same runs). -fassociative-math bought nothing measurable, so results keep the source's order.
+_FUSED = ["-O3", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-fno-wrapv", "-Wno-psabi",
+          "-pthread"]
 _FUSED_C = "curvvae/models/_fused_vae.c"
-_FUSED_LEVELS = {"_fused_vae_v3": "x86-64-v3", "_fused_vae_v4": "x86-64-v4"}
+_FUSED_LEVELS = {"_fused_vae_v3": ["-march=x86-64-v3"],
+                 "_fused_vae_v4": ["-march=x86-64-v4", "-mprefer-vector-width=256"]}
 
 
 ext_modules = [
@@ -46,7 +52,7 @@ ext_modules = [
     _module("curvvae.models._fused_vae", _FUSED_C, _FUSED, ("m", "pthread")),
 ]
 if platform.machine().lower() in ("x86_64", "amd64"):
-    ext_modules += [_module(f"curvvae.models.{name}", f"curvvae/models/{name}.c", _FUSED + [f"-march={level}"],
-                            ("m", "pthread"), depends=(_FUSED_C,)) for name, level in _FUSED_LEVELS.items()]
+    ext_modules += [_module(f"curvvae.models.{name}", f"curvvae/models/{name}.c", _FUSED + level, ("m", "pthread"),
+                            depends=(_FUSED_C,)) for name, level in _FUSED_LEVELS.items()]
 
 setup(ext_modules=ext_modules)
