@@ -93,7 +93,7 @@ def main() -> int:
         for tilt, latent in m.meta.get("tilt_latents", {}).items():
             p64 = m.decode(np.array([latent]), 64)[0]
             durations = [planner.plan(p64, np.linspace(0.0, T, 64), home).report.duration_s for T in REQUESTS_S]
-            if any(b < a for a, b in zip(durations, durations[1:])):
+            if any(b < a - 1e-9 for a, b in zip(durations, durations[1:])):  # as the tests: rounding is not longer
                 monotone, worst = False, f"{name} {tilt} deg: {np.round(durations, 3).tolist()}"
     ms = lambda a, q: float(np.percentile(np.asarray(a) * 1e3, q))  # noqa: E731
     p50 = ms(total, 50)
