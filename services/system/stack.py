@@ -82,7 +82,7 @@ def realtime_permitted() -> bool:
 # virtual machines it cut the controller's period deviation p99 from 217-332 µs to 0.5-64 µs and its
 # tick p99 from 242-255 to 168-200 µs, but the runs with it had more multi-millisecond stalls (a vCPU
 # that never idles gets descheduled by the host) and more stale-state faults, and one demo run with it
-# faulted (docs/benchmarks.md). A stack that must work first time does without; pass
+# faulted (bench/control_jitter.py --keep-cpu-awake measures it). A stack that must work first time does without; pass
 # --keep-cpu-awake to try it.
 _TWO_CPUS = (os.cpu_count() or 1) >= 2
 REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", "--spin-us", "50",
@@ -94,7 +94,7 @@ REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", 
 # The controller's stale-state limit on one machine. Its default, 10 ms, is the real robot's (a Gen3
 # that stops sending state is faulted within a tick of that). Here the "robot" is a process sharing two
 # CPUs with everything else, and on this project's virtual machines cyclictest alone sees ~20 ms stalls
-# a minute (docs/benchmarks.md, controller timing): at 10 ms the demo faulted about one execution in
+# a minute (bench/control_jitter.py runs it): at 10 ms the demo faulted about one execution in
 # three on an idle machine. 50 ms still faults within 25 ticks when the sim dies, equal to the sim's own
 # brake timeout; the deployment units keep the 10 ms default.
 ONE_MACHINE_ARGS = {"rt_controller": ["--stale-timeout-s", "0.05"]}
