@@ -114,25 +114,23 @@ class LatentModel:
 
     # --- metric space --------------------------------------------------------------------------
     def to_metric(self, x_norm: np.ndarray) -> np.ndarray:
-        """Invert the normalisation; quaternions renormalised to unit length, one hemisphere."""
-        x = self.normaliser.inverse(x_norm)
-        q = self.quat_slice
-        if q is not None:
-            quat = x[..., q]
-            norm = np.linalg.norm(quat, axis=-1, keepdims=True)
-            quat = quat / np.where(norm > 0, norm, 1.0)
-            # the hemisphere of the training data's mean quaternion
-            ref = self.normaliser.mean[q]
-            sign = np.where((quat * ref).sum(axis=-1, keepdims=True) < 0, -1.0, 1.0)
-            x[..., q] = quat * sign
-        return x
+        """Invert the normalisation; quaternions renormalised to unit length, in the hemisphere of the
+        training data's mean quaternion (fused.to_metric, the decoder's own pass)."""
+        return fused.to_metric(x_norm, self._metric_params())
+
+    def _metric_params(self) -> np.ndarray:
+        if self._metric is None:
+            q = self.quat_slice
+            self._metric = fused.GridDecoder.metric_params(
+                self.normaliser.scale, self.normaliser.mean, q, None if q is None else self.normaliser.mean[q])
+        return self._metric
 
     def decode(self, z: np.ndarray, n: int = 64) -> np.ndarray:
         """Latents (K, L) -> (K, n, D) metric trajectories (or (K, D) poses for pose models)."""
         if self.is_trajectory_model and self.family != "pca":
             self._trajectory_decoder()
             if isinstance(self._grid, fused.GridDecoder):  # de-normalised in the same C pass
-                return self._grid(self._check_latents(z), self._waypoint_times(n), self._metric)
+                return self._grid(self._check_latents(z), self._waypoint_times(n), self._metric_params())
         return self.to_metric(self.decode_normalised(z, n))
 
     def _trajectory_decoder(self):
@@ -141,9 +139,6 @@ class LatentModel:
         if self._grid is None:
             if fused.supports(self.net):
                 self._grid = fused.GridDecoder(self.net)
-                q = self.quat_slice
-                self._metric = fused.GridDecoder.metric_params(
-                    self.normaliser.scale, self.normaliser.mean, q, None if q is None else self.normaliser.mean[q])
             else:
                 self._grid = self._torch_grid
         return self._grid

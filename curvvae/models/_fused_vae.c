@@ -1154,6 +1154,44 @@ static PyObject *py_decode(PyObject *self, PyObject *const *args, Py_ssize_t nar
     Py_RETURN_NONE;
 }
 
+/* to_metric(x, metric): undo the normalisation of every pose of x in place (to_metric_row on each row of
+ * D numbers: float64, C-contiguous, writable; metric as GridDecoder.metric_params packs it, 2 D + 5 numbers).
+ * The one de-normalisation of the project: LatentModel.to_metric and the decoder's own pass both run it. */
+static PyObject *py_to_metric(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_Format(PyExc_TypeError, "to_metric takes 2 arguments (%zd given)", nargs);
+        return NULL;
+    }
+    Py_buffer x, m;
+    if (get_view(args[1], &m, 'd', -1, 0, "metric") < 0) return NULL;
+    const Py_ssize_t nm = m.len / 8;
+    if (nm < 7 || (nm - 5) % 2 != 0 || (nm - 5) / 2 > MAX_D) {
+        PyErr_Format(PyExc_ValueError, "metric has %zd numbers, expected 2 D + 5 with 1 <= D <= %d", nm, MAX_D);
+        PyBuffer_Release(&m);
+        return NULL;
+    }
+    const int D = (int)((nm - 5) / 2);
+    const double *metric = m.buf;
+    const double q = metric[2 * D];
+    if (!(q == -1.0 || (q >= 0.0 && q + 4.0 <= D && q == (double)(int)q))) {
+        PyErr_Format(PyExc_ValueError, "metric's quaternion index %g is neither -1 nor a start of 4 of %d numbers", q, D);
+        PyBuffer_Release(&m);
+        return NULL;
+    }
+    if (get_view(args[0], &x, 'd', -1, 1, "x") < 0) { PyBuffer_Release(&m); return NULL; }
+    const Py_ssize_t n = x.len / 8;
+    if (n % D != 0) {
+        PyErr_Format(PyExc_ValueError, "x has %zd numbers, not whole poses of %d", n, D);
+        PyBuffer_Release(&x); PyBuffer_Release(&m);
+        return NULL;
+    }
+    double *row = x.buf;
+    for (Py_ssize_t r = 0; r < n / D; ++r) to_metric_row(row + r * D, D, metric);
+    PyBuffer_Release(&x); PyBuffer_Release(&m);
+    Py_RETURN_NONE;
+}
+
 /* ---- which builds this CPU runs ---------------------------------------------------------------- */
 
 /* cpu_runs(level): whether this CPU (and OS) runs code built with -march=level ("x86-64-v3", "x86-64-v4") */
@@ -1196,6 +1234,7 @@ static PyMethodDef methods[] = {
     {"trainer_close", py_trainer_close, METH_O, "Stop the trainer's threads and free it now."},
     {"decoder_new", py_decoder_new, METH_VARARGS, "A trajectory decoder over the given weights."},
     {"decode", (PyCFunction)(void (*)(void))py_decode, METH_FASTCALL, "Every latent at every time."},
+    {"to_metric", (PyCFunction)(void (*)(void))py_to_metric, METH_FASTCALL, "Undo the normalisation of poses, in place."},
     {"cpu_runs", py_cpu_runs, METH_O, "Whether this CPU runs code built for an x86-64 level."},
     {NULL, NULL, 0, NULL},
 };

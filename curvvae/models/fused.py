@@ -174,6 +174,15 @@ class GridDecoder:
         return np.ascontiguousarray(np.concatenate([scale, mean, [q], ref]), dtype=np.float64)
 
 
+def to_metric(x_norm: np.ndarray, metric: np.ndarray) -> np.ndarray:
+    """Normalised poses (..., D) -> metric poses, a new float64 array: x / scale + mean, a quaternion
+    renormalised and put in its reference's hemisphere (`metric` as GridDecoder.metric_params packs
+    them). The one implementation of the de-normalisation: GridDecoder runs it in its own pass."""
+    x = np.array(x_norm, dtype=np.float64, order="C")  # always a copy: the caller's array is left alone
+    kernels().to_metric(x, metric)
+    return x
+
+
 class FusedTrainer:
     """Weights, Adam state and the whole training step of a one-hidden-layer VAE, in C.
 
