@@ -3,6 +3,12 @@ meet the free-running fork-tip figures (issue #5): RMS <= 5 mm, max <= 10 mm, or
 final position <= 2 mm. The shipped CurvVAE (synthetic demonstrations) stores 30/45/60 deg, banana-authors
 (the paper authors' model of the real demonstrations) 30/45. Each run starts its own private stack, so it
 needs nothing else running.
+
+The stack runs free in real time on this 2-core virtual machine, whose host now and then takes the CPUs
+for many milliseconds: the controller's loop then wakes late while the arm runs on under the last effort,
+and the controller faults on a speed it measures (state_velocity) or on a state that came late
+(stale_state). A run that fails only that way is run once more, with a warning that names the faults;
+every other failure (a refused plan, a figure missed, a crash), or the same faults twice, fails the test.
 """
 
 from __future__ import annotations
@@ -10,6 +16,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 
 import pytest
 
@@ -18,12 +25,14 @@ from services.system.demo import GOALS
 
 @pytest.mark.parametrize("model, tilts", [("curvvae", (30, 45, 60)), ("banana-authors", (30, 45))])
 def test_curvvae_demo_executes_the_models_stored_strategies_within_the_figures(tmp_path, model, tilts):
-    out = tmp_path / "demo"
     args = [] if model == "curvvae" else ["--model", model]  # the README's main job runs the default
-    proc = subprocess.run([sys.executable, "-m", "services.system.cli", "demo", "--out", str(out), "--json", *args],
-                          capture_output=True, text=True, timeout=400)
+    proc, summary = _demo(tmp_path / "demo", args)
+    stalls = _host_stall_faults(proc, summary)
+    if stalls:
+        warnings.warn(f"demo of {model} run again: the host stalled the loops ({'; '.join(stalls)})")
+        proc, summary = _demo(tmp_path / "demo-again", args)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
-    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = tmp_path / ("demo-again" if stalls else "demo")
     runs = summary["runs"]
     assert [r["tilt_deg"] for r in runs] == [float(t) for t in tilts]
     for r in runs:
@@ -36,3 +45,29 @@ def test_curvvae_demo_executes_the_models_stored_strategies_within_the_figures(t
     for p in summary["images"]:
         assert open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     assert (out / "demo.json").exists()
+
+
+# the controller's words for those faults, and for the hold that ends them (a motion that faulted reports
+# the event that stopped it: the fault, or its recovery when that came first)
+TIMING_FAULTS = ("state_velocity:", "stale_state:", "measured state back within bounds", "robot state is back")
+
+
+def _demo(out, args):
+    proc = subprocess.run([sys.executable, "-m", "services.system.cli", "demo", "--out", str(out), "--json", *args],
+                          capture_output=True, text=True, timeout=400)
+    try:
+        summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        summary = None
+    return proc, summary
+
+
+def _host_stall_faults(proc, summary) -> list[str]:
+    """The failed motions' messages when every failure was a controller fault a stalled host causes, else []."""
+    if proc.returncode == 0 or summary is None:
+        return []
+    failed = [r for r in summary["runs"] if not r["ok"]]
+    if failed and all(any(words in r["message"] for words in TIMING_FAULTS) for r in failed) \
+            and all(r["meets_goals"] for r in summary["runs"] if r["ok"]):
+        return [f"{r['tilt_deg']:g} deg: {r['message']}" for r in failed]
+    return []
