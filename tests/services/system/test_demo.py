@@ -47,9 +47,10 @@ def test_curvvae_demo_executes_the_models_stored_strategies_within_the_figures(t
     assert (out / "demo.json").exists()
 
 
-# the controller's words for those faults, and for the hold that ends them (a motion that faulted reports
-# the event that stopped it: the fault, or its recovery when that came first)
-TIMING_FAULTS = ("state_velocity:", "stale_state:", "measured state back within bounds", "robot state is back")
+# the controller's words for those faults (the demo quotes them after "controller fault: ") and for the hold
+# that ends them (a motion reports the event that stopped it: the fault, or its recovery when that came first)
+TIMING_FAULTS = ("measured state out of bounds", "no robot state for", "measured state back within bounds",
+                 "robot state is back")
 
 
 def _demo(out, args):
