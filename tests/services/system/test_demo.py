@@ -7,8 +7,9 @@ needs nothing else running.
 The stack runs free in real time on this 2-core virtual machine, whose host now and then takes the CPUs
 for many milliseconds: the controller's loop then wakes late while the arm runs on under the last effort,
 and the controller faults on a speed it measures (state_velocity) or on a state that came late
-(stale_state). A run that fails only that way is run once more, with a warning that names the faults;
-every other failure (a refused plan, a figure missed, a crash), or the same faults twice, fails the test.
+(stale_state). A run that fails only that way is run again, up to ATTEMPTS runs in all, with a warning
+that names the faults; every other failure (a refused plan, a figure missed, a crash), or those faults in
+every run, fails the test.
 """
 
 from __future__ import annotations
@@ -26,13 +27,14 @@ from services.system.demo import GOALS
 @pytest.mark.parametrize("model, tilts", [("curvvae", (30, 45, 60)), ("banana-authors", (30, 45))])
 def test_curvvae_demo_executes_the_models_stored_strategies_within_the_figures(tmp_path, model, tilts):
     args = [] if model == "curvvae" else ["--model", model]  # the README's main job runs the default
-    proc, summary = _demo(tmp_path / "demo", args)
-    stalls = _host_stall_faults(proc, summary)
-    if stalls:
-        warnings.warn(f"demo of {model} run again: the host stalled the loops ({'; '.join(stalls)})")
-        proc, summary = _demo(tmp_path / "demo-again", args)
+    for attempt in range(1, ATTEMPTS + 1):
+        out = tmp_path / f"demo-{attempt}"
+        proc, summary = _demo(out, args)
+        stalls = _host_stall_faults(proc, summary)
+        if not stalls or attempt == ATTEMPTS:
+            break
+        warnings.warn(f"demo of {model}, attempt {attempt}: the host stalled the loops ({'; '.join(stalls)})")
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
-    out = tmp_path / ("demo-again" if stalls else "demo")
     runs = summary["runs"]
     assert [r["tilt_deg"] for r in runs] == [float(t) for t in tilts]
     for r in runs:
@@ -47,6 +49,7 @@ def test_curvvae_demo_executes_the_models_stored_strategies_within_the_figures(t
     assert (out / "demo.json").exists()
 
 
+ATTEMPTS = 3
 # the controller's words for those faults (the demo quotes them after "controller fault: ") and for the hold
 # that ends them (a motion reports the event that stopped it: the fault, or its recovery when that came first)
 TIMING_FAULTS = ("measured state out of bounds", "no robot state for", "measured state back within bounds",
