@@ -10,6 +10,7 @@ from .keys import KEYS, Keys, check_name
 from .latent import parse_latent_command
 from .messages import (
     CONTROLLER_MODES, ERROR_CODES, EVENT_LEVELS, MESSAGES, N_JOINTS, ControllerState, ErrorReply, Event,
+    FeasibilityReply, FeasibilityRequest,
     JointTrajectory, LatentCommand, LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, PlanReply,
     RobotEffort, RobotState, Snapshot, SnapshotRequest, TrajectoryReply, TrajectoryRequest,
 )
@@ -19,5 +20,5 @@ __all__ = [
     "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES", "MESSAGES",
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
     "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
-    "Snapshot", "PlanReply", "LatentSearchRequest", "LatentSearchReply",
+    "Snapshot", "PlanReply", "LatentSearchRequest", "LatentSearchReply", "FeasibilityRequest", "FeasibilityReply",
 ]

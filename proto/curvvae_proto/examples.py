@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .messages import (
-    ControllerState, ErrorReply, Event, JointTrajectory, LatentCommand, LatentSearchReply, LatentSearchRequest,
+    ControllerState, ErrorReply, Event, FeasibilityReply, FeasibilityRequest, JointTrajectory, LatentCommand, LatentSearchReply, LatentSearchRequest,
     ModelInfo, ModelList, PlanReply, RobotEffort, RobotState, Snapshot, SnapshotRequest, TrajectoryReply,
     TrajectoryRequest,
 )
@@ -97,6 +97,21 @@ def message_examples() -> dict[str, Message]:
             tip_position_m=[[0.5, 0.0, 0.25], [0.5, 0.0, 0.125]], position_error_m=[0.0001, 0.0],
             rotation_error_rad=[0.0005, 0.0], n_approach=1, duration_s=1.25, peak_joint_speed_rad_s=0.5,
             min_limit_margin_rad=0.25, flags=[], report={"peak_joint": "joint_2", "planning_s": 0.0125}),
+        "feasibility_request": FeasibilityRequest(
+            latent=[0.25, -0.5, 1.0], axes=[2, 0], lo=[-2.0, -1.5], hi=[2.0, 1.5], n=21, model="curvvae",
+            duration_s=4.8, request_id="map-1"),
+        "feasibility_request_defaults": FeasibilityRequest(latent=[0.0, 0.0], axes=[0, 1], lo=[-3.0, -3.0],
+                                                           hi=[3.0, 3.0]),
+        "feasibility_request_fastest": FeasibilityRequest(latent=[0.0, 0.0, 0.0], axes=[1, 2], lo=[-1.0, -1.0],
+                                                          hi=[1.0, 1.0], n=5, fastest=True),
+        "feasibility_reply": FeasibilityReply(
+            model="curvvae", latent=[0.25, -0.5, 1.0], axes=[2, 0], n=3, x=[-2.0, 0.0, 2.0], y=[-1.5, 0.0, 1.5],
+            verdict_codes=["planned", "latent_out_of_distribution", "ik_residual", "joint_limit"],
+            verdict=[[1, 0, 2], [0, 0, 3], [1, 0, 1]],
+            tilt_deg=[[40.5, 30.25, 20.0], [35.0, 25.5, 15.75], [30.0, 20.0, 10.5]],
+            duration_s=[[0.0, 7.5, 0.0], [7.25, 7.0, 0.0], [0.0, 6.75, 0.0]],
+            latent_mahalanobis=[[4.5, 1.25, 3.0], [2.5, 0.5, 2.75], [4.25, 1.5, 4.0]],
+            q_rad=q_rad[0], elapsed_s=2.5, cached=False, request_id="map-1"),
     }
 
 

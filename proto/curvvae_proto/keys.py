@@ -99,6 +99,11 @@ class Keys:
         return f"{self.prefix}/planner/plan"
 
     @property
+    def planner_feasibility(self) -> str:
+        """Feasibility-map queryable: the planner's verdict over a slice of the latent box; nothing moves."""
+        return f"{self.prefix}/planner/feasibility"
+
+    @property
     def controller_trajectory(self) -> str:
         """planner -> controller: JointTrajectory."""
         return f"{self.prefix}/controller/trajectory"

@@ -27,7 +27,8 @@ __all__ = [
     "N_JOINTS", "ERROR_CODES", "EVENT_LEVELS", "CONTROLLER_MODES", "LATENT_STATS_SOURCES",
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
     "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
-    "Snapshot", "PlanReply", "LatentSearchRequest", "LatentSearchReply", "MESSAGES",
+    "Snapshot", "PlanReply", "LatentSearchRequest", "LatentSearchReply", "FeasibilityRequest", "FeasibilityReply",
+    "FEASIBILITY_PLANNED", "MESSAGES",
 ]
 
 N_JOINTS = 7  # Kinova Gen3, 7 DoF
@@ -317,8 +318,97 @@ class PlanReply(Message):
             self._fail("n_approach", f"expected fewer than the {len(self.q_rad)} waypoints, got {self.n_approach}")
 
 
+# the verdict of a feasibility map's cell that the planner would execute; the others are its refusal codes
+FEASIBILITY_PLANNED = "planned"
+FEASIBILITY_MAX_N = 81  # grid points per axis
+
+
+@message
+class FeasibilityRequest(Message):
+    """client -> planner (``planner/feasibility``): the planner's verdict over a 2-D slice of the latent box.
+
+    The slice runs over latent coordinates ``axes`` (x, then y) from ``lo`` to ``hi`` in ``n`` points each;
+    every other coordinate is held at ``latent``'s value (``latent`` is the current latent: its entries on
+    the two axes do not change the slice). Each cell is judged as a dry run of that latent from the arm's
+    current pose would judge it, with the same ``duration_s`` / ``fastest`` as a LatentCommand. Nothing moves.
+    """
+
+    DIMS: ClassVar = {"L": (2, 64)}
+    latent: np.ndarray = wire(Floats(("L",)))  # (L,) the current latent
+    axes: list[int] = wire(ListOf(Int(0, 63), length=2))  # latent indices of the slice's x and y
+    lo: np.ndarray = wire(Floats((2,), lo=-100.0, hi=100.0))  # (2,) x and y from ...
+    hi: np.ndarray = wire(Floats((2,), lo=-100.0, hi=100.0))  # (2,) ... to
+    n: int = wire(Int(2, FEASIBILITY_MAX_N), 41)  # grid points per axis
+    model: str = wire(MODEL_OR_DEFAULT, "")  # "" = the planner's default model
+    duration_s: float | None = wire(Float(0.0, 3600.0, lo_open=True, optional=True), None)  # as in LatentCommand
+    fastest: bool = wire(Bool(), False)  # as in LatentCommand
+    request_id: str = wire(ID, "")
+
+    def _check_message(self) -> None:
+        x, y = self.axes
+        if x == y:
+            self._fail("axes", f"expected two different latent indices, got {x} twice")
+        for i, a in enumerate(self.axes):
+            if a >= len(self.latent):
+                self._fail("axes", f"index {a} is outside the latent's {len(self.latent)} coordinates", f"[{i}]")
+        for i in range(2):
+            if not self.lo[i] < self.hi[i]:
+                self._fail("hi", f"expected hi > lo on the {'xy'[i]} axis, got lo = {self.lo[i]:g}, "
+                                 f"hi = {self.hi[i]:g}", f"[{i}]")
+        if self.fastest and self.duration_s is not None:
+            self._fail("fastest", f"asks for the fastest motion and duration_s = {self.duration_s:g} s: give one")
+
+
+@message
+class FeasibilityReply(Message):
+    """planner -> client: per cell of the slice the planner's verdict, the learned motion's start tilt and
+    the planned duration. Cell [iy][ix] is the latent with coordinate ``axes[0]`` = ``x[ix]`` and
+    ``axes[1]`` = ``y[iy]`` (row-major, y outer), the others as in ``latent``."""
+
+    DIMS: ClassVar = {"L": (2, 64), "G": (2, FEASIBILITY_MAX_N), "V": (1, 64)}
+    model: str = wire(MODEL)
+    latent: np.ndarray = wire(Floats(("L",)))  # (L,) the held coordinates, as requested
+    axes: list[int] = wire(ListOf(Int(0, 63), length=2))
+    n: int = wire(Int(2, FEASIBILITY_MAX_N))
+    x: np.ndarray = wire(Floats(("G",), wire="bin", increasing=True))  # (n,) values of latent[axes[0]]
+    y: np.ndarray = wire(Floats(("G",), wire="bin", increasing=True))  # (n,) values of latent[axes[1]]
+    verdict_codes: list[str] = wire(ListOf(CODE, length="V", max_items=64))  # "planned", then refusal codes
+    verdict: list[list[int]] = wire(ListOf(ListOf(Int(0, 63), length="G", max_items=FEASIBILITY_MAX_N),
+                                           length="G", max_items=FEASIBILITY_MAX_N))  # [iy][ix] into verdict_codes
+    tilt_deg: np.ndarray = wire(Floats(("G", "G"), wire="bin", lo=0.0, hi=180.0))  # (n, n) learned start tilt
+    duration_s: np.ndarray = wire(Floats(("G", "G"), wire="bin", lo=0.0))  # (n, n) planned; 0 where refused
+    latent_mahalanobis: np.ndarray = wire(Floats(("G", "G"), wire="bin", lo=0.0))  # (n, n) the model server's
+    q_rad: np.ndarray = wire(JOINTS)  # (7,) the arm's joint angles the cells were planned from
+    elapsed_s: float = wire(Float(0.0))  # the planner's time for this reply (a cached one: the look-up)
+    cached: bool = wire(Bool())  # served from the planner's cache
+    request_id: str = wire(ID, "")
+
+    def _check_message(self) -> None:
+        if len(self.x) != self.n:
+            self._fail("n", f"expected the {len(self.x)} grid points of x and y, got {self.n}")
+        x, y = self.axes
+        if x == y or max(x, y) >= len(self.latent):
+            self._fail("axes", f"expected two different indices below {len(self.latent)}, got {[x, y]}")
+        if self.verdict_codes[0] != FEASIBILITY_PLANNED:
+            self._fail("verdict_codes", f"expected {FEASIBILITY_PLANNED!r} first, got {self.verdict_codes[0]!r}", "[0]")
+        for i, code in enumerate(self.verdict_codes):
+            if code in self.verdict_codes[:i]:
+                self._fail("verdict_codes", f"duplicate code {code!r}", f"[{i}]")
+        v = np.asarray(self.verdict)
+        if int(v.max()) >= len(self.verdict_codes):
+            iy, ix = np.unravel_index(int(np.argmax(v)), v.shape)
+            self._fail("verdict", f"index {int(v[iy, ix])} is beyond the {len(self.verdict_codes)} verdict codes",
+                       f"[{iy}][{ix}]")
+        wrong = (v == 0) != (self.duration_s > 0.0)
+        if wrong.any():
+            iy, ix = np.argwhere(wrong)[0]
+            self._fail("duration_s", f"expected a duration > 0 exactly where the verdict is "
+                                     f"{FEASIBILITY_PLANNED!r}, got {self.duration_s[iy, ix]:g} s for "
+                                     f"{self.verdict_codes[v[iy, ix]]!r}", f"[{iy}][{ix}]")
+
+
 MESSAGES: dict[str, type[Message]] = {cls.__name__: cls for cls in (
     TrajectoryRequest, TrajectoryReply, ModelInfo, ModelList, ErrorReply, Event, LatentCommand,
     JointTrajectory, ControllerState, RobotEffort, RobotState, SnapshotRequest, Snapshot, PlanReply,
-    LatentSearchRequest, LatentSearchReply,
+    LatentSearchRequest, LatentSearchReply, FeasibilityRequest, FeasibilityReply,
 )}

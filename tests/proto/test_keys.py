@@ -15,6 +15,7 @@ def test_default_key_space_matches_the_architecture():
     assert (k.model_trajectory_all, k.model_info_all, k.model_latent_search_all) == (
         "curvvae/model/*/trajectory", "curvvae/model/*/info", "curvvae/model/*/latent_search")
     assert k.planner_plan == "curvvae/planner/plan"
+    assert k.planner_feasibility == "curvvae/planner/feasibility"
     assert k.controller_trajectory == "curvvae/controller/trajectory"
     assert k.controller_state == "curvvae/controller/state"
     assert (k.robot_effort, k.robot_state, k.robot_snapshot) == (
