@@ -10,7 +10,7 @@ from .keys import KEYS, Keys, check_name
 from .latent import parse_latent_command
 from .messages import (
     CONTROLLER_MODES, ERROR_CODES, EVENT_LEVELS, MESSAGES, N_JOINTS, ControllerState, ErrorReply, Event,
-    FeasibilityReply, FeasibilityRequest,
+    FeasibilityReply, FeasibilityRequest, HoldCommand,
     JointTrajectory, LatentCommand, LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, PlanReply,
     RobotEffort, RobotState, Snapshot, SnapshotRequest, TrajectoryReply, TrajectoryRequest,
 )
@@ -21,4 +21,5 @@ __all__ = [
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
     "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
     "Snapshot", "PlanReply", "LatentSearchRequest", "LatentSearchReply", "FeasibilityRequest", "FeasibilityReply",
+    "HoldCommand",
 ]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .messages import (
-    ControllerState, ErrorReply, Event, FeasibilityReply, FeasibilityRequest, JointTrajectory, LatentCommand, LatentSearchReply, LatentSearchRequest,
+    ControllerState, ErrorReply, Event, FeasibilityReply, FeasibilityRequest, HoldCommand, JointTrajectory, LatentCommand, LatentSearchReply, LatentSearchRequest,
     ModelInfo, ModelList, PlanReply, RobotEffort, RobotState, Snapshot, SnapshotRequest, TrajectoryReply,
     TrajectoryRequest,
 )
@@ -112,6 +112,7 @@ def message_examples() -> dict[str, Message]:
             duration_s=[[0.0, 7.5, 0.0], [7.25, 7.0, 0.0], [0.0, 6.75, 0.0]],
             latent_mahalanobis=[[4.5, 1.25, 3.0], [2.5, 0.5, 2.75], [4.25, 1.5, 4.0]],
             q_rad=q_rad[0], elapsed_s=2.5, cached=False, request_id="map-1"),
+        "hold_command": HoldCommand(reason="hold from the console", command_id="console-hold-1", stamp_s=12.5),
     }
 
 

@@ -109,6 +109,11 @@ class Keys:
         return f"{self.prefix}/controller/trajectory"
 
     @property
+    def controller_hold(self) -> str:
+        """operator -> controller: HoldCommand, stop where the arm is."""
+        return f"{self.prefix}/controller/hold"
+
+    @property
     def controller_state(self) -> str:
         """controller status, ~50 Hz: ControllerState."""
         return f"{self.prefix}/controller/state"

@@ -28,7 +28,7 @@ __all__ = [
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
     "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
     "Snapshot", "PlanReply", "LatentSearchRequest", "LatentSearchReply", "FeasibilityRequest", "FeasibilityReply",
-    "FEASIBILITY_PLANNED", "MESSAGES",
+    "FEASIBILITY_PLANNED", "HoldCommand", "MESSAGES",
 ]
 
 N_JOINTS = 7  # Kinova Gen3, 7 DoF
@@ -407,8 +407,18 @@ class FeasibilityReply(Message):
                                      f"{self.verdict_codes[v[iy, ix]]!r}", f"[{iy}][{ix}]")
 
 
+@message
+class HoldCommand(Message):
+    """operator -> controller (``controller/hold``): stop where the arm is (HOLD at the measured pose, the
+    motion abandoned); a controller in FAULT stays there."""
+
+    reason: str = wire(Str(200, min_len=1))  # said in the controller's state and its event
+    command_id: str = wire(ID, "")
+    stamp_s: float = wire(STAMP_S, 0.0)  # the sender's monotonic clock
+
+
 MESSAGES: dict[str, type[Message]] = {cls.__name__: cls for cls in (
     TrajectoryRequest, TrajectoryReply, ModelInfo, ModelList, ErrorReply, Event, LatentCommand,
     JointTrajectory, ControllerState, RobotEffort, RobotState, SnapshotRequest, Snapshot, PlanReply,
-    LatentSearchRequest, LatentSearchReply, FeasibilityRequest, FeasibilityReply,
+    LatentSearchRequest, LatentSearchReply, FeasibilityRequest, FeasibilityReply, HoldCommand,
 )}

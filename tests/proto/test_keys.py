@@ -16,6 +16,7 @@ def test_default_key_space_matches_the_architecture():
         "curvvae/model/*/trajectory", "curvvae/model/*/info", "curvvae/model/*/latent_search")
     assert k.planner_plan == "curvvae/planner/plan"
     assert k.planner_feasibility == "curvvae/planner/feasibility"
+    assert k.controller_hold == "curvvae/controller/hold"
     assert k.controller_trajectory == "curvvae/controller/trajectory"
     assert k.controller_state == "curvvae/controller/state"
     assert (k.robot_effort, k.robot_state, k.robot_snapshot) == (

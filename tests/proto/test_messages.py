@@ -253,6 +253,8 @@ INVALID = [
     (*_rep("feasibility_request", n=1), "FeasibilityRequest.n: expected an integer >= 2"),
     (*_rep("feasibility_request", n=82), "FeasibilityRequest.n: expected an integer <= 81"),
     (*_rep("feasibility_request", fastest=True), "FeasibilityRequest.fastest: asks for the fastest motion and duration_s = 4.8 s: give one"),
+    (*_rep("hold_command", reason=""), "HoldCommand.reason: expected a string of length >= 1"),
+    (*_rep("hold_command", reason="x" * 201), "HoldCommand.reason: expected a string of length <= 200"),
     (*_rep("feasibility_reply", n=4), "FeasibilityReply.n: expected the 3 grid points of x and y, got 4"),
     (*_rep("feasibility_reply", y=[-1.5, 0.0]), "FeasibilityReply.y: length 2 does not match G = 3"),
     (*_rep("feasibility_reply", x=[0.0, 0.0, 2.0]), "FeasibilityReply.x: expected strictly increasing values"),
