@@ -12,7 +12,10 @@ vectors, JSON trees, the message's cross-field rules.
 Construction and decoding run the same checks: ``Message(...)`` turns each value into its wire
 form (``Kind.to_wire``), validates that with ``msgspec.convert`` against the same schema and
 finishes with the same ``from_wire`` step as ``decode``.  So a message object that exists is a
-valid message, and both name a problem the same way.
+valid message, and both name a problem the same way.  ``decode`` first tries a stricter schema
+from the same kinds (``Kind.strict_type``: finite floats and their ranges, fixed vector lengths
+checked by msgspec too) and then needs only what is left (``Kind.from_strict``); bytes the strict
+schema refuses take the path above, which decides and names the problem.
 
 Wire form: one msgpack map, ``schema_version`` first, then the fields in declaration order
 (deterministic bytes, see proto/README.md).  Float arrays are plain msgpack float lists (small
@@ -181,6 +184,22 @@ class Kind:
     # a function of the value, for kinds whose Python side differs from the wire (float arrays)
     encode_value: Any = None
 
+    # --- decode's fast path: a stricter schema that checks in C what ``from_wire`` checks in Python
+
+    def strict_type(self) -> Any:
+        """The msgspec annotation for decode's fast path: ``wire_type`` plus whatever of ``from_wire``'s
+        checks msgspec can make (finite floats and their ranges, fixed lengths). It accepts a subset of
+        what ``wire_type`` + ``from_wire`` accept, never more; a payload it refuses takes the full path,
+        which has the last word and names the problem."""
+        return self.wire_type()
+
+    # False where ``strict_type`` says everything and the decoder keeps the value as it is
+    strict_residual: ClassVar[bool] = True
+
+    def from_strict(self, raw: Any, dims: _Dims) -> Any:
+        """A wire value that passed ``strict_type`` -> the message's value (what ``strict_type`` left)."""
+        return self.from_wire(raw, dims)
+
     def to_meaning(self, value: Any) -> Any:
         """JSON-compatible view used by golden vectors and ``Message.to_dict``."""
         return self.to_wire(value)
@@ -196,7 +215,7 @@ def _anchored(pattern: str, allow_empty: bool) -> str:
 
 
 class Str(Kind):
-    residual = False
+    residual = strict_residual = False
 
     def __init__(self, max_len: int = 256, *, min_len: int = 0, pattern: str | None = None,
                  choices: Sequence[str] | None = None) -> None:
@@ -220,7 +239,7 @@ class Int(Kind):
     def __init__(self, lo: int = _INT_MIN, hi: int = _INT_MAX) -> None:
         self.lo, self.hi = lo, hi
         # msgspec checks bounds within int64; a bound beyond (uint64's top) is checked here
-        self.residual = not (_I64_MIN <= lo and hi <= _I64_MAX)
+        self.residual = self.strict_residual = not (_I64_MIN <= lo and hi <= _I64_MAX)
 
     def wire_type(self) -> Any:
         meta = {}
@@ -240,7 +259,7 @@ class Int(Kind):
 
 
 class Bool(Kind):
-    residual = False
+    residual = strict_residual = False
 
     def wire_type(self) -> Any:
         return bool
@@ -266,6 +285,12 @@ class Float(Kind):
     def wire_type(self) -> Any:
         return Union[float, None] if self.optional else float
 
+    strict_residual = False
+
+    def strict_type(self) -> Any:
+        t = Annotated[float, _float_meta(self.lo, self.hi, self.lo_open)]
+        return Union[t, None] if self.optional else t
+
     def to_wire(self, value: Any) -> Any:
         if isinstance(value, np.floating):
             return float(value)
@@ -279,6 +304,15 @@ class Float(Kind):
         if not math.isfinite(raw):
             raise _Invalid(f"expected a finite number, got {raw!r}")
         raise _Invalid(f"expected a number in {_range_text(self.lo, self.hi, self.lo_open)}, got {raw!r}")
+
+
+def _float_meta(lo: float | None, hi: float | None, lo_open: bool) -> Meta:
+    """msgspec's bounds for a finite float in the range: nan fails every bound, ±inf the largest float's."""
+    low = {"gt": lo} if lo is not None and lo_open else {"ge": -_FLOAT_MAX if lo is None else lo}
+    return Meta(**low, le=_FLOAT_MAX if hi is None else hi)
+
+
+_FLOAT_MAX = 1.7976931348623157e308
 
 
 class _TypedArray(msgspec.Struct, forbid_unknown_fields=True):
@@ -316,6 +350,27 @@ class Floats(Kind):
 
     def wire_type(self) -> Any:
         return Annotated[list[float], Meta(max_length=64)] if self.wire == "list" else _TypedArray
+
+    def strict_type(self) -> Any:
+        if self.wire == "bin":
+            return _TypedArray
+        n = self._fixed_shape[0] if self._fixed_shape is not None else None
+        length = Meta(min_length=n, max_length=n) if n is not None and n <= 64 else Meta(max_length=64)
+        return Annotated[list[Annotated[float, _float_meta(self.lo, self.hi, self.lo_open)]], length]
+
+    def from_strict(self, raw: Any, dims: _Dims) -> np.ndarray:
+        if self.wire == "bin":
+            return self.from_wire(raw, dims)
+        # finite, in range and (for a fixed shape) of its length: what is left is the shape symbols,
+        # increasing values and unit norm
+        if self._fixed_shape is None:
+            self._bind_shape((len(raw),), dims)
+        if ((self.increasing and not all(a < b for a, b in zip(raw, raw[1:])))
+                or (self.unit_norm_tol is not None and raw and abs(math.hypot(*raw) - 1.0) > self.unit_norm_tol)):
+            self._explain(np.array(raw, dtype=np.float64))
+        a = np.array(raw, dtype=np.float64)
+        a.setflags(write=False)
+        return a
 
     # --- Python side -> wire form
 
@@ -466,7 +521,7 @@ class Floats(Kind):
                 raise _Invalid(f"expected strictly increasing values, got {float(a[i])!r} after "
                                f"{float(a[i - 1])!r}", f"[{i}]")
         if self.unit_norm_tol is not None:
-            norm = math.sqrt(float(a.reshape(-1) @ a.reshape(-1)))
+            norm = math.hypot(*a.reshape(-1).tolist())  # no overflow for huge entries
             if abs(norm - 1.0) > self.unit_norm_tol:
                 raise _Invalid(f"expected a unit vector (|norm - 1| <= {self.unit_norm_tol:g}), got norm {norm!r}")
 
@@ -481,9 +536,25 @@ class ListOf(Kind):
                  as_tuple: bool = False) -> None:
         self.item, self.length, self.max_items, self.as_tuple = item, length, max_items, as_tuple
         self.residual = item.residual or length is not None or as_tuple
+        self.strict_residual = item.strict_residual or length is not None or as_tuple
 
     def wire_type(self) -> Any:
         return Annotated[list[self.item.wire_type()], Meta(max_length=self.max_items)]
+
+    def strict_type(self) -> Any:
+        return Annotated[list[self.item.strict_type()], Meta(max_length=self.max_items)]
+
+    def from_strict(self, raw: list, dims: _Dims) -> list | tuple:
+        dims.bind(self.length, len(raw), "length")
+        if self.item.strict_residual:
+            out = []
+            for i, x in enumerate(raw):
+                try:
+                    out.append(self.item.from_strict(x, dims))
+                except _Invalid as e:
+                    raise e.inside(f"[{i}]") from None
+            raw = out
+        return tuple(raw) if self.as_tuple else raw
 
     def to_wire(self, value: Any) -> Any:
         if type(value) is not list and type(value) is not tuple:
@@ -606,7 +677,7 @@ class Record(Json):
 class Bytes(Kind):
     """Opaque bytes (e.g. a PNG): msgpack bin on the wire, ``bytes`` in Python, base64 text in the meaning."""
 
-    residual = False
+    residual = strict_residual = False
 
     def __init__(self, max_len: int, *, min_len: int = 0) -> None:
         self.min_len, self.max_len = min_len, max_len
@@ -703,8 +774,12 @@ class Message:
     _NAMES: ClassVar[frozenset[str]]
     _WIRE: ClassVar[type[msgspec.Struct]]  # the wire schema derived from the fields (``message``)
     _DECODER: ClassVar[msgspec.msgpack.Decoder]
-    # per field: name, kind (None where the schema says all), wire-form default (UNSET: required)
-    _PLAN: ClassVar[tuple[tuple[str, Kind | None, Any], ...]]
+    # per field: name, kind (None where the schema says all), wire-form default (UNSET: required), and
+    # the same kind after the strict schema (None where that says all)
+    _PLAN: ClassVar[tuple[tuple[str, Kind | None, Any, Kind | None], ...]]
+    # decode's fast path: the stricter schema (``Kind.strict_type``); _PLAN's last entry per field is
+    # the kind whose ``from_strict`` it still needs (None: none)
+    _STRICT_DECODER: ClassVar[msgspec.msgpack.Decoder]
     _ENCODE: ClassVar[tuple[tuple[str, Any], ...]]  # per field: name, Kind.encode_value
 
     def __post_init__(self) -> None:
@@ -722,19 +797,25 @@ class Message:
         cls._fill(self, checked)
 
     @classmethod
-    def _fill(cls, self: Message, checked: msgspec.Struct) -> None:
-        """Set the fields from a schema-checked wire struct, through each kind's remaining checks."""
+    def _fill(cls, self: Message, checked: msgspec.Struct, strict: bool = False) -> None:
+        """Set the fields from a schema-checked wire struct, through each kind's remaining checks
+        (``from_strict`` after the strict schema, else ``from_wire``)."""
         dims = _Dims(cls.DIMS)
         setattr_ = object.__setattr__
-        for name, kind, default in cls._PLAN:
+        for name, kind, default, strict_kind in cls._PLAN:
             raw = getattr(checked, name)
-            if raw is UNSET:
-                raw = default() if callable(default) else default
-            if kind is not None:
-                try:
+            try:
+                if raw is UNSET:  # a default: a wire form no schema has seen, checked in full
+                    raw = default() if callable(default) else default
+                    if kind is not None:
+                        raw = kind.from_wire(raw, dims)
+                elif strict:
+                    if strict_kind is not None:
+                        raw = strict_kind.from_strict(raw, dims)
+                elif kind is not None:
                     raw = kind.from_wire(raw, dims)
-                except _Invalid as e:
-                    raise cls._error(name, e) from None
+            except _Invalid as e:
+                raise cls._error(name, e) from None
             setattr_(self, name, raw)
         self._check_message()
 
@@ -805,10 +886,19 @@ class Message:
     def decode(cls, data: bytes) -> Self:
         if type(data) is not bytes and not isinstance(data, (bytearray, memoryview)):
             raise ProtoError(f"{cls.__name__}: expected bytes, got {_got(data)}")
+        # The strict schema first: it checks in C most of what `from_wire` would check in Python. A
+        # payload it refuses is read again through the schema and `from_wire`, which decide and say why.
+        strict = True
         try:
-            checked = cls._DECODER.decode(data)
-        except msgspec.ValidationError as e:
-            raise cls._wire_error(data, e) from None
+            checked = cls._STRICT_DECODER.decode(data)
+        except msgspec.ValidationError:
+            strict = False
+            try:
+                checked = cls._DECODER.decode(data)
+            except msgspec.ValidationError as e:
+                raise cls._wire_error(data, e) from None
+            except Exception as e:
+                raise ProtoError(f"{cls.__name__}: not a valid msgpack payload ({type(e).__name__}: {e})") from None
         except Exception as e:  # malformed, truncated or trailing bytes, invalid UTF-8, nesting too deep
             raise ProtoError(f"{cls.__name__}: not a valid msgpack payload ({type(e).__name__}: {e})") from None
         if _ENCODER.encode(checked) != data:
@@ -818,7 +908,7 @@ class Message:
         if checked.schema_version not in cls.SUPPORTED_VERSIONS:
             raise cls._version_error(checked.schema_version)
         self = object.__new__(cls)
-        cls._fill(self, checked)
+        cls._fill(self, checked, strict)
         return self
 
     @classmethod
@@ -893,23 +983,30 @@ def message(cls: type) -> type:
         raise TypeError(f"{cls.__name__}: a stream message needs stamp_s and seq")
     # The wire schema: schema_version first, then the fields in order. A field with a default may be
     # omitted on the wire (UNSET after decoding, then its default); encoding always writes it.
+    # The strict schema (decode's fast path) is the same with each kind's `strict_type`.
     schema: list[tuple] = [("schema_version", int)]
+    strict_schema: list[tuple] = [("schema_version", int)]
     plan = []
     for f in fields:
         kind = f.metadata["kind"]
         if f.name in cls._REQUIRED:
             schema.append((f.name, kind.wire_type()))
+            strict_schema.append((f.name, kind.strict_type()))
             default = UNSET
         else:
             schema.append((f.name, Union[kind.wire_type(), UnsetType], UNSET))
+            strict_schema.append((f.name, Union[kind.strict_type(), UnsetType], UNSET))
             if f.default_factory is not dataclasses.MISSING:
                 default = (lambda make=f.default_factory, kind=kind: kind.to_wire(make()))
             else:
                 default = kind.to_wire(f.default)
-        plan.append((f.name, kind if kind.residual else None, default))
+        plan.append((f.name, kind if kind.residual else None, default, kind if kind.strict_residual else None))
     cls._WIRE = msgspec.defstruct(f"{cls.__name__}Wire", schema, kw_only=True, forbid_unknown_fields=True,
                                   module=cls.__module__)
     cls._DECODER = msgspec.msgpack.Decoder(cls._WIRE)
     cls._PLAN = tuple(plan)
+    strict_wire = msgspec.defstruct(f"{cls.__name__}StrictWire", strict_schema, kw_only=True,
+                                    forbid_unknown_fields=True, module=cls.__module__)
+    cls._STRICT_DECODER = msgspec.msgpack.Decoder(strict_wire)
     cls._ENCODE = tuple((name, kind.encode_value) for name, kind in cls._FIELDS)
     return cls
