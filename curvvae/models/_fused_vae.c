@@ -790,7 +790,7 @@ static int get_view(PyObject *obj, Py_buffer *v, char kind, Py_ssize_t count, in
 {
     if (PyObject_GetBuffer(obj, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0) {
         PyErr_Format(PyExc_TypeError, "%s must be a %sC-contiguous %s array", what, writable ? "writable " : "",
-                     kind == 'f' ? "float32" : "float64");
+                     kind == 'f' ? "float32" : kind == 'B' ? "uint8" : "float64");
         return -1;
     }
     const char *f = v->format ? v->format : "B";
@@ -798,10 +798,10 @@ static int get_view(PyObject *obj, Py_buffer *v, char kind, Py_ssize_t count, in
     if (*f == '<') ++f;
 #endif
     if (*f == '=' || *f == '@') ++f;
-    const Py_ssize_t item = kind == 'f' ? 4 : 8;
+    const Py_ssize_t item = kind == 'f' ? 4 : kind == 'B' ? 1 : 8;
     if (f[0] != kind || f[1] != '\0' || v->itemsize != item) {
         PyErr_Format(PyExc_TypeError, "%s must be %s, got buffer format '%s'", what,
-                     kind == 'f' ? "float32" : "float64", v->format ? v->format : "B");
+                     kind == 'f' ? "float32" : kind == 'B' ? "uint8" : "float64", v->format ? v->format : "B");
         PyBuffer_Release(v);
         return -1;
     }
@@ -1192,6 +1192,66 @@ static PyObject *py_to_metric(PyObject *self, PyObject *const *args, Py_ssize_t 
     Py_RETURN_NONE;
 }
 
+/* ---- where latents lie: the model server's out-of-distribution screen --------------------------- */
+
+/* screen(z (K, L) float64, stats (L + L L + 2 L) float64: mean, precision (row-major), min, max; limit;
+ *        dist (K) float64 out, flags (K) uint8 out) -> the number of latents with a flag.
+ *   dist[k]  = sqrt(max(d' P d, 0)), d = z[k] - mean: the Mahalanobis distance
+ *   flags[k] = SCREEN_FAR (dist > limit) | SCREEN_OUTSIDE (some z[k, l] < min[l] or > max[l]) */
+enum { SCREEN_FAR = 1, SCREEN_OUTSIDE = 2 };
+
+static PyObject *py_screen(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 5) {
+        PyErr_Format(PyExc_TypeError, "screen takes 5 arguments (%zd given)", nargs);
+        return NULL;
+    }
+    const double limit = PyFloat_AsDouble(args[2]);
+    if (limit == -1.0 && PyErr_Occurred()) return NULL;
+    Py_buffer st, z, dist, flags;
+    if (get_view(args[1], &st, 'd', -1, 0, "stats") < 0) return NULL;
+    const Py_ssize_t ns = st.len / 8;
+    Py_ssize_t L = 0;
+    while ((L + 1) * (L + 4) <= ns) ++L; /* L + L^2 + 2 L = L (L + 3) numbers */
+    if (L * (L + 3) != ns || L < 1) {
+        PyErr_Format(PyExc_ValueError, "stats has %zd numbers, expected L (L + 3) for L latents", ns);
+        PyBuffer_Release(&st);
+        return NULL;
+    }
+    if (get_view(args[0], &z, 'd', -1, 0, "z") < 0) { PyBuffer_Release(&st); return NULL; }
+    const Py_ssize_t K = z.len / 8 / L;
+    if (K * L * 8 != z.len) {
+        PyErr_Format(PyExc_ValueError, "z has %zd numbers, not whole latents of %zd", z.len / 8, L);
+        PyBuffer_Release(&z); PyBuffer_Release(&st);
+        return NULL;
+    }
+    if (get_view(args[3], &dist, 'd', K, 1, "dist") < 0) { PyBuffer_Release(&z); PyBuffer_Release(&st); return NULL; }
+    if (get_view(args[4], &flags, 'B', K, 1, "flags") < 0) {
+        PyBuffer_Release(&dist); PyBuffer_Release(&z); PyBuffer_Release(&st);
+        return NULL;
+    }
+    const double *mean = st.buf, *prec = mean + L, *lo = prec + L * L, *hi = lo + L, *zk = z.buf;
+    double *out = dist.buf;
+    unsigned char *fl = flags.buf;
+    Py_ssize_t flagged = 0;
+    for (Py_ssize_t k = 0; k < K; ++k, zk += L) {
+        unsigned char f = 0;
+        double q = 0.0;
+        for (Py_ssize_t i = 0; i < L; ++i) {
+            if (zk[i] < lo[i] || zk[i] > hi[i]) f |= SCREEN_OUTSIDE;
+            double acc = 0.0;
+            for (Py_ssize_t j = 0; j < L; ++j) acc += prec[i * L + j] * (zk[j] - mean[j]);
+            q += (zk[i] - mean[i]) * acc;
+        }
+        out[k] = sqrt(q > 0.0 ? q : 0.0);
+        if (out[k] > limit) f |= SCREEN_FAR;
+        fl[k] = f;
+        flagged += f != 0;
+    }
+    PyBuffer_Release(&flags); PyBuffer_Release(&dist); PyBuffer_Release(&z); PyBuffer_Release(&st);
+    return PyLong_FromSsize_t(flagged);
+}
+
 /* ---- which builds this CPU runs ---------------------------------------------------------------- */
 
 /* cpu_runs(level): whether this CPU (and OS) runs code built with -march=level ("x86-64-v3", "x86-64-v4") */
@@ -1235,6 +1295,7 @@ static PyMethodDef methods[] = {
     {"decoder_new", py_decoder_new, METH_VARARGS, "A trajectory decoder over the given weights."},
     {"decode", (PyCFunction)(void (*)(void))py_decode, METH_FASTCALL, "Every latent at every time."},
     {"to_metric", (PyCFunction)(void (*)(void))py_to_metric, METH_FASTCALL, "Undo the normalisation of poses, in place."},
+    {"screen", (PyCFunction)(void (*)(void))py_screen, METH_FASTCALL, "Mahalanobis distances and range flags of latents."},
     {"cpu_runs", py_cpu_runs, METH_O, "Whether this CPU runs code built for an x86-64 level."},
     {NULL, NULL, 0, NULL},
 };

@@ -183,6 +183,26 @@ def to_metric(x_norm: np.ndarray, metric: np.ndarray) -> np.ndarray:
     return x
 
 
+SCREEN_FAR, SCREEN_OUTSIDE = 1, 2  # latent_screen's flag bits
+
+
+def latent_screen_stats(mean: np.ndarray, prec: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Packed latent statistics for `latent_screen`: mean (L), precision (L, L), min (L), max (L)."""
+    return np.ascontiguousarray(np.concatenate([np.ravel(mean), np.ravel(prec), np.ravel(lo), np.ravel(hi)]),
+                                dtype=np.float64)
+
+
+def latent_screen(z: np.ndarray, stats: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Where latents (K, L) lie against a model's latent statistics (`latent_screen_stats`), in one C pass:
+    each one's Mahalanobis distance sqrt(max(d' P d, 0)), d = z - mean; flag bits per latent (`SCREEN_FAR`:
+    the distance exceeds `limit`; `SCREEN_OUTSIDE`: some entry lies outside [min, max]); and how many
+    latents have a flag."""
+    z = np.ascontiguousarray(z, dtype=np.float64)
+    dist, flags = np.empty(len(z)), np.empty(len(z), np.uint8)
+    flagged = kernels().screen(z, stats, float(limit), dist, flags)
+    return dist, flags, flagged
+
+
 class FusedTrainer:
     """Weights, Adam state and the whole training step of a one-hidden-layer VAE, in C.
 

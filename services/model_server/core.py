@@ -38,6 +38,7 @@ from curvvae.artifact import ArtifactError
 from curvvae import fork
 from curvvae.latent_search import LatentSearchError, SearchConfig, SearchResult, search_tilts
 from curvvae.model import LatentModel
+from curvvae.models import fused
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import (LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, TrajectoryReply,
                                     TrajectoryRequest)
@@ -73,6 +74,12 @@ class Served:
     latent_min: np.ndarray  # -inf where there is no training range (prior statistics)
     latent_max: np.ndarray
     latent_source: str = "training"  # what latent_stats describe: "training" or "prior" (module docstring)
+    screen_stats: np.ndarray = field(default=None, repr=False)  # the four above packed for fused.latent_screen
+
+    def __post_init__(self) -> None:
+        if self.screen_stats is None:
+            object.__setattr__(self, "screen_stats", fused.latent_screen_stats(
+                self.latent_mean, self.latent_prec, self.latent_min, self.latent_max))
 
     @property
     def far_flag(self) -> str:
@@ -208,12 +215,12 @@ class ModelService:
         poses = m.decode(z, n)
         if not math.isfinite(float(poses.sum())):  # the reply is built unchecked: never send a NaN
             raise RequestError("internal", f"model {served.name!r} produced non-finite poses for these latents")
-        dist = self._mahalanobis(served, z)
+        dist, flags = self.screen(served, z)
         # The request was validated by the codec and the poses just now: build the reply without
-        # re-checking every field (TrajectoryReply.trusted; ~30 µs of the ~100 µs a query costs).
+        # re-checking every field (TrajectoryReply.trusted).
         return TrajectoryReply.trusted(model=served.name, t_s=_times(n, request.duration_s), poses=poses,
-                                       pose_names=m.names, flags=self._flags(served, z, dist),
-                                       latent_mahalanobis=dist, request_id=request.request_id)
+                                       pose_names=m.names, flags=flags, latent_mahalanobis=dist,
+                                       request_id=request.request_id)
 
     def latent_search(self, request: LatentSearchRequest, model_name: str = "") -> LatentSearchReply:
         """Latents for target start tilts (curvvae.latent_search), one answer per target, misses included."""
@@ -260,20 +267,15 @@ class ModelService:
                             reference_azimuth_deg=first.reference_azimuth_deg,
                             prong_axis_fork=first.prong_axis_fork, results=tuple(r for r, _ in hits))
 
-    @staticmethod
-    def _mahalanobis(served: Served, z: np.ndarray) -> np.ndarray:
-        d = z - served.latent_mean  # (K, L)
-        return np.sqrt(np.maximum(((d @ served.latent_prec) * d).sum(axis=1), 0.0))
-
-    def _flags(self, served: Served, z: np.ndarray, dist: np.ndarray) -> list[list[str]]:
-        """Per latent: the warnings it earns (most latents earn none, hence the one-test fast paths)."""
-        limit, far_flag = self.ood_limit(served), served.far_flag
-        far = dist > limit
-        outside = ((z < served.latent_min) | (z > served.latent_max)).any(axis=1)
-        if not (far.any() or outside.any()):
-            return [[] for _ in range(len(z))]
-        return [[f for f, on in ((far_flag, a), (FLAG_OUTSIDE_RANGE, b)) if on]
-                for a, b in zip(far.tolist(), outside.tolist())]
+    def screen(self, served: Served, z: np.ndarray) -> tuple[np.ndarray, list[list[str]]]:
+        """Per latent (K, L): its Mahalanobis distance to the model's latent distribution and the flags it
+        earns (module docstring), from one C pass (`fused.latent_screen`)."""
+        dist, bits, flagged = fused.latent_screen(z, served.screen_stats, self.ood_limit(served))
+        if not flagged:  # most latents earn none
+            return dist, [[] for _ in range(len(z))]
+        far_flag = served.far_flag
+        return dist, [[f for f, bit in ((far_flag, fused.SCREEN_FAR), (FLAG_OUTSIDE_RANGE, fused.SCREEN_OUTSIDE))
+                       if b & bit] for b in bits.tolist()]
 
     def info(self, model_name: str = "") -> ModelInfo:
         served = self._served(model_name)
