@@ -10,17 +10,26 @@ for the next waypoint without disturbing the tip.
 
 The residual of every waypoint is returned; judging it (≤ 1 mm, ≤ 1°) is
 the caller's job, so a failure can name its waypoint.
+
+The iteration runs in C (_ik.c, one implementation: the chain's forward kinematics and tip Jacobian
+in base axes, as Pinocchio's LOCAL_WORLD_ALIGNED one, log3, a 6x6 Cholesky solve); its numpy statement
+with Pinocchio's kinematics is the test oracle (tests/services/planner/ik_oracle.py), and the two agree
+to rounding. A numpy iteration costs ~100-200 µs, the C one ~1 µs: a plan's hundreds of them were most
+of its time.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
+import weakref
 
 import numpy as np
-import pinocchio as pin
 
+from curvvae.native import require
+from curvvae.robot.gen3 import N_JOINTS
 from curvvae.robot.kinematics import Kinematics
+
+_ik = require("services.planner._ik", "the planner's inverse kinematics")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,50 +59,63 @@ def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_
     target; the waypoints after it keep its angles and an infinite residual (the caller refuses such a
     path anyway, and the rest of it is where a failed path spends most of its iterations).
     """
-    lo, hi = kin.limits.arrays()["position_lo_rad"], kin.limits.arrays()["position_hi_rad"]
+    placement, tip = chain(kin)
+    lo_m, hi_m, mid, pull_gain = limit_terms(kin, config)
+    positions = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 3)
+    n = len(positions)
+    rotations = np.ascontiguousarray(rotations, dtype=np.float64).reshape(n, 3, 3)
+    q_start = np.ascontiguousarray(q_start, dtype=np.float64).reshape(N_JOINTS)
+    out = IKResult(np.zeros((n, N_JOINTS)), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64))
+    gp, gr = (-1.0, -1.0) if give_up is None else (float(give_up[0]), float(give_up[1]))
+    _ik.solve_path(placement, tip, positions, rotations, q_start, lo_m, hi_m, mid, pull_gain,
+                   float(config.damping), int(config.max_iterations), float(config.max_step_rad),
+                   float(config.stop_position_m), float(config.stop_rotation_rad), gp, gr,
+                   out.q_rad, out.position_error_m, out.rotation_error_rad, out.iterations)
+    return out
+
+
+def limit_terms(kin: Kinematics, config: IKConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per joint: the range the solver keeps (lo + margin, hi - margin; ±inf for unlimited joints), the
+    mid-range, and the gain of the null-space pull toward it, (mid - q) (q - mid)^2 * gain: grows near a limit."""
+    a = kin.limits.arrays()
+    lo, hi = a["position_lo_rad"], a["position_hi_rad"]
     limited = np.isfinite(lo) & np.isfinite(hi)
     lo_m = np.where(limited, lo + config.margin_rad, -np.inf)
     hi_m = np.where(limited, hi - config.margin_rad, np.inf)
     lo0, hi0 = np.where(limited, lo, 0.0), np.where(limited, hi, 1.0)
     mid = (lo0 + hi0) / 2
-    # the null-space pull of limited joints toward mid-range, (mid - q) (q - mid)^2 * this: grows near a limit
     pull_gain = np.where(limited, 4.0 * config.centring_gain / (hi0 - lo0) ** 2, 0.0)
-    lam2_I = config.damping ** 2 * np.eye(6)
-    n = len(positions)
-    out = IKResult(np.zeros((n, 7)), np.zeros(n), np.zeros(n), np.zeros(n, dtype=int))
-    q = np.minimum(np.maximum(np.asarray(q_start, dtype=np.float64), lo_m), hi_m)
-    e = np.zeros(6)
-    M, J = kin.tip_jacobian(q)  # each waypoint starts where the last one ended, with its pose and Jacobian
-    for i in range(n):
-        p_t, R_t = positions[i], rotations[i]
-        it = 0
-        free = None  # joints pinned at a limit while the task pushes them outward drop out (column -> 0)
-        while True:
-            e[:3] = p_t - M.translation
-            e[3:] = pin.log3(R_t @ M.rotation.T)
-            ep, er = math.sqrt(e[:3] @ e[:3]), math.sqrt(e[3:] @ e[3:])
-            if (ep <= config.stop_position_m and er <= config.stop_rotation_rad) or it >= config.max_iterations:
-                break
-            Jf = J if free is None else J * free
-            d = mid - q
-            pull = pull_gain * d * (d * d) if free is None else free * pull_gain * d * (d * d)
-            # damped least squares on the tip task, plus the pull in its null space
-            dq = Jf.T @ np.linalg.solve(Jf @ Jf.T + lam2_I, e - Jf @ pull) + pull
-            step = np.abs(dq).max()
-            if step > config.max_step_rad:
-                dq *= config.max_step_rad / step
-            q_new = q + dq
-            pinned = (q_new < lo_m) | (q_new > hi_m)
-            if pinned.any():
-                free = np.where(pinned, 0.0, 1.0) if free is None else np.where(pinned, 0.0, free)
-                q = np.minimum(np.maximum(q_new, lo_m), hi_m)
-            else:
-                q = q_new
-            M, J = kin.tip_jacobian(q)
-            it += 1
-        out.q_rad[i], out.position_error_m[i], out.rotation_error_rad[i], out.iterations[i] = q, ep, er, it
-        if give_up is not None and (ep > give_up[0] or er > give_up[1]):
-            out.q_rad[i + 1:] = q
-            out.position_error_m[i + 1:] = out.rotation_error_rad[i + 1:] = np.inf
-            break
-    return out
+    return lo_m, hi_m, mid, pull_gain
+
+
+_CHAINS: "weakref.WeakKeyDictionary[Kinematics, tuple[np.ndarray, np.ndarray]]" = weakref.WeakKeyDictionary()
+_Z_JOINTS = ("JointModelRZ", "JointModelRUBZ")  # revolute about the joint frame's z, bounded or continuous
+
+
+def chain(kin: Kinematics) -> tuple[np.ndarray, np.ndarray]:
+    """The serial chain the C solver walks: per joint its placement in its parent's frame (7, 12: rotation
+    row-major, then translation), and the tip frame in the last joint's (12,). ValueError for a model that
+    is not seven revolute joints about z in one chain with the tip on the last (the Gen3 is)."""
+    got = _CHAINS.get(kin)
+    if got is not None:
+        return got
+    m = kin.model
+    if m.njoints != N_JOINTS + 1:
+        raise ValueError(f"the IK solves a chain of {N_JOINTS} joints, the model has {m.njoints - 1}")
+    rows = []
+    for j in range(1, m.njoints):
+        kind = m.joints[j].shortname()
+        if kind not in _Z_JOINTS or m.parents[j] != j - 1:
+            raise ValueError(f"the IK solves a serial chain of revolute joints about z; joint {m.names[j]!r} is "
+                             f"{kind} on parent {m.parents[j]}")
+        P = m.jointPlacements[j]
+        rows.append(np.r_[P.rotation.reshape(9), P.translation])
+    frame = m.frames[kin.tip_id]
+    if frame.parentJoint != N_JOINTS:
+        raise ValueError(f"the IK expects the tip frame on joint {N_JOINTS}, it is on {frame.parentJoint}")
+    got = (np.ascontiguousarray(rows, dtype=np.float64),
+           np.ascontiguousarray(np.r_[frame.placement.rotation.reshape(9), frame.placement.translation]))
+    for a in got:
+        a.setflags(write=False)
+    _CHAINS[kin] = got
+    return got

@@ -1,0 +1,256 @@
+/* The planner's inverse kinematics (services/planner/ik.py): damped least squares on the fork tip of a
+ * serial chain of revolute joints about their local z axes (the Gen3's seven), warm-started waypoint by
+ * waypoint.
+ *
+ * One implementation of ik.py's algorithm, step for step (its docstring; the numpy statement of it is the
+ * test oracle, tests/services/planner/ik_oracle.py): the chain's forward kinematics and its tip Jacobian in
+ * base axes (Pinocchio's LOCAL_WORLD_ALIGNED), the rotation error log3(R_target R^T), the 6x6 damped system
+ * solved by Cholesky, the step limit, the joints pinned at their margins, the null-space pull to mid-range
+ * and the give-up rule. Python hands it the chain (Kinematics.chain()) and the precomputed per-joint limits;
+ * the buffers are float64, C order, checked by ik.py.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define NJ 7
+#define PI 3.14159265358979323846
+
+typedef struct {
+    const double *placement; /* (NJ, 12): per joint, rotation (3x3, row-major) then translation (3) */
+    const double *tip;       /* (12,): the tip frame in the last joint's frame */
+} Chain;
+
+/* a = b * c for 3x3 row-major */
+static void mat3_mul(double *a, const double *b, const double *c) {
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            a[3 * i + j] = b[3 * i] * c[j] + b[3 * i + 1] * c[3 + j] + b[3 * i + 2] * c[6 + j];
+}
+
+/* the tip's pose (R, p) and its Jacobian J (6 x NJ, row-major: linear rows then angular rows) at q */
+static void tip_jacobian(const Chain *ch, const double *q, double *R, double *p, double *J) {
+    double Rw[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, pw[3] = {0, 0, 0};
+    double axis[NJ][3], origin[NJ][3];
+    for (int j = 0; j < NJ; j++) {
+        const double *P = ch->placement + 12 * j;
+        double Rp[9], t[3];
+        mat3_mul(Rp, Rw, P); /* the joint's frame before its rotation */
+        for (int i = 0; i < 3; i++)
+            t[i] = pw[i] + Rw[3 * i] * P[9] + Rw[3 * i + 1] * P[10] + Rw[3 * i + 2] * P[11];
+        double c = cos(q[j]), s = sin(q[j]);
+        for (int i = 0; i < 3; i++) { /* Rw = Rp * Rz(q) */
+            double x = Rp[3 * i], y = Rp[3 * i + 1];
+            Rw[3 * i] = x * c + y * s;
+            Rw[3 * i + 1] = -x * s + y * c;
+            Rw[3 * i + 2] = Rp[3 * i + 2];
+            pw[i] = t[i];
+            axis[j][i] = Rp[3 * i + 2];
+            origin[j][i] = t[i];
+        }
+    }
+    const double *T = ch->tip;
+    mat3_mul(R, Rw, T);
+    for (int i = 0; i < 3; i++)
+        p[i] = pw[i] + Rw[3 * i] * T[9] + Rw[3 * i + 1] * T[10] + Rw[3 * i + 2] * T[11];
+    for (int j = 0; j < NJ; j++) {
+        const double *w = axis[j];
+        double r[3] = {p[0] - origin[j][0], p[1] - origin[j][1], p[2] - origin[j][2]};
+        J[0 * NJ + j] = w[1] * r[2] - w[2] * r[1];
+        J[1 * NJ + j] = w[2] * r[0] - w[0] * r[2];
+        J[2 * NJ + j] = w[0] * r[1] - w[1] * r[0];
+        J[3 * NJ + j] = w[0];
+        J[4 * NJ + j] = w[1];
+        J[5 * NJ + j] = w[2];
+    }
+}
+
+/* w = log3(A): the rotation vector of the rotation matrix A (row-major) */
+static void log3(const double *A, double *w) {
+    double tr = A[0] + A[4] + A[8];
+    double cth = (tr - 1.0) / 2.0;
+    if (cth > 1.0) cth = 1.0;
+    if (cth < -1.0) cth = -1.0;
+    double th = acos(cth);
+    double v[3] = {A[7] - A[5], A[2] - A[6], A[3] - A[1]}; /* vee(A - A^T) = 2 sin(th) axis */
+    if (th < 1e-4) {
+        double f = 0.5 * (1.0 + th * th / 6.0);
+        for (int i = 0; i < 3; i++) w[i] = f * v[i];
+    } else if (th < PI - 1e-2) {
+        double f = th / (2.0 * sin(th));
+        for (int i = 0; i < 3; i++) w[i] = f * v[i];
+    } else { /* near pi: the axis from the symmetric part, A_ii = cos + (1 - cos) a_i^2 */
+        double a[3], d = 1.0 - cth;
+        int k = 0;
+        for (int i = 0; i < 3; i++) {
+            double x = (A[4 * i] - cth) / d;
+            a[i] = x > 0.0 ? sqrt(x) : 0.0;
+            if (a[i] > a[k]) k = i;
+        }
+        if (v[k] < 0.0) a[k] = -a[k];
+        for (int i = 0; i < 3; i++) {
+            if (i == k) continue;
+            double sym = A[3 * i + k] + A[3 * k + i]; /* 2 (1 - cos) a_i a_k */
+            a[i] = sym / (2.0 * d * a[k]);
+        }
+        double n = sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]);
+        for (int i = 0; i < 3; i++) w[i] = th * a[i] / n;
+    }
+}
+
+/* x = A^-1 b for a symmetric positive definite 6x6 A (Cholesky; A is overwritten) */
+static void solve6(double *A, const double *b, double *x) {
+    double L[36] = {0};
+    for (int j = 0; j < 6; j++) {
+        double s = A[6 * j + j];
+        for (int k = 0; k < j; k++) s -= L[6 * j + k] * L[6 * j + k];
+        double d = sqrt(s);
+        L[6 * j + j] = d;
+        for (int i = j + 1; i < 6; i++) {
+            double t = A[6 * i + j];
+            for (int k = 0; k < j; k++) t -= L[6 * i + k] * L[6 * j + k];
+            L[6 * i + j] = t / d;
+        }
+    }
+    double y[6];
+    for (int i = 0; i < 6; i++) {
+        double t = b[i];
+        for (int k = 0; k < i; k++) t -= L[6 * i + k] * y[k];
+        y[i] = t / L[6 * i + i];
+    }
+    for (int i = 5; i >= 0; i--) {
+        double t = y[i];
+        for (int k = i + 1; k < 6; k++) t -= L[6 * k + i] * x[k];
+        x[i] = t / L[6 * i + i];
+    }
+}
+
+static int check(Py_buffer *b, Py_ssize_t n, const char *what) {
+    if (b->len != n * (Py_ssize_t)sizeof(double)) {
+        PyErr_Format(PyExc_ValueError, "_ik.solve_path: %s has %zd bytes, expected %zd", what, b->len,
+                     n * (Py_ssize_t)sizeof(double));
+        return 0;
+    }
+    return 1;
+}
+
+/* solve_path(placement, tip, positions, rotations, q_start, lo_m, hi_m, mid, pull_gain, damping, max_iterations,
+ *            max_step_rad, stop_position_m, stop_rotation_rad, give_up_position_m, give_up_rotation_rad,
+ *            out_q, out_ep, out_er, out_it) -> None; give_up < 0: never */
+static PyObject *py_solve_path(PyObject *self, PyObject *args) {
+    Py_buffer b[13];
+    memset(b, 0, sizeof b);
+    double damping, max_step, stop_p, stop_r, give_p, give_r;
+    int max_it;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*didddddw*w*w*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &b[6],
+                          &b[7], &b[8], &damping, &max_it, &max_step, &stop_p, &stop_r, &give_p, &give_r, &b[9],
+                          &b[10], &b[11], &b[12]))
+        return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t n = b[2].len / (Py_ssize_t)(3 * sizeof(double));
+    if (!(check(&b[0], 12 * NJ, "placement") && check(&b[1], 12, "tip") && check(&b[2], 3 * n, "positions") &&
+          check(&b[3], 9 * n, "rotations") && check(&b[4], NJ, "q_start") && check(&b[5], NJ, "lo_m") &&
+          check(&b[6], NJ, "hi_m") && check(&b[7], NJ, "mid") && check(&b[8], NJ, "pull_gain") &&
+          check(&b[9], NJ * n, "out_q") && check(&b[10], n, "out_ep") && check(&b[11], n, "out_er")))
+        goto done;
+    if (b[12].len != n * (Py_ssize_t)sizeof(int64_t)) {
+        PyErr_SetString(PyExc_ValueError, "_ik.solve_path: out_it must hold n int64");
+        goto done;
+    }
+    {
+        Chain ch = {b[0].buf, b[1].buf};
+        const double *P = b[2].buf, *Rt = b[3].buf, *q0 = b[4].buf, *lo = b[5].buf, *hi = b[6].buf;
+        const double *mid = b[7].buf, *gain = b[8].buf;
+        double *oq = b[9].buf, *oep = b[10].buf, *oer = b[11].buf;
+        int64_t *oit = b[12].buf;
+        double lam2 = damping * damping;
+        double q[NJ], R[9], p[3], J[6 * NJ], e[6];
+        for (int j = 0; j < NJ; j++) q[j] = fmin(fmax(q0[j], lo[j]), hi[j]);
+        tip_jacobian(&ch, q, R, p, J);
+        for (Py_ssize_t i = 0; i < n; i++) {
+            const double *pt = P + 3 * i, *rt = Rt + 9 * i;
+            double freej[NJ];
+            for (int j = 0; j < NJ; j++) freej[j] = 1.0;
+            int it = 0;
+            double ep, er;
+            for (;;) {
+                double E[9];
+                for (int k = 0; k < 3; k++) e[k] = pt[k] - p[k];
+                for (int r = 0; r < 3; r++) /* E = R_t R^T */
+                    for (int c = 0; c < 3; c++)
+                        E[3 * r + c] = rt[3 * r] * R[3 * c] + rt[3 * r + 1] * R[3 * c + 1] + rt[3 * r + 2] * R[3 * c + 2];
+                log3(E, e + 3);
+                ep = sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]);
+                er = sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]);
+                if ((ep <= stop_p && er <= stop_r) || it >= max_it) break;
+                double Jf[6 * NJ], pull[NJ], A[36], rhs[6], x[6], dq[NJ];
+                for (int r = 0; r < 6; r++)
+                    for (int j = 0; j < NJ; j++) Jf[r * NJ + j] = J[r * NJ + j] * freej[j];
+                for (int j = 0; j < NJ; j++) {
+                    double d = mid[j] - q[j];
+                    pull[j] = freej[j] * (gain[j] * d * (d * d));
+                }
+                for (int r = 0; r < 6; r++) {
+                    for (int c = 0; c <= r; c++) {
+                        double s = 0.0;
+                        for (int j = 0; j < NJ; j++) s += Jf[r * NJ + j] * Jf[c * NJ + j];
+                        A[6 * r + c] = A[6 * c + r] = s;
+                    }
+                    A[6 * r + r] += lam2;
+                    double s = 0.0;
+                    for (int j = 0; j < NJ; j++) s += Jf[r * NJ + j] * pull[j];
+                    rhs[r] = e[r] - s;
+                }
+                solve6(A, rhs, x);
+                double step = 0.0;
+                for (int j = 0; j < NJ; j++) {
+                    double s = pull[j];
+                    for (int r = 0; r < 6; r++) s += Jf[r * NJ + j] * x[r];
+                    dq[j] = s;
+                    if (fabs(s) > step) step = fabs(s);
+                }
+                if (step > max_step)
+                    for (int j = 0; j < NJ; j++) dq[j] *= max_step / step;
+                for (int j = 0; j < NJ; j++) {
+                    double v = q[j] + dq[j];
+                    if (v < lo[j] || v > hi[j]) {
+                        freej[j] = 0.0;
+                        v = fmin(fmax(v, lo[j]), hi[j]);
+                    }
+                    q[j] = v;
+                }
+                tip_jacobian(&ch, q, R, p, J);
+                it++;
+            }
+            memcpy(oq + NJ * i, q, sizeof q);
+            oep[i] = ep;
+            oer[i] = er;
+            oit[i] = it;
+            if (give_p >= 0.0 && (ep > give_p || er > give_r)) {
+                for (Py_ssize_t k = i + 1; k < n; k++) {
+                    memcpy(oq + NJ * k, q, sizeof q);
+                    oep[k] = oer[k] = INFINITY;
+                    oit[k] = 0;
+                }
+                break;
+            }
+        }
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    for (int i = 0; i < 13; i++)
+        if (b[i].obj != NULL) PyBuffer_Release(&b[i]);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"solve_path", py_solve_path, METH_VARARGS, "Damped least squares IK along a path of tip poses (ik.py)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ik", NULL, -1, methods};
+
+PyMODINIT_FUNC PyInit__ik(void) { return PyModule_Create(&module); }
