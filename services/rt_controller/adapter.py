@@ -2,6 +2,8 @@
 
   <prefix>/robot/state            subscriber, RingChannel(1): the loop takes the latest with try_recv()
   <prefix>/controller/trajectory  subscriber, RingChannel(16): housekeeping decodes and checks each one
+  <prefix>/controller/hold        subscriber, RingChannel(4): housekeeping decodes a HoldCommand and asks
+                                  the core to hold (`Controller.request_hold`, taken at the next tick)
   <prefix>/robot/effort           publisher (express, real-time priority, drop under congestion)
   <prefix>/controller/state       publisher, ControllerState at status_rate_hz
 
@@ -33,7 +35,8 @@ import numpy as np
 import zenoh
 
 from curvvae_proto.keys import KEYS, Keys
-from curvvae_proto.messages import ControllerState
+from curvvae_proto.codec import ProtoError
+from curvvae_proto.messages import ControllerState, HoldCommand
 from services.runtime.events import RejectLimiter
 from services.runtime import realtime
 from services.runtime.realtime import GcPause
@@ -83,6 +86,7 @@ class RtControllerAdapter:
         self._state_sub = self._declare(session.declare_subscriber(keys.robot_state, zenoh.handlers.RingChannel(1)))
         self._traj_sub = self._declare(session.declare_subscriber(keys.controller_trajectory,
                                                                   zenoh.handlers.RingChannel(_INTAKE_PER_CALL)))
+        self._hold_sub = self._declare(session.declare_subscriber(keys.controller_hold, zenoh.handlers.RingChannel(4)))
         self._effort_pub = self._declare(session.declare_publisher(
             keys.robot_effort, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME,
             express=True))
@@ -202,6 +206,7 @@ class RtControllerAdapter:
             level, code, message = self._notes.pop(0)
             self.events.emit(level, code, message, {})
         self._intake()
+        self._holds()
         self._core_events()
         self._bad_states()
         for code, count in self._limiter.due().items():
@@ -232,6 +237,21 @@ class RtControllerAdapter:
                     self.metrics.bad_messages.labels("trajectory", outcome.reason).inc()
                 self.metrics.trajectories.labels(outcome.code).inc()
                 self._reject(outcome.code, outcome.message, outcome.details)
+
+    def _holds(self) -> None:
+        """A hold request from the operator: the core holds at its next tick (a FAULT stays a FAULT)."""
+        while (sample := self._hold_sub.try_recv()) is not None:
+            payload = sample.payload.to_bytes()
+            try:
+                command = HoldCommand.decode(payload)
+            except ProtoError as e:
+                self.metrics.bad_messages.labels("hold", "malformed").inc()
+                self._reject("bad_hold_command", f"undecodable hold command ({len(payload)} bytes) ignored: {e}",
+                             {"bytes": len(payload)})
+                continue
+            self.loop.core.request_hold(command.reason)
+            self.events.accept("hold_received", f"hold requested: {command.reason}",
+                               command_id=command.command_id)
 
     def _core_events(self) -> None:
         queue = self.loop.core.events

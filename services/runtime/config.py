@@ -66,6 +66,7 @@ EMBEDDED_PORTS: Mapping[str, int] = types.MappingProxyType(
         "planner": 7452,
         "rt_controller": 7453,
         "sim_robot": 7454,
+        "console": 7455,
     }
 )
 

@@ -28,15 +28,19 @@ EXIT_USAGE = 2
 
 
 def add_system_commands(sub) -> None:
-    up = sub.add_parser("up", help="start model server, sim robot, rt controller and planner on this machine")
+    up = sub.add_parser("up", help="start model server, sim robot, rt controller, planner and the latent console on "
+                                   "this machine")
     up.add_argument("--port-offset", type=int, default=0,
                     help="shift every mesh and metrics port (run a second stack beside a first)")
     up.add_argument("--metrics-base-port", type=int, default=9460,
-                    help="metrics on base+1..base+4 (model server, sim, controller, planner); 0 = any free port")
+                    help="metrics on base+1..base+5 (model server, sim, controller, planner, console); 0 = any free "
+                         "port")
     up.add_argument("--log-dir", type=Path, default=Path("runs/up"), help="one log file per service")
     up.add_argument("--sim-mode", choices=("free", "lockstep"), default="free")
     up.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     up.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for every service")
+    up.add_argument("--no-console", dest="console", action="store_false",
+                    help="without the latent console (the web page on 127.0.0.1:8470 + the port offset)")
     up.set_defaults(func=run_up)
 
     send = sub.add_parser("send", help="put a latent on fork/latent exactly as z_put would")
@@ -94,10 +98,10 @@ def _error(message: object) -> int:
 def run_up(args) -> int:
     from services.runtime.session import StartupError
 
-    from .stack import Stack, StackError
+    from .stack import Stack, StackError, console_url
 
     stack = Stack(port_offset=args.port_offset, metrics_base_port=args.metrics_base_port, log_dir=args.log_dir,
-                  log_level=args.log_level, args={"sim_robot": ["--mode", args.sim_mode]})
+                  log_level=args.log_level, args={"sim_robot": ["--mode", args.sim_mode]}, console=args.console)
     stopping = []
     old = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
@@ -109,6 +113,8 @@ def run_up(args) -> int:
         print("all services up. metrics:")
         for name, port in stack.metrics.items():
             print(f"  {name:<14} http://127.0.0.1:{port}/metrics" if port else f"  {name:<14} (see its log)")
+        if args.console:
+            print(f"console  {console_url(http_port=stack.console_port)}   (the latent console: open it in a browser)")
         print(f"try: curvvae send 0 -1.2 0.1 --wait{f' --port-offset {args.port_offset}' if args.port_offset else ''}"
               "   (Ctrl-C stops everything)", flush=True)
         while not stopping:

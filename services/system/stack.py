@@ -28,22 +28,33 @@ from services.runtime.config import EMBEDDED_PORTS, ServiceSettings, ZenohSettin
 from services.runtime.session import open_session
 
 SERVICES = ("model_server", "sim_robot", "rt_controller", "planner")  # start order; stopped in reverse
-METRICS_BASE_PORT = 9460  # + 1..4 in SERVICES order: what deploy/prometheus scrapes on one host
+CONSOLE = "console"  # the latent console (web page), started after the four when a stack asks for it
+METRICS_BASE_PORT = 9460  # + 1..4 in SERVICES order, + 5 the console: what deploy/prometheus scrapes on one host
 
 
 class StackError(RuntimeError):
     pass
 
 
-def metrics_ports(base: int) -> dict[str, int]:
+def metrics_ports(base: int, services: Sequence[str] = SERVICES) -> dict[str, int]:
     """Metrics port per service for a base port (0: each picks a free one)."""
-    return {name: (base + i + 1 if base else 0) for i, name in enumerate(SERVICES)}
+    return {name: (base + i + 1 if base else 0) for i, name in enumerate((*SERVICES, CONSOLE)) if name in services}
+
+
+def console_url(port_offset: int = 0, http_port: int | None = None) -> str:
+    """Where a stack's console serves its page (loopback, its port shifted with the mesh's)."""
+    from services.console.config import HTTP_PORT
+
+    return f"http://127.0.0.1:{HTTP_PORT + port_offset if http_port is None else http_port}/"
 
 
 def free_offset(candidates: Sequence[int] = range(100, 20000, 97)) -> int:
     """A port offset whose mesh ports (and metrics ports) are all free on loopback now."""
     for off in candidates:
-        ports = [p + off for p in EMBEDDED_PORTS.values()] + [METRICS_BASE_PORT + off + i for i in range(5)]
+        from services.console.config import HTTP_PORT
+
+        ports = ([p + off for p in EMBEDDED_PORTS.values()] + [METRICS_BASE_PORT + off + i for i in range(6)]
+                 + [HTTP_PORT + off])
         if all(_port_free(p) for p in ports):
             return off
     raise StackError("no free port offset for a private stack")
@@ -104,12 +115,20 @@ class Stack:
     def __init__(self, *, port_offset: int = 0, metrics_base_port: int = METRICS_BASE_PORT,
                  args: Mapping[str, Sequence[str]] | None = None, log_dir: str | os.PathLike = ".",
                  log_level: str = "info", keys: Keys = KEYS, env: Mapping[str, str] | None = None,
-                 realtime: bool = True):
+                 realtime: bool = True, console: bool = False, console_port: int | None = None):
+        """`console`: start the latent console too, on `console_port` (default its own port + the offset;
+        0 = a free one, which its log names)."""
         self.port_offset, self.keys = port_offset, keys
-        self.metrics = metrics_ports(metrics_base_port + port_offset if metrics_base_port else 0)
+        self.services = (*SERVICES, CONSOLE) if console else SERVICES
+        self.metrics = metrics_ports(metrics_base_port + port_offset if metrics_base_port else 0, self.services)
         rt = REALTIME_ARGS if realtime and realtime_permitted() else {}
         self.args = {name: [*rt.get(name, ()), *ONE_MACHINE_ARGS.get(name, ()), *(args or {}).get(name, ())]
-                     for name in SERVICES}
+                     for name in self.services}
+        if console:
+            from services.console.config import HTTP_PORT
+
+            self.console_port = HTTP_PORT + port_offset if console_port is None else console_port
+            self.args[CONSOLE] = ["--http-port", str(self.console_port), *self.args[CONSOLE]]
         self.log_dir = Path(log_dir)
         self.log_level = log_level
         self.env = dict(os.environ if env is None else env)
@@ -136,7 +155,7 @@ class Stack:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         env = {k: v for k, v in self.env.items() if not k.startswith(("NOTIFY_", "WATCHDOG_"))}
         env["PYTHONUNBUFFERED"] = "1"
-        for name in SERVICES:
+        for name in self.services:
             cmd = [sys.executable, "-m", f"services.{name}.main", "--zenoh-embedded-port-offset",
                    str(self.port_offset), "--metrics-port", str(self.metrics[name]), "--log-level", self.log_level,
                    *self.args[name]]
@@ -148,7 +167,7 @@ class Stack:
     def wait_ready(self, session, timeout_s: float = 60.0) -> None:
         """Block until every service's liveliness token is up; StackError if one dies or time runs out."""
         deadline = time.monotonic() + timeout_s
-        missing = set(SERVICES)
+        missing = set(self.services)
         while missing:
             died = self.dead()
             if died:
@@ -179,13 +198,13 @@ class Stack:
 
     def stop(self, timeout_s: float = 10.0) -> dict[str, int | None]:
         """SIGTERM in reverse start order, SIGKILL what is left after `timeout_s`; exit codes by service."""
-        for name in reversed(SERVICES):
+        for name in reversed(self.services):
             p = self.procs.get(name)
             if p is not None and p.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     p.send_signal(signal.SIGTERM)
                 with contextlib.suppress(subprocess.TimeoutExpired):
-                    p.wait(timeout=timeout_s / len(SERVICES))
+                    p.wait(timeout=timeout_s / len(self.services))
         deadline = time.monotonic() + timeout_s
         for p in self.procs.values():
             with contextlib.suppress(subprocess.TimeoutExpired):
