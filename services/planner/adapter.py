@@ -2,6 +2,7 @@
 
   fork/latent                 subscriber   text (z_put) or msgpack LatentCommand -> execute
   <prefix>/planner/plan       queryable    the same latent forms -> PlanReply (dry run, nothing moves)
+  <prefix>/planner/feasibility queryable   FeasibilityRequest -> FeasibilityReply (dry runs of a slice)
   <prefix>/robot/state        subscriber   latest RobotState: where the arm is now
   <prefix>/controller/state   subscriber   latest ControllerState: is a trajectory executing?
   <prefix>/model/<m>/trajectory  querier   TrajectoryRequest -> TrajectoryReply
@@ -9,7 +10,9 @@
 
 Zenoh callbacks only decode and hand over: a latent or a dry-run query goes
 to one worker thread, which queries the model server, plans and publishes, so
-Zenoh's threads never block on the model server or on planning. Every refusal
+Zenoh's threads never block on the model server or on planning. A
+feasibility query goes to a thread of its own (feasibility.py plans its
+cells in worker processes), so a latent never waits behind a map. Every refusal
 is an event (and an error reply for the dry run) naming what was wrong;
 nothing is published to the controller then.
 """
@@ -26,13 +29,14 @@ from typing import Any
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.latent import parse_latent_command
-from curvvae_proto.messages import (ControllerState, ErrorReply, JointTrajectory, LatentCommand, PlanReply,
-                                    RobotState, TrajectoryReply, TrajectoryRequest)
-from services.model_server.core import FLAG_OUTSIDE_PRIOR, OUT_OF_DISTRIBUTION_FLAGS
+from curvvae_proto.messages import (ControllerState, ErrorReply, FeasibilityRequest, JointTrajectory, LatentCommand,
+                                    PlanReply, RobotState, TrajectoryReply, TrajectoryRequest)
+from services.model_server.core import FLAG_OUTSIDE_PRIOR
 from services.runtime.session import reply_error, undeclare_all
 
 from .config import PlannerSettings
 from .core import Plan, PlanError, Planner
+from .feasibility import OUT_OF_DISTRIBUTION, FeasibilityMap, ood_flagged, slice_latents
 from .metrics import PlannerMetrics
 
 log = logging.getLogger(__name__)
@@ -72,6 +76,12 @@ class PlannerAdapter:
         self.events, self.metrics, self.keys = events, metrics, keys
         self._robot, self._controller = _Latest(), _Latest()
         self._jobs: queue.Queue = queue.Queue(maxsize=16)
+        self._map_jobs: queue.Queue = queue.Queue(maxsize=2)  # feasibility queries: one computing, two waiting
+        self.maps = FeasibilityMap(planner, workers=settings.feasibility_workers,
+                                   cache_size=settings.feasibility_cache,
+                                   same_pose_rad=settings.feasibility_same_pose_rad,
+                                   allow_out_of_distribution=settings.allow_out_of_distribution,
+                                   nice=settings.feasibility_nice)
         self._seq = 0
         self._stop = threading.Event()
         self._traj_pub = session.declare_publisher(keys.controller_trajectory)
@@ -81,15 +91,20 @@ class PlannerAdapter:
             session.declare_subscriber(keys.controller_state, self._on_controller_state),
             session.declare_subscriber(keys.fork_latent, self._on_latent),
             session.declare_queryable(keys.planner_plan, self._on_plan_query),
+            session.declare_queryable(keys.planner_feasibility, self._on_feasibility_query),
         ]
         self._worker = threading.Thread(target=self._work, name="planner-worker", daemon=True)
         self._worker.start()
+        self._map_worker = threading.Thread(target=self._work_maps, name="planner-feasibility", daemon=True)
+        self._map_worker.start()
 
     def close(self) -> None:
         self._stop.set()
-        self._worker.join(timeout=5.0)
         undeclare_all(self._entities)
         self._entities = []
+        self._worker.join(timeout=5.0)
+        self.maps.close()
+        self._map_worker.join(timeout=5.0)
 
     # --- Zenoh callbacks: decode, hand over, never block ---------------------------------------------
 
@@ -116,6 +131,15 @@ class PlannerAdapter:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         encoding = _encoding(query.encoding) if query.payload is not None else None
         self._submit(("dry_run", payload, encoding, query), "dry_run", query)
+
+    def _on_feasibility_query(self, query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            self._map_jobs.put_nowait((payload, query))
+        except queue.Full:
+            message = "planner busy: feasibility maps are being computed; this query was dropped, ask again"
+            self.metrics.plans.labels("feasibility", "busy").inc()
+            reply_error(query, "busy", message)
 
     def _submit(self, job, source: str, query) -> None:
         try:
@@ -149,6 +173,50 @@ class PlannerAdapter:
                 if kind == "dry_run":
                     extra.drop()  # the query ends here: without this the client waits for its timeout
                 del extra
+
+    def _work_maps(self) -> None:
+        while not self._stop.is_set():
+            try:
+                payload, query = self._map_jobs.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                self._feasibility(payload, query)
+            except Exception as e:  # a bug must not stop the planner: report it and keep going
+                log.exception("feasibility map failed")
+                self.events.fault("internal_error", f"feasibility map failed: {type(e).__name__}: {e}")
+                reply_error(query, "internal", f"internal error: {type(e).__name__}: {e}")
+            finally:
+                query.drop()
+                del query
+
+    def _feasibility(self, payload: bytes, query) -> None:
+        """The dry run's verdict for every cell of a slice (feasibility.py), from the arm's pose now."""
+        try:
+            try:
+                request = FeasibilityRequest.decode(payload)
+            except ProtoError as e:
+                raise Refused("bad_request", f"feasibility map refused: {e}") from None
+            state = self._robot.fresh(self.settings.state_timeout_s)
+            if state is None:
+                raise Refused("no_robot_state", f"feasibility map refused: no robot state in the last "
+                                                f"{self.settings.state_timeout_s:g} s (is the robot up?)")
+            _, _, latents = slice_latents(request)
+            reply = self._decode(latents, request.model, request.duration_s, request.request_id,
+                                 "feasibility map", "feasibility map")
+            t0 = time.perf_counter()
+            answer = self.maps.judge(request, reply, state.q_rad)
+        except Refused as r:
+            self.metrics.plans.labels("feasibility", r.code).inc()
+            reply_error(query, r.code, r.message)
+            return
+        try:
+            query.reply(query.key_expr, answer.encode())
+        except Exception as e:
+            log.warning("could not send the feasibility reply: %s", e)
+        self.metrics.plans.labels("feasibility", "cached" if answer.cached else "ok").inc()
+        if not answer.cached:
+            self.metrics.feasibility.observe(time.perf_counter() - t0)
 
     def _execute(self, payload: bytes, encoding: str | None, t_arrival: float) -> None:
         command = None
@@ -236,12 +304,17 @@ class PlannerAdapter:
         return reply.model, plan, list(flags)
 
     def _trajectory(self, command: LatentCommand) -> TrajectoryReply:
-        model = command.model or self.settings.model
+        return self._decode(command.latent[None, :], command.model, command.duration_s, command.command_id,
+                            "latent", f"latent {command.latent.tolist()}")
+
+    def _decode(self, latents, model: str, duration_s: float | None, request_id: str, subject: str,
+                named: str) -> TrajectoryReply:
+        """The model server's trajectories of latents (K, L), in one query; Refused worded for `subject`
+        (`named`: the subject with its value, where the model server refused it)."""
+        model = model or self.settings.model
         key = self.keys.model_trajectory(model)
-        request = TrajectoryRequest(latents=command.latent[None, :], model=model,
-                                    n_waypoints=self.settings.n_waypoints,
-                                    duration_s=command.duration_s or self.settings.duration_s,
-                                    request_id=command.command_id)
+        request = TrajectoryRequest(latents=latents, model=model, n_waypoints=self.settings.n_waypoints,
+                                    duration_s=duration_s or self.settings.duration_s, request_id=request_id)
         t0 = time.perf_counter()
         try:
             replies = list(self.session.get(key, payload=request.encode(), timeout=self.settings.model_timeout_s))
@@ -252,18 +325,17 @@ class PlannerAdapter:
                 try:
                     return TrajectoryReply.decode(r.ok.payload.to_bytes())
                 except ProtoError as e:
-                    raise Refused("model_server_error", f"latent refused: the model server's reply is invalid: "
+                    raise Refused("model_server_error", f"{subject} refused: the model server's reply is invalid: "
                                                         f"{e}") from None
             raw = r.err.payload.to_bytes()
             try:
                 err = ErrorReply.decode(raw)
             except ProtoError:
                 # not the model server's ErrorReply: Zenoh's own error, e.g. b"Timeout" when it does not answer
-                raise Refused("model_server_unavailable", f"latent refused: the model server did not answer on "
+                raise Refused("model_server_unavailable", f"{subject} refused: the model server did not answer on "
                                                           f"{key}: {raw[:200].decode('utf-8', 'replace')}") from None
-            raise Refused(f"model_{err.code}", f"latent {command.latent.tolist()} refused by the model "
-                                               f"server: {err.message}")
-        raise Refused("model_server_unavailable", f"latent refused: no model server answered on {key} within "
+            raise Refused(f"model_{err.code}", f"{named} refused by the model server: {err.message}")
+        raise Refused("model_server_unavailable", f"{subject} refused: no model server answered on {key} within "
                                                   f"{self.settings.model_timeout_s:g} s")
 
 
@@ -275,7 +347,7 @@ def out_of_distribution(command: LatentCommand, reply: TrajectoryReply) -> Refus
     published (limit `ood_prior_mahalanobis`).
     """
     flags = reply.flags[0]
-    if not any(f in flags for f in OUT_OF_DISTRIBUTION_FLAGS):
+    if not ood_flagged(flags):
         return None
     if FLAG_OUTSIDE_PRIOR in flags:
         where = f"the prior N(0, I) of model {reply.model!r}, whose training latents are not published"
@@ -283,7 +355,7 @@ def out_of_distribution(command: LatentCommand, reply: TrajectoryReply) -> Refus
     else:
         where, limit = f"model {reply.model!r}'s training latents", "ood_mahalanobis"
     distance = float(reply.latent_mahalanobis[0])
-    return Refused("latent_out_of_distribution",
+    return Refused(OUT_OF_DISTRIBUTION,
                    f"latent {command.latent.tolist()} refused: {distance:.1f} Mahalanobis units from {where}, "
                    f"beyond the model server's limit {limit} (flags: {', '.join(flags)}); "
                    "set allow_out_of_distribution to execute such latents",

@@ -58,6 +58,14 @@ class PlannerSettings(ServiceSettings):
     allow_out_of_distribution: bool = setting(False, help="execute latents the model server flags as outside "
                                               "the model's latent distribution (its training latents, or the prior "
                                               "N(0, I) where those are not published)")
+    feasibility_workers: int = setting(2, help="worker processes that plan a feasibility map's cells (0: the map's "
+                                       "own thread); started at the first map", min=0, max=64)
+    feasibility_cache: int = setting(32, help="feasibility maps kept for a repeated query (per model, slice, timing "
+                                     "and arm pose)", min=0, max=4096)
+    feasibility_same_pose_rad: float = setting(1e-4, help="a cached feasibility map is served while every joint is "
+                                               "within this of the pose it was planned from (rad)", min=0.0, max=0.01)
+    feasibility_nice: int = setting(10, help="how much lower the map's workers run than the planner's execution "
+                                    "path (Unix nice increment)", min=0, max=19)
     model_timeout_s: float = setting(2.0, help="how long to wait for the model server", min=0.05, max=60.0)
     state_timeout_s: float = setting(0.5, help="robot state older than this is no basis for a plan",
                                      min=0.01, max=60.0)

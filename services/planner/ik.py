@@ -76,8 +76,17 @@ def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_
 
 def limit_terms(kin: Kinematics, config: IKConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per joint: the range the solver keeps (lo + margin, hi - margin; ±inf for unlimited joints), the
-    mid-range, and the gain of the null-space pull toward it, (mid - q) (q - mid)^2 * gain: grows near a limit."""
-    a = kin.limits.arrays()
+    mid-range, and the gain of the null-space pull toward it, (mid - q) (q - mid)^2 * gain: grows near a limit.
+    Computed once per arm and configuration (read-only arrays)."""
+    per_kin = _TERMS.setdefault(kin, {})
+    got = per_kin.get((kin.limits, config))
+    if got is None:
+        got = per_kin[(kin.limits, config)] = _limit_terms(kin.limits, config)
+    return got
+
+
+def _limit_terms(limits, config: IKConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    a = limits.arrays()
     lo, hi = a["position_lo_rad"], a["position_hi_rad"]
     limited = np.isfinite(lo) & np.isfinite(hi)
     lo_m = np.where(limited, lo + config.margin_rad, -np.inf)
@@ -85,10 +94,14 @@ def limit_terms(kin: Kinematics, config: IKConfig) -> tuple[np.ndarray, np.ndarr
     lo0, hi0 = np.where(limited, lo, 0.0), np.where(limited, hi, 1.0)
     mid = (lo0 + hi0) / 2
     pull_gain = np.where(limited, 4.0 * config.centring_gain / (hi0 - lo0) ** 2, 0.0)
-    return lo_m, hi_m, mid, pull_gain
+    out = (lo_m, hi_m, mid, pull_gain)
+    for x in out:
+        x.setflags(write=False)
+    return out
 
 
 _CHAINS: "weakref.WeakKeyDictionary[Kinematics, tuple[np.ndarray, np.ndarray]]" = weakref.WeakKeyDictionary()
+_TERMS: "weakref.WeakKeyDictionary[Kinematics, dict]" = weakref.WeakKeyDictionary()
 _Z_JOINTS = ("JointModelRZ", "JointModelRUBZ")  # revolute about the joint frame's z, bounded or continuous
 
 

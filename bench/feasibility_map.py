@@ -1,0 +1,108 @@
+"""Feasibility map: the planner's verdict over a 41 x 41 slice of the latent box, through the real stack.
+
+    python bench/feasibility_map.py [--n 41] [--model curvvae] [--axes 1 2] [--workers 2]
+
+Starts a private stack (model server, sim robot at the home pose, rt controller, planner; own ports),
+and asks the planner's `planner/feasibility` queryable for the slice over latents `--axes` through the
+model's latent mean, spanning the mean +- 3 standard deviations of its latent Gaussian (the console's
+slider box), every other latent held at the mean. Measured from the client: the first map after the
+planner's start (it starts the worker processes), the same slice planned again once they run (held
+coordinate moved by 1e-9, so nothing is cached), and the cached re-query. Goal (issue 15): the 41 x 41
+map in <= 10 s on 2 cores. Last line JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from curvvae_proto.messages import ErrorReply, FeasibilityReply, FeasibilityRequest, ModelInfo  # noqa: E402
+from services.system.stack import Stack, free_offset  # noqa: E402
+
+GOAL_S = 10.0
+
+
+def ask(session, key: str, request: FeasibilityRequest, timeout_s: float = 600.0) -> tuple[FeasibilityReply, float]:
+    t0 = time.perf_counter()
+    replies = list(session.get(key, payload=request.encode(), timeout=timeout_s))
+    wall = time.perf_counter() - t0
+    if not replies:
+        raise SystemExit(f"no reply on {key}")
+    r = replies[0]
+    if r.ok is None:
+        raw = r.err.payload.to_bytes()
+        try:
+            err = ErrorReply.decode(raw)
+            raise SystemExit(f"the planner refused the map: {err.code}: {err.message}")
+        except ValueError:
+            raise SystemExit(f"no map: {raw[:200]!r}") from None
+    return FeasibilityReply.decode(r.ok.payload.to_bytes()), wall
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=41, help="grid points per axis")
+    ap.add_argument("--model", default="curvvae")
+    ap.add_argument("--axes", type=int, nargs=2, default=(1, 2))
+    ap.add_argument("--workers", type=int, default=2, help="the planner's feasibility_workers")
+    ap.add_argument("--logs", help="keep the services' logs in this folder (default: a temporary one)")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="feasibility-bench-") as tmp:
+        logs = args.logs or tmp
+        st = Stack(port_offset=free_offset(), metrics_base_port=0, log_dir=logs,
+                   args={"planner": ["--feasibility-workers", str(args.workers)]})
+        st.start()
+        try:
+            with st.session("bench_feasibility") as session:
+                st.wait_ready(session, 120)
+                time.sleep(1.0)  # the planner's first robot states
+                info = ModelInfo.decode(list(session.get(st.keys.model_info(args.model), timeout=10))[0]
+                                        .ok.payload.to_bytes()).info
+                stats = info.get("latent_stats") or {}
+                dim = int(info["latent_dim"])
+                mean = np.asarray(stats.get("mean") or np.zeros(dim))
+                std = np.asarray(stats.get("std") or np.ones(dim))
+                ax = list(args.axes)
+                lo, hi = mean[ax] - 3 * std[ax], mean[ax] + 3 * std[ax]
+                key = st.keys.planner_feasibility
+
+                def request(latent):
+                    return FeasibilityRequest(latent=latent, axes=ax, lo=lo, hi=hi, n=args.n, model=args.model)
+
+                cold, cold_wall = ask(session, key, request(mean))
+                other = mean.copy()
+                held = next(i for i in range(dim) if i not in ax)
+                other[held] += 1e-9
+                warm, warm_wall = ask(session, key, request(other))
+                again, again_wall = ask(session, key, request(other))
+        finally:
+            st.stop()
+    counts = {c: int((np.asarray(warm.verdict) == i).sum()) for i, c in enumerate(warm.verdict_codes)}
+    counts = {c: k for c, k in counts.items() if k}
+    same = cold.verdict == warm.verdict
+    print(f"feasibility map {args.n} x {args.n}, model {args.model}, axes {ax}, box mean +- 3 std, home pose, "
+          f"{args.workers} worker processes, {os.cpu_count()} cores")
+    print(f"  first map after start (starts the workers): {cold_wall:.2f} s")
+    print(f"  map (workers running, not cached):          {warm_wall:.2f} s (planner: {warm.elapsed_s:.2f} s)  "
+          f"goal <= {GOAL_S:g} s: {'met' if warm_wall <= GOAL_S else 'MISSED'}")
+    print(f"  cached re-query:                            {again_wall * 1e3:.0f} ms (cached={again.cached})")
+    print(f"  verdicts: {counts}; the two maps agree: {same}")
+    print(json.dumps({"n": args.n, "model": args.model, "axes": ax, "workers": args.workers,
+                      "first_s": round(cold_wall, 3), "map_s": round(warm_wall, 3),
+                      "planner_s": round(warm.elapsed_s, 3), "cached_s": round(again_wall, 4),
+                      "cached": again.cached, "goal_s": GOAL_S, "met": warm_wall <= GOAL_S, "verdicts": counts,
+                      "maps_agree": same}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
