@@ -44,6 +44,8 @@ from .installed import ROLES
 ARM_KEYS = {
     KEYS.fork_latent: ("operator", "planner", ("curvvae_planner_plans_total", {"source": "latent"})),
     KEYS.controller_trajectory: ("planner", "rt_controller", ("curvvae_rt_controller_trajectories_total", {})),
+    KEYS.controller_hold: ("operator", "rt_controller",
+                           ("curvvae_rt_controller_bad_messages_total", {"input": "hold", "reason": "malformed"})),
     KEYS.robot_effort: ("rt_controller", "sim_robot",
                         ("curvvae_sim_robot_bad_messages_total", {"key": KEYS.robot_effort})),
     KEYS.robot_state: ("sim_robot", "planner", ("curvvae_planner_bad_messages_total", {"key": KEYS.robot_state})),
