@@ -63,14 +63,14 @@ def main() -> int:
         st.start()
         try:
             with st.session("bench_feasibility") as session:
-                st.wait_ready(session, 120)
+                st.wait_ready(session, 300)
                 time.sleep(1.0)  # the planner's first robot states
                 info = ModelInfo.decode(list(session.get(st.keys.model_info(args.model), timeout=10))[0]
                                         .ok.payload.to_bytes()).info
-                stats = info.get("latent_stats") or {}
-                dim = int(info["latent_dim"])
-                mean = np.asarray(stats.get("mean") or np.zeros(dim))
-                std = np.asarray(stats.get("std") or np.ones(dim))
+                stats = info["latent_stats"]  # the training latents', or the prior N(0, I)
+                mean = np.asarray(stats["mean"], dtype=np.float64)
+                std = np.asarray(stats["std"], dtype=np.float64)
+                dim = len(mean)
                 ax = list(args.axes)
                 lo, hi = mean[ax] - 3 * std[ax], mean[ax] + 3 * std[ax]
                 key = st.keys.planner_feasibility

@@ -70,6 +70,7 @@ def slice_latents(request: FeasibilityRequest) -> tuple[np.ndarray, np.ndarray, 
 # --- the worker processes --------------------------------------------------------------------------------
 
 _PLANNER: Planner | None = None
+_ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def _start_worker(mount: ForkMount, limits: JointLimits, config: PlannerConfig, nice: int) -> None:
@@ -105,6 +106,7 @@ class FeasibilityMap:
         self._cache: collections.OrderedDict[bytes, list[_Entry]] = collections.OrderedDict()
         self._lock = threading.Lock()
         self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self._warm: list[concurrent.futures.Future] = []
         self.hits = self.misses = 0
 
     def close(self) -> None:
@@ -115,9 +117,8 @@ class FeasibilityMap:
 
     def start(self) -> None:
         """Start the worker processes now (else the first map does) and wait until each has its planner."""
-        pool = self._workers()
-        if pool is not None:
-            for f in [pool.submit(_ready) for _ in range(self.workers)]:
+        if self._workers() is not None:
+            for f in self._warm:
                 f.result()
 
     def _workers(self) -> concurrent.futures.ProcessPoolExecutor | None:
@@ -125,11 +126,24 @@ class FeasibilityMap:
             return None
         with self._lock:
             if self._pool is None:
-                # spawn, not fork: this process runs Zenoh's threads
-                self._pool = concurrent.futures.ProcessPoolExecutor(
-                    max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
-                    initializer=_start_worker,
-                    initargs=(self.planner.kin.mount, self.planner.kin.limits, self.planner.config, self.nice))
+                # spawn, not fork: this process runs Zenoh's threads. One BLAS thread per worker: the workers
+                # are the parallelism (a second thread each only contends for the same cores). The processes
+                # start at the first submit, which happens here, with that environment.
+                saved = {k: os.environ.get(k) for k in _ONE_THREAD}
+                os.environ.update(_ONE_THREAD)
+                try:
+                    pool = concurrent.futures.ProcessPoolExecutor(
+                        max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
+                        initializer=_start_worker,
+                        initargs=(self.planner.kin.mount, self.planner.kin.limits, self.planner.config, self.nice))
+                    self._warm = [pool.submit(_ready) for _ in range(self.workers)]
+                finally:
+                    for k, v in saved.items():
+                        if v is None:
+                            os.environ.pop(k, None)
+                        else:
+                            os.environ[k] = v
+                self._pool = pool
             return self._pool
 
     # --- the map -------------------------------------------------------------------------------------
