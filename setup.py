@@ -48,9 +48,11 @@ ext_modules = [
     # numpy oracle (tests/services/rt_controller/oracle.py) to the last bit
     _module("services.rt_controller._tick", "services/rt_controller/_tick.c",
             ["-O2", "-ffp-contract=off", "-fno-math-errno"], ("m",)),
-    # the planner's inverse kinematics (services/planner/ik.py): the damped least squares iteration, held to its
-    # numpy statement with Pinocchio's kinematics (tests/services/planner/ik_oracle.py) to rounding
-    _module("services.planner._ik", "services/planner/_ik.c", ["-O2", "-fno-math-errno"], ("m",)),
+    # the planner's inverse kinematics (services/planner/ik.py: held to its numpy statement with Pinocchio's
+    # kinematics, tests/services/planner/ik_oracle.py, to rounding) and the time law's sweeps (timing.py: no FMA
+    # contraction, so they compute what their Python statement computes to the last bit)
+    _module("services.planner._native", "services/planner/_native.c", ["-O2", "-ffp-contract=off", "-fno-math-errno"],
+            ("m",)),
     # the training and decoding kernels, baseline build (fused.py)
     _module("curvvae.models._fused_vae", _FUSED_C, _FUSED, ("m", "pthread")),
 ]

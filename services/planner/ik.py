@@ -11,7 +11,7 @@ for the next waypoint without disturbing the tip.
 The residual of every waypoint is returned; judging it (≤ 1 mm, ≤ 1°) is
 the caller's job, so a failure can name its waypoint.
 
-The iteration runs in C (_ik.c, one implementation: the chain's forward kinematics and tip Jacobian
+The iteration runs in C (_native.c, one implementation: the chain's forward kinematics and tip Jacobian
 in base axes, as Pinocchio's LOCAL_WORLD_ALIGNED one, log3, a 6x6 Cholesky solve); its numpy statement
 with Pinocchio's kinematics is the test oracle (tests/services/planner/ik_oracle.py), and the two agree
 to rounding. A numpy iteration costs ~100-200 µs, the C one ~1 µs: a plan's hundreds of them were most
@@ -29,7 +29,7 @@ from curvvae.native import require
 from curvvae.robot.gen3 import N_JOINTS
 from curvvae.robot.kinematics import Kinematics
 
-_ik = require("services.planner._ik", "the planner's inverse kinematics")
+_native = require("services.planner._native", "the planner's inverse kinematics")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +67,7 @@ def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_
     q_start = np.ascontiguousarray(q_start, dtype=np.float64).reshape(N_JOINTS)
     out = IKResult(np.zeros((n, N_JOINTS)), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64))
     gp, gr = (-1.0, -1.0) if give_up is None else (float(give_up[0]), float(give_up[1]))
-    _ik.solve_path(placement, tip, positions, rotations, q_start, lo_m, hi_m, mid, pull_gain,
+    _native.solve_path(placement, tip, positions, rotations, q_start, lo_m, hi_m, mid, pull_gain,
                    float(config.damping), int(config.max_iterations), float(config.max_step_rad),
                    float(config.stop_position_m), float(config.stop_rotation_rad), gp, gr,
                    out.q_rad, out.position_error_m, out.rotation_error_rad, out.iterations)

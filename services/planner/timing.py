@@ -49,6 +49,10 @@ import time
 
 import numpy as np
 
+from curvvae.native import require
+
+_native = require("services.planner._native", "the planner's time law")
+
 
 class TimingError(ValueError):
     pass
@@ -153,13 +157,26 @@ class JointPath:
 
 
 @dataclasses.dataclass
+class _Lines:
+    """Each stage's lines y = a_j x + b_j, stage after stage: stage k's are [ends[k-1], ends[k]) of a and b."""
+
+    a: np.ndarray  # (m,) float64
+    b: np.ndarray  # (m,) float64
+    ends: np.ndarray  # (G - 1,) int64
+
+    def stage(self, k: int) -> list[tuple[float, float]]:
+        lo = int(self.ends[k - 1]) if k else 0
+        return list(zip(self.a[lo:self.ends[k]].tolist(), self.b[lo:self.ends[k]].tolist()))
+
+
+@dataclasses.dataclass
 class _Stages:
     """The profile's constraints on a grid: the limit curve and each stage's affine reach (lists, for the sweeps)."""
 
     grid: np.ndarray  # (G,) path positions
     x_limit: np.ndarray  # (G,) the largest squared path speed the joint limits allow at each point
-    back: list[list[tuple[float, float]]]  # per stage, (a_j, b_j): x_k <= min_j (K_{k+1} a_j + b_j)
-    forward: list[list[tuple[float, float]]]  # per stage, (a_j, b_j): x_{k+1} <= min_j (x_k a_j + b_j)
+    back: _Lines  # per stage, (a_j, b_j): x_k <= min_j (K_{k+1} a_j + b_j)
+    forward: _Lines  # per stage, (a_j, b_j): x_{k+1} <= min_j (x_k a_j + b_j)
 
 
 def _stages(path: JointPath, grid: np.ndarray, v_lim: np.ndarray, a_lim: np.ndarray, j_lim: float) -> _Stages:
@@ -201,7 +218,7 @@ def _stages(path: JointPath, grid: np.ndarray, v_lim: np.ndarray, a_lim: np.ndar
                    _envelopes(np.where(m, c, 0.0), np.where(m, D2 * g[:-1], np.inf)))
 
 
-def _envelopes(a: np.ndarray, b: np.ndarray) -> list[list[tuple[float, float]]]:
+def _envelopes(a: np.ndarray, b: np.ndarray) -> _Lines:
     """Per stage, the lines y = a_j x + b_j (x >= 0) that can be the lowest there: none lies below one of them
     in both slope and intercept (which puts it below everywhere on x >= 0)."""
     below = (a[:, :, None] <= a[:, None, :]) & (b[:, :, None] <= b[:, None, :])  # [k, i, j]: i under j
@@ -210,35 +227,23 @@ def _envelopes(a: np.ndarray, b: np.ndarray) -> list[list[tuple[float, float]]]:
     first = np.arange(n)[:, None] < np.arange(n)[None, :]  # of two equal lines the first is kept
     dominated = (below & (strictly | first[None])).any(axis=1) & np.isfinite(b)
     rows, cols = np.nonzero(np.isfinite(b) & ~dominated)
-    pairs = list(zip(a[rows, cols].tolist(), b[rows, cols].tolist()))
-    ends = np.searchsorted(rows, np.arange(1, len(a) + 1)).tolist()
-    return [pairs[i:j] for i, j in zip([0] + ends[:-1], ends)]
+    ends = np.searchsorted(rows, np.arange(1, len(a) + 1)).astype(np.int64)
+    return _Lines(np.ascontiguousarray(a[rows, cols], dtype=np.float64),
+                  np.ascontiguousarray(b[rows, cols], dtype=np.float64), ends)
 
 
 def _sweep(st: _Stages, x_max: np.ndarray) -> np.ndarray:
-    """The largest squared path speeds (G,), rest to rest, under x_max and the stages' accelerations."""
-    xm = x_max.tolist()
-    n = len(xm)
-    K = [0.0] * n  # the largest x at each stage from which the end, at rest, is still reachable
-    k_next = 0.0
-    for k in range(n - 2, -1, -1):
-        best = xm[k]
-        for a, b in st.back[k]:
-            v = k_next * a + b
-            if v < best:
-                best = v
-        K[k] = k_next = best
-    x = [0.0] * n
-    xk = 0.0
-    for k in range(n - 1):
-        best = K[k + 1]
-        for a, b in st.forward[k]:
-            v = xk * a + b
-            if v < best:
-                best = v
-        x[k + 1] = xk = best if best > 0.0 else 0.0
-    x[-1] = 0.0
-    return np.asarray(x)
+    """The largest squared path speeds (G,), rest to rest, under x_max and the stages' accelerations.
+
+    Backward, K_k = min(x_max_k, min_j K_{k+1} a_j + b_j) over stage k's back lines (K at the end is 0):
+    the largest x from which the end, at rest, is still reachable. Forward from rest, x_{k+1} =
+    max(0, min(K_{k+1}, min_j x_k a_j + b_j)) over its forward lines. In C (_native.c, `sweep`): the same
+    operations in the same order; its Python statement is the test oracle (test_timing.py).
+    """
+    x = np.empty(len(x_max))
+    _native.sweep(np.ascontiguousarray(x_max, dtype=np.float64), st.back.a, st.back.b, st.back.ends,
+                  st.forward.a, st.forward.b, st.forward.ends, x)
+    return x
 
 
 def _erode(s: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The numpy statement of the planner's IK (services/planner/ik.py, run in C by _ik.c): the test oracle.
+"""The numpy statement of the planner's IK (services/planner/ik.py, run in C by _native.c): the test oracle.
 
 Pinocchio's kinematics (Kinematics.tip_jacobian) and numpy's solve, step for step the algorithm of
 ik.py's docstring; test_ik.py holds the C solver to it.

@@ -75,5 +75,5 @@ def test_bad_buffers_are_refused_naming_them(kin):
     placement, tip = ik.chain(kin)
     z = np.zeros(7)
     with pytest.raises(ValueError, match="q_start has 48 bytes, expected 56"):
-        ik._ik.solve_path(placement, tip, np.zeros(3), np.eye(3), np.zeros(6), z, z, z, z, 1e-3, 10, 0.2, 1e-5,
+        ik._native.solve_path(placement, tip, np.zeros(3), np.eye(3), np.zeros(6), z, z, z, z, 1e-3, 10, 0.2, 1e-5,
                           1e-4, -1.0, -1.0, np.zeros(7), np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.int64))

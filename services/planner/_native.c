@@ -1,4 +1,6 @@
-/* The planner's inverse kinematics (services/planner/ik.py): damped least squares on the fork tip of a
+/* The planner's native parts: its inverse kinematics (solve_path) and the time law's two sweeps (sweep).
+ *
+ * solve_path (services/planner/ik.py): damped least squares on the fork tip of a
  * serial chain of revolute joints about their local z axes (the Gen3's seven), warm-started waypoint by
  * waypoint.
  *
@@ -8,6 +10,10 @@
  * solved by Cholesky, the step limit, the joints pinned at their margins, the null-space pull to mid-range
  * and the give-up rule. Python hands it the chain (Kinematics.chain()) and the precomputed per-joint limits;
  * the buffers are float64, C order, checked by ik.py.
+ *
+ * sweep (services/planner/timing.py, _sweep): the backward and forward passes of the time-optimal path
+ * parameterisation over the stages' lines, the same multiplications, additions and comparisons in the same
+ * order as the Python statement it replaced (no FMA contraction: -std=c11), so the same doubles come out.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -129,7 +135,7 @@ static void solve6(double *A, const double *b, double *x) {
 
 static int check(Py_buffer *b, Py_ssize_t n, const char *what) {
     if (b->len != n * (Py_ssize_t)sizeof(double)) {
-        PyErr_Format(PyExc_ValueError, "_ik.solve_path: %s has %zd bytes, expected %zd", what, b->len,
+        PyErr_Format(PyExc_ValueError, "_native: %s has %zd bytes, expected %zd", what, b->len,
                      n * (Py_ssize_t)sizeof(double));
         return 0;
     }
@@ -156,7 +162,7 @@ static PyObject *py_solve_path(PyObject *self, PyObject *args) {
           check(&b[9], NJ * n, "out_q") && check(&b[10], n, "out_ep") && check(&b[11], n, "out_er")))
         goto done;
     if (b[12].len != n * (Py_ssize_t)sizeof(int64_t)) {
-        PyErr_SetString(PyExc_ValueError, "_ik.solve_path: out_it must hold n int64");
+        PyErr_SetString(PyExc_ValueError, "_native.solve_path: out_it must hold n int64");
         goto done;
     }
     {
@@ -246,11 +252,67 @@ done:
     return result;
 }
 
+/* the largest x over lines (a_j, b_j) of one stage: min(best, x_in * a_j + b_j) */
+static double lowest(double best, double x_in, const double *a, const double *b, int64_t from, int64_t to) {
+    for (int64_t j = from; j < to; j++) {
+        double v = x_in * a[j] + b[j];
+        if (v < best) best = v;
+    }
+    return best;
+}
+
+/* sweep(x_max, back_a, back_b, back_ends, fwd_a, fwd_b, fwd_ends, out_x) -> None; stage k's lines are
+ * [ends[k-1], ends[k]) of its a and b (ends: G - 1 int64) */
+static PyObject *py_sweep(PyObject *self, PyObject *args) {
+    Py_buffer b[8];
+    memset(b, 0, sizeof b);
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &b[6], &b[7]))
+        return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t n = b[0].len / (Py_ssize_t)sizeof(double);
+    if (!(n >= 2 && check(&b[7], n, "out_x") && b[3].len == (n - 1) * (Py_ssize_t)sizeof(int64_t) &&
+          b[6].len == (n - 1) * (Py_ssize_t)sizeof(int64_t) && b[1].len == b[2].len && b[4].len == b[5].len)) {
+        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "_native.sweep: inconsistent stage buffers");
+        goto done;
+    }
+    {
+        const double *xm = b[0].buf, *ba = b[1].buf, *bb = b[2].buf, *fa = b[4].buf, *fb = b[5].buf;
+        const int64_t *be = b[3].buf, *fe = b[6].buf;
+        Py_ssize_t nb = b[1].len / (Py_ssize_t)sizeof(double), nf = b[4].len / (Py_ssize_t)sizeof(double);
+        for (Py_ssize_t k = 0; k < n - 1; k++) {
+            int64_t lo_b = k ? be[k - 1] : 0, lo_f = k ? fe[k - 1] : 0;
+            if (lo_b > be[k] || be[k] > nb || lo_f > fe[k] || fe[k] > nf) {
+                PyErr_SetString(PyExc_ValueError, "_native.sweep: stage ends out of order or range");
+                goto done;
+            }
+        }
+        double *x = b[7].buf; /* K first (the backward pass), then x over it */
+        double k_next = 0.0;
+        x[n - 1] = 0.0;
+        for (Py_ssize_t k = n - 2; k >= 0; k--)
+            x[k] = k_next = lowest(xm[k], k_next, ba, bb, k ? be[k - 1] : 0, be[k]);
+        double xk = 0.0;
+        x[0] = 0.0;
+        for (Py_ssize_t k = 0; k < n - 1; k++) {
+            double best = lowest(x[k + 1], xk, fa, fb, k ? fe[k - 1] : 0, fe[k]);
+            x[k + 1] = xk = best > 0.0 ? best : 0.0;
+        }
+        x[n - 1] = 0.0;
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    for (int i = 0; i < 8; i++)
+        if (b[i].obj != NULL) PyBuffer_Release(&b[i]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"solve_path", py_solve_path, METH_VARARGS, "Damped least squares IK along a path of tip poses (ik.py)."},
+    {"sweep", py_sweep, METH_VARARGS, "The time law's backward and forward sweeps (timing.py)."},
     {NULL, NULL, 0, NULL},
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ik", NULL, -1, methods};
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_native", NULL, -1, methods};
 
-PyMODINIT_FUNC PyInit__ik(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__native(void) { return PyModule_Create(&module); }
