@@ -72,7 +72,7 @@ class TrajectoryReply(Message):
     t_s: np.ndarray = wire(Floats(("n",), wire="bin", lo=0.0, increasing=True))  # (n,)
     poses: np.ndarray = wire(Floats(("K", "n", "D"), wire="bin"))  # (K, n, D), units per pose_names
     pose_names: tuple[str, ...] = wire(ListOf(LABEL, length="D", as_tuple=True))
-    flags: list[list[str]] = wire(ListOf(ListOf(LABEL, max_items=64), length="K"))  # per trajectory
+    flags: list[list[str]] = wire(ListOf(ListOf(LABEL, max_items=64), length="K", max_items=10000))  # per trajectory (K as many as latents)
     latent_mahalanobis: np.ndarray = wire(Floats(("K",), wire="bin", lo=0.0))  # (K,), to the model's latent stats
     request_id: str = wire(ID, "")
 

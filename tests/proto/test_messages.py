@@ -431,3 +431,14 @@ def test_what_trusted_sends_is_still_checked_by_the_receiver():
     bad = ErrorReply.trusted(code="not a code!", message="m")  # the producer broke its promise
     with pytest.raises(ProtoError, match="ErrorReply.code"):
         ErrorReply.decode(bad.encode())
+
+
+def test_a_trajectory_reply_holds_as_many_trajectories_as_a_request_may_ask_for():
+    """K up to TrajectoryRequest's 10000 (a feasibility map's 41 x 41 = 1681 latents in one batch)."""
+    k = 1681
+    from curvvae_proto.messages import TrajectoryReply
+
+    reply = TrajectoryReply(model="curvvae", t_s=[0.0, 1.0], poses=np.zeros((k, 2, 3)), pose_names=("x_m", "y_m", "z_m"),
+                            flags=[[] for _ in range(k)], latent_mahalanobis=np.ones(k))
+    back = TrajectoryReply.decode(reply.encode())
+    assert len(back.flags) == k and back.poses.shape == (k, 2, 3)
