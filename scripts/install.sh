@@ -70,8 +70,9 @@ if [ -n "$ROOT" ]; then
     SYSTEMCTL=0
 fi
 D_PREFIX=$ROOT$PREFIX D_SYSCONF=$ROOT$SYSCONFDIR D_UNITDIR=$ROOT$UNITDIR
-SERVICES=(router model_server sim_robot rt_controller planner)   # settings sections / roles
+SERVICES=(router model_server sim_robot rt_controller planner console)   # settings sections
 unit_of() { echo "curvvae-${1//_/-}"; }                           # model_server -> curvvae-model-server
+role_of() { if [ "$1" = console ]; then echo operator; else echo "$1"; fi; }  # its Zenoh identity
 note() { echo "install.sh: $*"; }
 
 # Paths inside shipped files are the defaults; write the chosen ones.
@@ -95,7 +96,8 @@ keep_or_new() {  # keep_or_new SRC DEST [MODE]
 }
 
 # --- 1. the environment -------------------------------------------------------------------
-SCRIPTS=(curvvae curvvae-router curvvae-model-server curvvae-sim-robot curvvae-rt-controller curvvae-planner)
+SCRIPTS=(curvvae curvvae-router curvvae-model-server curvvae-sim-robot curvvae-rt-controller curvvae-planner
+         curvvae-console)
 mkdir -p "$D_PREFIX/bin"
 if [ -n "$VENV_FROM" ]; then
     VENV_FROM=$(cd "$VENV_FROM" && pwd)
@@ -149,7 +151,7 @@ for svc in "${SERVICES[@]}"; do  # the mutual TLS drop-ins, or none
     dropin="$D_UNITDIR/$(unit_of "$svc").service.d/50-zenoh-mtls.conf"
     if [ "$AUTH" = mtls ]; then
         mkdir -p "$(dirname "$dropin")"
-        tls="$SYSCONFDIR/zenoh/tls"
+        tls="$SYSCONFDIR/zenoh/tls" role=$(role_of "$svc")
         if [ "$svc" = router ]; then
             secret="CURVVAE_ZENOH_AUTH_DICTIONARY_FILE=" endpoint="CURVVAE_ZENOH_LISTEN=tls/localhost:7447"
         else
@@ -157,13 +159,13 @@ for svc in "${SERVICES[@]}"; do  # the mutual TLS drop-ins, or none
         fi
         cat > "$dropin" <<EOF
 # Written by scripts/install.sh --zenoh-auth mtls: this unit proves who it is with its
-# certificate (CN=$svc, signed by the site's CA) instead of a password. The private key
+# certificate (CN=$role, signed by the site's CA) instead of a password. The private key
 # reaches it as a credential; /etc/curvvae/curvvae.env may still name another endpoint.
 [Service]
 LoadCredential=
-LoadCredential=zenoh-tls-key:$tls/$svc.key
+LoadCredential=zenoh-tls-key:$tls/$role.key
 Environment=$secret
-Environment=CURVVAE_ZENOH_TLS_ROOT_CA=$tls/ca.pem CURVVAE_ZENOH_TLS_CERT=$tls/$svc.pem
+Environment=CURVVAE_ZENOH_TLS_ROOT_CA=$tls/ca.pem CURVVAE_ZENOH_TLS_CERT=$tls/$role.pem
 Environment=CURVVAE_ZENOH_TLS_KEY=%d/zenoh-tls-key CURVVAE_ZENOH_TLS_MTLS=true
 Environment=$endpoint
 EOF
@@ -190,7 +192,7 @@ if [ "$AUTH" = usrpwd ]; then
     fi
 else
     missing=()
-    for f in ca.pem $(for s in "${SERVICES[@]}"; do echo "$s.pem $s.key"; done); do
+    for f in ca.pem $(for s in "${SERVICES[@]}"; do r=$(role_of "$s"); echo "$r.pem $r.key"; done | sort -u); do
         [ -e "$D_SYSCONF/zenoh/tls/$f" ] || missing+=("$f")
     done
     if [ ${#missing[@]} -gt 0 ]; then

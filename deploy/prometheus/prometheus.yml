@@ -37,3 +37,7 @@ scrape_configs:
     static_configs:
       - targets: ["127.0.0.1:9464"]
         labels: {service: planner, host: rt-pc}
+  - job_name: curvvae-console
+    static_configs:
+      - targets: ["127.0.0.1:9465"]
+        labels: {service: console, host: rt-pc}

@@ -28,7 +28,7 @@ from tests.services.runtime.helpers import REPO, free_port
 
 from .unitrun import RunningUnit, load_unit
 
-SERVICES = ("router", "model_server", "sim_robot", "rt_controller", "planner")
+SERVICES = ("router", "model_server", "sim_robot", "rt_controller", "planner", "console")
 ROLES = ("model_server", "planner", "rt_controller", "sim_robot", "operator", "observer")
 INSTALL = REPO / "scripts" / "install.sh"
 
@@ -73,14 +73,15 @@ def run_install(*args: str) -> str:
 class Ports:
     zenoh: int
     metrics: dict[str, int]
+    console_http: int = 0
 
     @classmethod
     def free(cls) -> Ports:
-        return cls(free_port(), {s: free_port() for s in SERVICES})
+        return cls(free_port(), {s: free_port() for s in SERVICES}, free_port())
 
 
 class Deployment:
-    """The five installed units, running; `env` adds per-service CURVVAE_* overrides.
+    """The six installed units, running; `env` adds per-service CURVVAE_* overrides.
 
     `router_listen` (extra router endpoints) and `connect` (a service's router endpoint
     instead of the loopback one) may contain `{port}`, the router's port.
@@ -106,6 +107,7 @@ class Deployment:
             files[s] = {"CURVVAE_METRICS_PORT": str(self.ports.metrics[s])}
             if connect and s in connect:
                 files[s]["CURVVAE_ZENOH_CONNECT"] = connect[s].format(port=self.ports.zenoh)
+        files["console"]["CURVVAE_HTTP_PORT"] = str(self.ports.console_http or free_port())
         for s, extra in (env or {}).items():
             files.setdefault(s, {}).update(extra)
         for name, values in files.items():

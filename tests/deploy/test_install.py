@@ -62,7 +62,7 @@ def test_install_puts_units_settings_and_one_password_per_role_in_place(installa
         assert f"CURVVAE_CONFIG={toml}" in unit.values("Service", "Environment")
         # the shipped settings load as each service's own settings, with the ports Prometheus scrapes
         settings = load_settings(settings_class(service), ["--config", str(toml)], env={})
-        expected = {"router": 9460, **metrics_ports(9460)}[service]
+        expected = {"router": 9460, **metrics_ports(9460, SERVICES)}[service]
         assert settings.metrics_port == expected and not settings.zenoh.embedded_mesh
         if service == "router":
             assert settings.zenoh.mode == "router" and settings.zenoh.listen == ("tcp/127.0.0.1:7447",)
@@ -152,9 +152,10 @@ def test_the_mtls_install_gives_every_unit_its_certificate_instead_of_a_password
     tls = inst.sysconfdir / "zenoh" / "tls"
     for service in SERVICES:
         unit = load_unit(inst.unitdir, unit_name(service))
-        assert unit.values("Service", "LoadCredential") == [f"zenoh-tls-key:{tls}/{service}.key"]
+        role = "operator" if service == "console" else service  # the console acts as the operator
+        assert unit.values("Service", "LoadCredential") == [f"zenoh-tls-key:{tls}/{role}.key"]
         env = dict(a.split("=", 1) for line in unit.values("Service", "Environment") for a in line.split())
-        assert env["CURVVAE_ZENOH_TLS_CERT"] == f"{tls}/{service}.pem" and env["CURVVAE_ZENOH_TLS_MTLS"] == "true"
+        assert env["CURVVAE_ZENOH_TLS_CERT"] == f"{tls}/{role}.pem" and env["CURVVAE_ZENOH_TLS_MTLS"] == "true"
         assert env["CURVVAE_ZENOH_TLS_KEY"] == "%d/zenoh-tls-key"
         assert env.get("CURVVAE_ZENOH_CREDENTIALS_FILE", "") == env.get("CURVVAE_ZENOH_AUTH_DICTIONARY_FILE", "") == ""
     if shutil.which("systemd-analyze"):  # the drop-ins are valid systemd too

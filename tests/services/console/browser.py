@@ -52,6 +52,8 @@ class Browser:
             remote_server_addr=self.service.service_url, timeout=COMMAND_TIMEOUT_S))
         try:
             self.driver = webdriver.Remote(command_executor=executor, options=options)
+            # the page's first 3-D plot (WebGL on the CPU) may hold its main thread for seconds on a loaded host
+            self.driver.set_script_timeout(COMMAND_TIMEOUT_S)
         except Exception:
             self.service.stop()
             shutil.rmtree(self.profile, ignore_errors=True)

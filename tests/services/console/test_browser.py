@@ -88,7 +88,7 @@ def test_the_feasibility_map_is_drawn_and_cached(page, console_stack):
              "the feasibility map")
     assert b.stats()["maps"] > maps, b.stats()["lastError"]
     status = _text(b, "map-status")
-    assert "planned in" in status and "planned " in status, status
+    assert "21×21 planned in" in status and "planned " in status, status
     kinds = b.driver.execute_script("return document.getElementById('plotmap').data.map(t => t.type)")
     assert kinds == ["heatmap", "contour", "scatter"]
     _shot(b, "3-map")
