@@ -47,7 +47,7 @@ class ConsoleSettings(ServiceSettings):
                                 "none (the planner's)", min=0.1, max=600.0)
     query_timeout_s: float = setting(2.0, help="how long a preview waits for the model server and the planner",
                                      min=0.05, max=60.0)
-    feasibility_timeout_s: float = setting(60.0, help="how long a feasibility map waits for the planner",
+    feasibility_timeout_s: float = setting(120.0, help="how long a feasibility map waits for the planner",
                                            min=1.0, max=600.0)
     feasibility_n: int = setting(41, help="grid points per axis of a feasibility map", min=2, max=81)
     watch_rate_hz: float = setting(25.0, help="controller state pushed to each page, at most this often",

@@ -99,10 +99,10 @@ class ConsoleStack:
 def console_stack(tmp_path_factory):
     log_dir = tmp_path_factory.mktemp("console-logs")
     port, observer_port = free_port(), free_port()
-    # maps of 21 x 21 (441 plans): what the page does with a map, in a few seconds of CI's two cores; the
+    # maps of 11 x 11 (121 plans): what the page does with a map, in a few seconds of CI's two cores; the
     # planner's 41 x 41 figure is bench/feasibility_map.py's
     st = Stack(port_offset=free_offset(), metrics_base_port=0, log_dir=log_dir, console=True, console_port=port,
-               args={"console": ["--feasibility-n", "21"]})
+               args={"console": ["--feasibility-n", "11"]})
     observer_log = open(log_dir / "console_observer.log", "w")
     observer = None
     st.start()

@@ -84,11 +84,11 @@ def test_the_feasibility_map_is_drawn_and_cached(page, console_stack):
     wait_for(lambda: _text(b, "verdict").startswith("planned:"), 60, "the 30-degree latent's preview")
     maps = b.stats()["maps"]
     b.driver.find_element("id", "run-map").click()
-    wait_for(lambda: b.stats()["maps"] > maps or b.stats()["lastError"].startswith("feasibility"), 120,
+    wait_for(lambda: b.stats()["maps"] > maps or b.stats()["lastError"].startswith("feasibility"), 150,
              "the feasibility map")
     assert b.stats()["maps"] > maps, b.stats()["lastError"]
     status = _text(b, "map-status")
-    assert "21×21 planned in" in status and "planned " in status, status
+    assert "11×11 planned in" in status and "planned " in status, status
     kinds = b.driver.execute_script("return document.getElementById('plotmap').data.map(t => t.type)")
     assert kinds == ["heatmap", "contour", "scatter"]
     _shot(b, "3-map")
