@@ -79,12 +79,13 @@ def main(argv=None) -> int:
             slider.send_keys(key)
             time.sleep(args.gap_ms / 1e3)
         _wait(lambda: not d.execute_script("return S.inflight || !!S.pending"), 30, "the warm-up previews")
-        d.execute_script("window.consoleStats.previewMs = []")
+        d.execute_script("window.consoleStats.previewMs = []; window.consoleStats.serverMs = []")
         for i in range(args.moves):
             slider.send_keys(Keys.PAGE_UP if (i // 4) % 2 == 0 else Keys.PAGE_DOWN)
             time.sleep(args.gap_ms / 1e3)
         _wait(lambda: not d.execute_script("return S.inflight || !!S.pending"), 30, "the last preview")
         ms = np.asarray(browser.stats()["previewMs"], dtype=np.float64)
+        server = np.asarray(browser.stats()["serverMs"], dtype=np.float64)
         rates = []
         for _ in range(5):
             time.sleep(0.5)
@@ -107,9 +108,13 @@ def main(argv=None) -> int:
     print(f"console preview, slider input -> plots updated in the browser ({len(ms)} previews of {args.moves} moves, "
           f"{os.cpu_count()} CPUs): p50 {p50:.1f} ms, p99 {p99:.1f} ms, max {ms.max():.1f} ms; goal p50 <= "
           f"{GOAL_MS:.0f} ms: {'met' if met else 'NOT met'}")
+    s50, s99 = np.percentile(server, (50, 99))
+    print(f"  of which the console's answer (model server + the planner's dry run, in parallel): p50 {s50:.1f} ms, "
+          f"p99 {s99:.1f} ms; the rest is the request and the two plots in the browser")
     print(f"watch: {min(rates)}-{max(rates)} controller-state updates/s in the page (goal >= 10)")
     print(json.dumps({"benchmark": "console_preview", "previews": int(len(ms)), "moves": args.moves,
                       "p50_ms": round(float(p50), 2), "p99_ms": round(float(p99), 2), "max_ms": round(float(ms.max()), 2),
+                      "server_p50_ms": round(float(s50), 2), "server_p99_ms": round(float(s99), 2),
                       "goal_p50_ms": GOAL_MS, "met": met, "updates_per_s_min": min(rates),
                       "updates_per_s_max": max(rates)}))
     return 0 if met else 1

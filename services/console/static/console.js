@@ -11,7 +11,7 @@ const S = {
   map: null,
 };
 // what the browser tests and bench/console_preview.py read
-window.consoleStats = { previewMs: [], previews: 0, states: 0, events: 0, snapshots: 0, mode: null,
+window.consoleStats = { previewMs: [], serverMs: [], previews: 0, states: 0, events: 0, snapshots: 0, mode: null,
                         modes: [], maps: 0, errors: 0, lastError: "" };
 
 // --- talking to the console ------------------------------------------------------------------------------
@@ -123,6 +123,7 @@ function requestPreview(body, t0) {
   api("/api/preview", body).then(async (p) => {
     await renderPreview(p);
     window.consoleStats.previewMs.push(performance.now() - t0);
+    window.consoleStats.serverMs.push(p.server_ms);
     window.consoleStats.previews += 1;
   }).catch((e) => {
     S.shown = null;
