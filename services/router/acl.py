@@ -87,8 +87,8 @@ def roles(keys: Keys = KEYS) -> tuple[Role, ...]:
     model_endpoints = (keys.model_trajectory_all, keys.model_info_all, keys.model_latent_search_all,
                        keys.model_list)
     # what a person (or a dashboard) watches: the commands, every event, the controller, the arm
-    watched = (keys.fork_latent, keys.events_all, keys.controller_state, keys.controller_trajectory,
-               keys.robot_state, keys.robot_effort)
+    watched = (keys.fork_latent, keys.controller_hold, keys.events_all, keys.controller_state,
+               keys.controller_trajectory, keys.robot_state, keys.robot_effort)
     looked_up = (*model_endpoints, keys.planner_plan, keys.planner_feasibility, keys.robot_snapshot)
     return (
         Role("model_server", "serves latent -> trajectory, info, latent search and the model list",
