@@ -203,7 +203,7 @@ class PlannerAdapter:
                                                 f"{self.settings.state_timeout_s:g} s (is the robot up?)")
             _, _, latents = slice_latents(request)
             reply = self._decode(latents, request.model, request.duration_s, request.request_id,
-                                 "feasibility map", "feasibility map")
+                                 "feasibility map", "feasibility map", self.settings.feasibility_model_timeout_s)
             t0 = time.perf_counter()
             answer = self.maps.judge(request, reply, state.q_rad)
         except Refused as r:
@@ -308,16 +308,18 @@ class PlannerAdapter:
                             "latent", f"latent {command.latent.tolist()}")
 
     def _decode(self, latents, model: str, duration_s: float | None, request_id: str, subject: str,
-                named: str) -> TrajectoryReply:
-        """The model server's trajectories of latents (K, L), in one query; Refused worded for `subject`
-        (`named`: the subject with its value, where the model server refused it)."""
+                named: str, timeout_s: float | None = None) -> TrajectoryReply:
+        """The model server's trajectories of latents (K, L), in one query (waiting `timeout_s`, by default
+        `model_timeout_s`); Refused worded for `subject` (`named`: the subject with its value, where the
+        model server refused it)."""
+        timeout_s = self.settings.model_timeout_s if timeout_s is None else timeout_s
         model = model or self.settings.model
         key = self.keys.model_trajectory(model)
         request = TrajectoryRequest(latents=latents, model=model, n_waypoints=self.settings.n_waypoints,
                                     duration_s=duration_s or self.settings.duration_s, request_id=request_id)
         t0 = time.perf_counter()
         try:
-            replies = list(self.session.get(key, payload=request.encode(), timeout=self.settings.model_timeout_s))
+            replies = list(self.session.get(key, payload=request.encode(), timeout=timeout_s))
         finally:
             self.metrics.model_query.observe(time.perf_counter() - t0)
         for r in replies:
@@ -336,7 +338,7 @@ class PlannerAdapter:
                                                           f"{key}: {raw[:200].decode('utf-8', 'replace')}") from None
             raise Refused(f"model_{err.code}", f"{named} refused by the model server: {err.message}")
         raise Refused("model_server_unavailable", f"{subject} refused: no model server answered on {key} within "
-                                                  f"{self.settings.model_timeout_s:g} s")
+                                                  f"{timeout_s:g} s")
 
 
 def out_of_distribution(command: LatentCommand, reply: TrajectoryReply) -> Refused | None:

@@ -66,7 +66,11 @@ class PlannerSettings(ServiceSettings):
                                                "within this of the pose it was planned from (rad)", min=0.0, max=0.01)
     feasibility_nice: int = setting(10, help="how much lower the map's workers run than the planner's execution "
                                     "path (Unix nice increment)", min=0, max=19)
-    model_timeout_s: float = setting(2.0, help="how long to wait for the model server", min=0.05, max=60.0)
+    model_timeout_s: float = setting(2.0, help="how long to wait for the model server (one latent)", min=0.05,
+                                     max=60.0)
+    feasibility_model_timeout_s: float = setting(30.0, help="how long to wait for the model server's batch of a "
+                                                 "feasibility map (n x n latents: 6 MB of waypoints for 41 x 41)",
+                                                 min=0.05, max=600.0)
     state_timeout_s: float = setting(0.5, help="robot state older than this is no basis for a plan",
                                      min=0.01, max=60.0)
 
