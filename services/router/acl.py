@@ -19,7 +19,8 @@ egress = to it), established against Zenoh 1.10:
     subscribes K  ingress declare_subscriber; egress put
     queries K     ingress query; egress reply
     serves K      ingress declare_queryable; egress query; ingress reply
-    alive         ingress liveliness_token on <prefix>/alive/<role>
+    alive         ingress liveliness_token on <prefix>/alive/<role> (and on <prefix>/alive/<s> for each
+                  service s in alive_as: the console holds its own token under a person's role)
     watches       ingress liveliness_query and declare_liveliness_subscriber, egress
                   liveliness_token, on <prefix>/alive/**
 
@@ -73,10 +74,11 @@ class Role:
     serves: tuple[str, ...] = ()
     alive: bool = False  # holds <prefix>/alive/<name>
     watches: bool = False  # sees every liveliness token
+    alive_as: tuple[str, ...] = ()  # services it may also hold the liveliness token of (the console runs as a person's role)
 
     def keys_for(self, verb: str, keys: Keys) -> tuple[str, ...]:
         if verb == "alive":
-            return (keys.alive(self.name),) if self.alive else ()
+            return ((keys.alive(self.name),) if self.alive else ()) + tuple(keys.alive(n) for n in self.alive_as)
         if verb == "watches":
             return (keys.alive_all,) if self.watches else ()
         return getattr(self, verb)
@@ -105,10 +107,11 @@ def roles(keys: Keys = KEYS) -> tuple[Role, ...]:
              serves=(keys.robot_snapshot,), alive=True),
         Role("operator", "the only role that may send a latent to execute or ask the controller to hold; watches "
              "everything (a person's tools, the latent console)",
-             publishes=(keys.fork_latent, keys.controller_hold), subscribes=watched, queries=looked_up, watches=True),
+             publishes=(keys.fork_latent, keys.controller_hold), subscribes=watched, queries=looked_up, watches=True,
+             alive_as=("console",)),
         Role("observer", "read-only: dashboards, a second screen, a read-only latent console, students; can never "
              "move the arm",
-             subscribes=watched, queries=looked_up, watches=True),
+             subscribes=watched, queries=looked_up, watches=True, alive_as=("console",)),
     )
 
 

@@ -109,7 +109,9 @@ def test_each_cell_is_what_the_dry_run_answers_and_a_repeat_is_cached(stack):
             z[1], z[2] = m.x[ix], m.y[iy]
             code, duration = _dry_run(session, st, z)
             assert m.verdict_codes[m.verdict[iy][ix]] == code, f"cell [{iy}][{ix}] latent {z.tolist()}"
-            assert m.duration_s[iy, ix] == pytest.approx(duration, rel=1e-6)
+            # the held arm drifts up to ~1e-4 rad between the map and each dry run, which moves the
+            # approach's duration by up to a few 1e-4 s
+            assert m.duration_s[iy, ix] == pytest.approx(duration, rel=1e-3)
             seen.add(code)
     assert {"planned", "latent_out_of_distribution"} <= seen
     assert np.abs(box["q"] - q).max() <= 1e-4  # the arm stayed where it was: the comparison holds
