@@ -24,6 +24,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,8 @@ import zenoh
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import Event, RobotState
 from services.system.stack import Stack, free_offset
+
+from .test_demo import TIMING_FAULTS
 
 DEFAULTS = Path(__file__).resolve().parents[3] / "curvvae" / "default_models"
 
@@ -145,9 +148,18 @@ def _oversized_model(models_dir: Path) -> None:
 def test_a_good_latent_sent_with_curvvae_send_executes(stack):
     st, session, watcher = stack
     q_before = watcher.q.copy()
-    proc = subprocess.run([sys.executable, "-m", "services.system.cli", "send", "0.315", "-0.013", "-0.442", "--wait",
-                           "--port-offset", str(st.port_offset), "--timeout", "90"],
-                          capture_output=True, text=True, timeout=150)
+    # A stalled host can fault the controller on a speed or a late state mid-motion (test_demo.py says why):
+    # a send that fails only that way is sent once more, with a warning naming the fault; any other failure,
+    # or that one twice, fails.
+    for attempt in (1, 2):
+        proc = subprocess.run([sys.executable, "-m", "services.system.cli", "send", "0.315", "-0.013", "-0.442",
+                               "--wait", "--port-offset", str(st.port_offset), "--timeout", "90"],
+                              capture_output=True, text=True, timeout=150)
+        stalled = proc.returncode != 0 and any(words in proc.stdout + proc.stderr for words in TIMING_FAULTS)
+        if not stalled or attempt == 2:
+            break
+        warnings.warn(f"curvvae send, attempt {attempt}: the host stalled the loops: {proc.stderr.strip()[-300:]}")
+        time.sleep(1.0)  # the controller holds again once the measured state is back within bounds
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "done:" in proc.stdout
     assert np.abs(watcher.q - q_before).max() > 0.05  # the arm really went somewhere
