@@ -545,16 +545,7 @@ class ListOf(Kind):
         return Annotated[list[self.item.strict_type()], Meta(max_length=self.max_items)]
 
     def from_strict(self, raw: list, dims: _Dims) -> list | tuple:
-        dims.bind(self.length, len(raw), "length")
-        if self.item.strict_residual:
-            out = []
-            for i, x in enumerate(raw):
-                try:
-                    out.append(self.item.from_strict(x, dims))
-                except _Invalid as e:
-                    raise e.inside(f"[{i}]") from None
-            raw = out
-        return tuple(raw) if self.as_tuple else raw
+        return self._items(raw, dims, self.item.from_strict if self.item.strict_residual else None)
 
     def to_wire(self, value: Any) -> Any:
         if type(value) is not list and type(value) is not tuple:
@@ -570,12 +561,16 @@ class ListOf(Kind):
         return out
 
     def from_wire(self, raw: list, dims: _Dims) -> list | tuple:
+        return self._items(raw, dims, self.item.from_wire if self.item.residual else None)
+
+    def _items(self, raw: list, dims: _Dims, check) -> list | tuple:
+        """The length bound, then `check(item, dims)` on each item (None: the items are final as they are)."""
         dims.bind(self.length, len(raw), "length")
-        if self.item.residual:
+        if check is not None:
             out = []
             for i, x in enumerate(raw):
                 try:
-                    out.append(self.item.from_wire(x, dims))
+                    out.append(check(x, dims))
                 except _Invalid as e:
                     raise e.inside(f"[{i}]") from None
             raw = out

@@ -12,7 +12,7 @@ import numpy as np
 import pinocchio as pin
 
 from curvvae.robot.kinematics import Kinematics
-from services.planner.ik import IKConfig, IKResult
+from services.planner.ik import IKConfig, IKResult, _limit_terms
 
 
 def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_start: np.ndarray,
@@ -23,14 +23,8 @@ def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_
     target; the waypoints after it keep its angles and an infinite residual (the caller refuses such a
     path anyway, and the rest of it is where a failed path spends most of its iterations).
     """
-    lo, hi = kin.limits.arrays()["position_lo_rad"], kin.limits.arrays()["position_hi_rad"]
-    limited = np.isfinite(lo) & np.isfinite(hi)
-    lo_m = np.where(limited, lo + config.margin_rad, -np.inf)
-    hi_m = np.where(limited, hi - config.margin_rad, np.inf)
-    lo0, hi0 = np.where(limited, lo, 0.0), np.where(limited, hi, 1.0)
-    mid = (lo0 + hi0) / 2
-    # the null-space pull of limited joints toward mid-range, (mid - q) (q - mid)^2 * this: grows near a limit
-    pull_gain = np.where(limited, 4.0 * config.centring_gain / (hi0 - lo0) ** 2, 0.0)
+    # the limit terms are inputs of the algorithm, not part of it: the same arrays the C iteration gets
+    lo_m, hi_m, mid, pull_gain = _limit_terms(kin.limits, config)
     lam2_I = config.damping ** 2 * np.eye(6)
     n = len(positions)
     out = IKResult(np.zeros((n, 7)), np.zeros(n), np.zeros(n), np.zeros(n, dtype=int))
