@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import ipaddress
 import itertools
 import json
 import math
@@ -32,6 +31,7 @@ from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import check_name
 from curvvae_proto.messages import (ControllerState, ErrorReply, Event, FeasibilityReply, LatentSearchReply,
                                     PlanReply, TrajectoryReply)
+from services.runtime.config import is_loopback_host
 
 __all__ = ["RequestError", "check_request_origin", "json_body", "ModelView", "preview", "PreviewBook",
            "feasibility_view", "state_view", "event_view", "BOX_STDS"]
@@ -63,15 +63,6 @@ def _host_name(host: str) -> str:
     return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
 
 
-def _loopback(name: str) -> bool:
-    if name == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(name).is_loopback
-    except ValueError:
-        return False
-
-
 def check_request_origin(host: str | None, origin: str | None, allowed_hosts: Iterable[str] = ()) -> None:
     """Refuse (403) a request whose Host is not a loopback name or an allowed one (DNS rebinding: a page of
     another site that resolves its own name to 127.0.0.1), or whose Origin, when sent, is another site's."""
@@ -79,7 +70,7 @@ def check_request_origin(host: str | None, origin: str | None, allowed_hosts: It
     if not host:
         raise RequestError(403, "request refused: no Host header")
     name = _host_name(host)
-    if not (_loopback(name) or name in allowed):
+    if not (is_loopback_host(name) or name in allowed):
         raise RequestError(403, f"request refused: Host {host!r} is neither a loopback address nor in the "
                                 "console's allowed_hosts setting")
     if origin is not None and origin != "null":

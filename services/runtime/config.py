@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import ipaddress
 import os
 import re
 import tomllib
@@ -511,3 +512,13 @@ def settings_as_dict(settings: Any) -> dict[str, Any]:
         v = _default_of(settings, leaf.path)
         out[leaf.name] = str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
     return out
+
+
+def is_loopback_host(name: str) -> bool:
+    """Whether a host name (no port, no brackets) names this machine's loopback: localhost, 127/8, ::1."""
+    if name == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:
+        return False

@@ -11,7 +11,6 @@ Never logs or stores passwords.
 from __future__ import annotations
 
 import contextlib
-import ipaddress
 import json
 import logging
 from collections.abc import Iterable, Iterator
@@ -19,7 +18,7 @@ from pathlib import Path
 
 import zenoh
 
-from .config import ConfigError, ServiceSettings, ZenohSettings
+from .config import ConfigError, ServiceSettings, ZenohSettings, is_loopback_host
 
 __all__ = ["StartupError", "open_session", "reply_error", "undeclare_all", "zenoh_config"]
 
@@ -49,13 +48,7 @@ def _is_loopback(endpoint: str) -> bool:
     proto, _, rest = endpoint.partition("/")
     if proto in ("unixsock-stream", "unixpipe", "vsock"):
         return True
-    host = rest.split("#")[0].rsplit(":", 1)[0].strip("[]")
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+    return is_loopback_host(rest.split("#")[0].rsplit(":", 1)[0].strip("[]"))
 
 
 def zenoh_config(
