@@ -24,12 +24,15 @@ Pure numpy on top of `LatentModel.decode`; never reads or writes files.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from curvvae.data.geometry import quat_to_matrix
 from curvvae.data.raw import PRONG_BEND_RAD, PRONG_LINE_FORK, PRONGS_FORK, TIP_OFFSET_M
-from curvvae.model import LatentModel
+
+if TYPE_CHECKING:  # torch: the planner's processes judge tilts of decoded poses without importing it
+    from curvvae.model import LatentModel
 
 
 
@@ -66,6 +69,11 @@ def off_down_deg(v: np.ndarray) -> np.ndarray:
 def tilt_deg(quats: np.ndarray) -> np.ndarray:
     """(K, 4) -> (K,) angle between the tines and straight down."""
     return off_down_deg(prongs(quats))
+
+
+def start_tilt_deg(poses: np.ndarray, quat: slice = slice(3, 7)) -> float:
+    """One trajectory's (n, D) metric poses -> the tilt at its first waypoint (quaternion at `quat`)."""
+    return float(tilt_deg(poses[0, quat]))
 
 
 def azimuth_deg(quats: np.ndarray) -> np.ndarray:

@@ -28,7 +28,8 @@ __all__ = [
     "TrajectoryRequest", "TrajectoryReply", "ModelInfo", "ModelList", "ErrorReply", "Event",
     "LatentCommand", "JointTrajectory", "ControllerState", "RobotEffort", "RobotState", "SnapshotRequest",
     "Snapshot", "PlanReply", "LatentSearchRequest", "LatentSearchReply", "FeasibilityRequest", "FeasibilityReply",
-    "FEASIBILITY_PLANNED", "HoldCommand", "MESSAGES",
+    "FEASIBILITY_PLANNED", "HoldCommand", "MESSAGES", "FLAG_OUTSIDE_DISTRIBUTION", "FLAG_OUTSIDE_PRIOR",
+    "FLAG_OUTSIDE_RANGE", "OUT_OF_DISTRIBUTION_FLAGS",
 ]
 
 N_JOINTS = 7  # Kinova Gen3, 7 DoF
@@ -75,6 +76,13 @@ class TrajectoryReply(Message):
     flags: list[list[str]] = wire(ListOf(ListOf(LABEL, max_items=64), length="K", max_items=10000))  # per trajectory (K as many as latents)
     latent_mahalanobis: np.ndarray = wire(Floats(("K",), wire="bin", lo=0.0))  # (K,), to the model's latent stats
     request_id: str = wire(ID, "")
+
+
+# TrajectoryReply.flags: what the model server says of a latent (to its model's LATENT_STATS_SOURCES)
+FLAG_OUTSIDE_DISTRIBUTION = "latent_outside_training_distribution"
+FLAG_OUTSIDE_PRIOR = "latent_outside_prior_distribution"  # the same check, for models with prior latent_stats
+FLAG_OUTSIDE_RANGE = "latent_outside_training_range"
+OUT_OF_DISTRIBUTION_FLAGS = (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR)  # what a planner refuses
 
 
 @message

@@ -35,21 +35,17 @@ import numpy as np
 
 from curvvae import artifact
 from curvvae.artifact import ArtifactError
-from curvvae import fork
 from curvvae.latent_search import LatentSearchError, SearchConfig, SearchResult, search_tilts
 from curvvae.model import LatentModel
 from curvvae.models import fused
 from curvvae_proto.codec import ProtoError
-from curvvae_proto.messages import (LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, TrajectoryReply,
+from curvvae_proto.messages import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
+                                    LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, TrajectoryReply,
                                     TrajectoryRequest)
 
 
 log = logging.getLogger(__name__)
 
-FLAG_OUTSIDE_DISTRIBUTION = "latent_outside_training_distribution"
-FLAG_OUTSIDE_PRIOR = "latent_outside_prior_distribution"  # the same check, for models with prior latent_stats
-FLAG_OUTSIDE_RANGE = "latent_outside_training_range"
-OUT_OF_DISTRIBUTION_FLAGS = (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR)  # what a planner refuses
 
 
 class RequestError(Exception):
@@ -313,6 +309,3 @@ def _times(n: int, duration_s: float) -> np.ndarray:
     return t
 
 
-def start_tilt_deg(poses: np.ndarray, quat: slice = slice(3, 7)) -> float:
-    """Angle between the tines (curvvae.fork) and straight down at the first waypoint."""
-    return float(fork.tilt_deg(poses[0, quat]))

@@ -9,7 +9,7 @@ model server flags as out of its model's distribution is refused (`ood_flagged`)
 `allow_out_of_distribution` is on, and the rest is `Planner.plan` of its decoded motion from the arm's
 pose, whose PlanError code is the verdict. `Planner.plan` runs in a pool of worker processes (pinocchio
 and numpy hold the GIL), each with its own Planner of the same configuration, at a lower CPU priority
-than the planner's execution path. The start tilt is the model server's (`start_tilt_deg`).
+than the planner's execution path. The start tilt is the model server's (`curvvae.fork.start_tilt_deg`).
 
 The cache: a map is a function of the decoded motions (so of the model's weights), the model server's
 flags, the timing (`duration_s` / `fastest`), the out-of-distribution setting and the arm's pose. Every
@@ -36,8 +36,9 @@ import numpy as np
 
 from curvvae.robot.gen3 import ForkMount, JointLimits
 from curvvae.robot.kinematics import Kinematics
-from curvvae_proto.messages import FEASIBILITY_PLANNED, FeasibilityReply, FeasibilityRequest, TrajectoryReply
-from services.model_server.core import OUT_OF_DISTRIBUTION_FLAGS, start_tilt_deg
+from curvvae.fork import start_tilt_deg
+from curvvae_proto.messages import (FEASIBILITY_PLANNED, OUT_OF_DISTRIBUTION_FLAGS, FeasibilityReply,
+                                    FeasibilityRequest, TrajectoryReply)
 
 from .core import PlanError, Planner, PlannerConfig
 

@@ -176,7 +176,7 @@ def run_query(args) -> int:
     from curvvae_proto.codec import ProtoError
     from curvvae_proto.keys import KEYS
     from curvvae_proto.messages import ErrorReply, TrajectoryReply, TrajectoryRequest
-    from services.model_server.core import start_tilt_deg
+    from curvvae.fork import start_tilt_deg
     from services.runtime.config import ServiceSettings, ZenohSettings
     from services.runtime.session import StartupError, open_session
 

@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 
 import curvvae
+from curvvae.fork import start_tilt_deg
 from curvvae_proto.keys import KEYS
 from curvvae_proto.messages import (ErrorReply, LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList,
                                     TrajectoryReply, TrajectoryRequest)
-from services.model_server.core import start_tilt_deg
 from services.runtime.session import open_session
 from tests.services.runtime.helpers import free_port, isolated_flags, isolated_settings, spawn, wait_until
 

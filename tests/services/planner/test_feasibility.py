@@ -17,7 +17,8 @@ import curvvae
 from curvvae.robot import HOME_Q_RAD
 from curvvae.robot.kinematics import Kinematics
 from curvvae_proto.messages import FeasibilityReply, FeasibilityRequest, LatentCommand, TrajectoryRequest
-from services.model_server.core import ModelService, ModelStore, start_tilt_deg
+from curvvae.fork import start_tilt_deg
+from services.model_server.core import ModelService, ModelStore
 from services.planner.adapter import out_of_distribution
 from services.planner.config import PlannerSettings
 from services.planner.core import PlanError, Planner
