@@ -5,10 +5,10 @@
 Starts a private stack (model server, sim robot at the home pose, rt controller, planner; own ports),
 and asks the planner's `planner/feasibility` queryable for the slice over latents `--axes` through the
 model's latent mean, spanning the mean +- 3 standard deviations of its latent Gaussian (the console's
-slider box), every other latent held at the mean. Measured from the client: the first map after the
-planner's start (it starts the worker processes), the same slice planned again once they run (held
-coordinate moved by 1e-9, so nothing is cached), and the cached re-query. Goal (issue 15): the 41 x 41
-map in <= 10 s on 2 cores. `--core`: the same three maps without the stack or Zenoh, the model server's
+slider box), every other latent held at the mean. Measured from the client: the first map as soon as the
+planner is ready (its worker processes start with it and may still be starting; `--core`: the first map
+starts them), the same slice planned again once they run (held coordinate moved by 1e-9, so nothing
+is cached), and the cached re-query. Goal (issue 15): the 41 x 41 map in <= 10 s on 2 cores. `--core`: the same three maps without the stack or Zenoh, the model server's
 core decoding and the planner's FeasibilityMap judging in this process (the engine alone, with both
 cores to itself: no sim or controller running beside it). Last line JSON.
 """
@@ -146,7 +146,7 @@ def report(args, where, cold, cold_wall, warm, warm_wall, again, again_wall) -> 
     moved = float(np.abs(cold.q_rad - warm.q_rad).max())
     print(f"feasibility map {args.n} x {args.n} {where}, model {args.model}, axes {ax}, box mean +- 3 std, home "
           f"pose, {args.workers} worker processes at nice {args.nice}, {os.cpu_count()} cores")
-    print(f"  first map after start (starts the workers): {cold_wall:.2f} s")
+    print(f"  first map after start:                      {cold_wall:.2f} s")
     print(f"  map (workers running, not cached):          {warm_wall:.2f} s (planner: {warm.elapsed_s:.2f} s)  "
           f"goal <= {GOAL_S:g} s: {'met' if warm_wall <= GOAL_S else 'MISSED'}")
     print(f"  cached re-query:                            {again_wall * 1e3:.0f} ms (cached={again.cached})")

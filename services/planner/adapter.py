@@ -19,7 +19,6 @@ nothing is published to the controller then.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import queue
 import threading
@@ -29,9 +28,9 @@ from typing import Any
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.latent import parse_latent_command
-from curvvae_proto.messages import (ControllerState, ErrorReply, FeasibilityRequest, JointTrajectory, LatentCommand,
-                                    PlanReply, RobotState, TrajectoryReply, TrajectoryRequest)
-from services.model_server.core import FLAG_OUTSIDE_PRIOR
+from curvvae_proto.messages import (FLAG_OUTSIDE_PRIOR, ControllerState, ErrorReply, FeasibilityRequest,
+                                    JointTrajectory, LatentCommand, PlanReply, RobotState, TrajectoryReply,
+                                    TrajectoryRequest)
 from services.runtime.session import reply_error, undeclare_all
 
 from .config import PlannerSettings
@@ -53,19 +52,40 @@ class Refused(Exception):
         self.code, self.message, self.details = code, message, details
 
 
-@dataclasses.dataclass
 class _Latest:
-    """A single slot written by a Zenoh callback and read by the worker (latest wins)."""
+    """The latest message on a key, decoded only when it is read (latest wins).
 
-    message: Any = None
-    at_s: float = 0.0  # time.monotonic() of arrival
+    The Zenoh callback only keeps the payload and its arrival time: robot and controller state come 500
+    times a second each and the planner needs one of them per plan, so a callback that decoded every one
+    spent a tenth of a core on messages nobody reads. `fresh` decodes the newest payload once; one that
+    does not decode is counted (`on_bad`) and dropped, and the last good message stays (with its own
+    arrival time), as when each was decoded on arrival.
+    """
+
+    def __init__(self, cls, on_bad) -> None:
+        self._cls, self._on_bad = cls, on_bad
+        self._raw: tuple[bytes, float] | None = None  # written by the callback (one assignment: atomic)
+        self._good: tuple[Any, float] = (None, 0.0)
+        self._seen: tuple[bytes, float] | None = None  # the payload decoded last
+        self._lock = threading.Lock()  # two readers (the worker and the map thread) decode once
+
+    def offer(self, payload: bytes, at_s: float) -> None:
+        self._raw = (payload, at_s)
 
     def fresh(self, max_age_s: float) -> Any:
         return self.fresh_with_time(max_age_s)[0]
 
     def fresh_with_time(self, max_age_s: float) -> tuple[Any, float]:
         """The message and its arrival time (time.monotonic()), or (None, 0.0) when older than max_age_s."""
-        m, at = self.message, self.at_s
+        with self._lock:
+            raw = self._raw
+            if raw is not None and raw is not self._seen:
+                self._seen = raw
+                try:
+                    self._good = (self._cls.decode(raw[0]), raw[1])
+                except ProtoError as e:
+                    self._on_bad(e)
+            m, at = self._good
         return (m, at) if m is not None and time.monotonic() - at <= max_age_s else (None, 0.0)
 
 
@@ -74,7 +94,8 @@ class PlannerAdapter:
                  keys: Keys = KEYS):
         self.session, self.planner, self.settings = session, planner, settings
         self.events, self.metrics, self.keys = events, metrics, keys
-        self._robot, self._controller = _Latest(), _Latest()
+        self._robot = _Latest(RobotState, lambda e: self._bad(keys.robot_state, e))
+        self._controller = _Latest(ControllerState, lambda e: self._bad(keys.controller_state, e))
         self._jobs: queue.Queue = queue.Queue(maxsize=16)
         self._map_jobs: queue.Queue = queue.Queue(maxsize=2)  # feasibility queries: one computing, two waiting
         self.maps = FeasibilityMap(planner, workers=settings.feasibility_workers,
@@ -109,19 +130,14 @@ class PlannerAdapter:
     # --- Zenoh callbacks: decode, hand over, never block ---------------------------------------------
 
     def _on_robot_state(self, sample) -> None:
-        self._keep(self._robot, RobotState, sample, self.keys.robot_state)
+        self._robot.offer(sample.payload.to_bytes(), time.monotonic())
 
     def _on_controller_state(self, sample) -> None:
-        self._keep(self._controller, ControllerState, sample, self.keys.controller_state)
+        self._controller.offer(sample.payload.to_bytes(), time.monotonic())
 
-    def _keep(self, slot: _Latest, cls, sample, key: str) -> None:
-        try:
-            msg = cls.decode(sample.payload.to_bytes())
-        except ProtoError as e:
-            self.metrics.bad_messages.labels(key).inc()  # the controller judges bad state; here it is only ignored
-            log.debug("ignored a bad message on %s: %s", key, e)
-            return
-        slot.message, slot.at_s = msg, time.monotonic()
+    def _bad(self, key: str, e: ProtoError) -> None:
+        self.metrics.bad_messages.labels(key).inc()  # the controller judges bad state; here it is only ignored
+        log.debug("ignored a bad message on %s: %s", key, e)
 
     def _on_latent(self, sample) -> None:
         self._submit(("latent", sample.payload.to_bytes(), _encoding(sample.encoding), time.monotonic()),
@@ -175,6 +191,20 @@ class PlannerAdapter:
                 del extra
 
     def _work_maps(self) -> None:
+        # the map's worker processes start with the service (each imports and builds a planner: seconds, and
+        # on a loaded machine at their low priority far longer), so the first map does not wait for them;
+        # a map query that comes meanwhile waits in _map_jobs
+        t0 = time.perf_counter()
+        try:
+            self.maps.start()
+            log.info("feasibility map: %d worker processes ready in %.1f s", self.maps.workers,
+                     time.perf_counter() - t0)
+        except Exception as e:  # the maps then fail, each with this reason; plans and dry runs go on
+            if self._stop.is_set():  # closed while they started
+                return
+            log.exception("the feasibility map's workers did not start")
+            self.events.fault("internal_error", f"the feasibility map's workers did not start: "
+                                                f"{type(e).__name__}: {e}")
         while not self._stop.is_set():
             try:
                 payload, query = self._map_jobs.get(timeout=0.1)
@@ -217,6 +247,8 @@ class PlannerAdapter:
         self.metrics.plans.labels("feasibility", "cached" if answer.cached else "ok").inc()
         if not answer.cached:
             self.metrics.feasibility.observe(time.perf_counter() - t0)
+            log.info("feasibility map %d x %d of model %r planned in %.2f s", request.n, request.n, reply.model,
+                     answer.elapsed_s)
 
     def _execute(self, payload: bytes, encoding: str | None, t_arrival: float) -> None:
         command = None

@@ -59,7 +59,7 @@ class PlannerSettings(ServiceSettings):
                                               "the model's latent distribution (its training latents, or the prior "
                                               "N(0, I) where those are not published)")
     feasibility_workers: int = setting(2, help="worker processes that plan a feasibility map's cells (0: the map's "
-                                       "own thread); started at the first map", min=0, max=64)
+                                       "own thread); started with the service, at feasibility_nice", min=0, max=64)
     feasibility_cache: int = setting(32, help="feasibility maps kept for a repeated query (per model, slice, timing "
                                      "and arm pose)", min=0, max=4096)
     feasibility_same_pose_rad: float = setting(1e-4, help="a cached feasibility map is served while every joint is "

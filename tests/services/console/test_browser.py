@@ -86,9 +86,12 @@ def test_the_feasibility_map_is_drawn_and_cached(page, console_stack):
     b.driver.find_element("id", "run-map").click()
     wait_for(lambda: b.stats()["maps"] > maps or b.stats()["lastError"].startswith("feasibility"), 150,
              "the feasibility map")
-    assert b.stats()["maps"] > maps, b.stats()["lastError"]
+    planner_log = console_stack.stack.log_path("planner")
+    assert b.stats()["maps"] > maps, (f"{b.stats()['lastError']}; last lines of {planner_log}:\n"
+                                      + "".join(planner_log.read_text(errors="replace").splitlines(True)[-20:]))
     status = _text(b, "map-status")
     assert "11×11 planned in" in status and "planned " in status, status
+    print(f"watch: {status}")
     kinds = b.driver.execute_script("return document.getElementById('plotmap').data.map(t => t.type)")
     assert kinds == ["heatmap", "contour", "scatter"]
     _shot(b, "3-map")
