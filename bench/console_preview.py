@@ -79,13 +79,16 @@ def main(argv=None) -> int:
             slider.send_keys(key)
             time.sleep(args.gap_ms / 1e3)
         _wait(lambda: not d.execute_script("return S.inflight || !!S.pending"), 30, "the warm-up previews")
-        d.execute_script("window.consoleStats.previewMs = []; window.consoleStats.serverMs = []")
+        d.execute_script("for (const k of ['previewMs', 'serverMs', 'waitMs', 'fetchMs', 'drawMs'])"
+                         " window.consoleStats[k] = []")
         for i in range(args.moves):
             slider.send_keys(Keys.PAGE_UP if (i // 4) % 2 == 0 else Keys.PAGE_DOWN)
             time.sleep(args.gap_ms / 1e3)
         _wait(lambda: not d.execute_script("return S.inflight || !!S.pending"), 30, "the last preview")
-        ms = np.asarray(browser.stats()["previewMs"], dtype=np.float64)
-        server = np.asarray(browser.stats()["serverMs"], dtype=np.float64)
+        stats = browser.stats()
+        ms = np.asarray(stats["previewMs"], dtype=np.float64)
+        server = np.asarray(stats["serverMs"], dtype=np.float64)
+        parts = {k: np.asarray(stats[k], dtype=np.float64) for k in ("waitMs", "fetchMs", "drawMs")}
         rates = []
         for _ in range(5):
             time.sleep(0.5)
@@ -111,10 +114,16 @@ def main(argv=None) -> int:
     s50, s99 = np.percentile(server, (50, 99))
     print(f"  of which the console's answer (model server + the planner's dry run, in parallel): p50 {s50:.1f} ms, "
           f"p99 {s99:.1f} ms; the rest is the request and the two plots in the browser")
+    split = {k: np.percentile(v, (50, 99)) for k, v in parts.items()}
+    print("  split: " + "; ".join(f"{name} p50 {split[k][0]:.1f} ms, p99 {split[k][1]:.1f} ms" for k, name in (
+        ("waitMs", "queued behind the preview in flight"), ("fetchMs", "request -> reply parsed"),
+        ("drawMs", "reply -> page and plots updated"))))
     print(f"watch: {min(rates)}-{max(rates)} controller-state updates/s in the page (goal >= 10)")
     print(json.dumps({"benchmark": "console_preview", "previews": int(len(ms)), "moves": args.moves,
                       "p50_ms": round(float(p50), 2), "p99_ms": round(float(p99), 2), "max_ms": round(float(ms.max()), 2),
                       "server_p50_ms": round(float(s50), 2), "server_p99_ms": round(float(s99), 2),
+                      **{f"{k[:-2]}_{q}_ms": round(float(split[k][i]), 2) for k in split
+                         for i, q in enumerate(("p50", "p99"))},
                       "goal_p50_ms": GOAL_MS, "met": met, "updates_per_s_min": min(rates),
                       "updates_per_s_max": max(rates)}))
     return 0 if met else 1

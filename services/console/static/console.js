@@ -11,7 +11,9 @@ const S = {
   map: null,
 };
 // what the browser tests and bench/console_preview.py read
-window.consoleStats = { previewMs: [], serverMs: [], previews: 0, states: 0, events: 0, snapshots: 0, mode: null,
+// previewMs: slider input -> preview drawn; of it waitMs (queued behind the request in flight), fetchMs (request sent
+// -> reply parsed; serverMs of it is the console's own answer) and drawMs (reply -> text and plots updated)
+window.consoleStats = { previewMs: [], serverMs: [], waitMs: [], fetchMs: [], drawMs: [], previews: 0, states: 0, events: 0, snapshots: 0, mode: null,
                         modes: [], maps: 0, errors: 0, lastError: "" };
 
 // --- talking to the console ------------------------------------------------------------------------------
@@ -120,11 +122,17 @@ function changed() {
 function requestPreview(body, t0) {
   if (S.inflight) { S.pending = { body, t0 }; return; }  // replaces any older waiting input
   S.inflight = true;
+  const t1 = performance.now();
   api("/api/preview", body).then(async (p) => {
+    const t2 = performance.now();
     await renderPreview(p);
-    window.consoleStats.previewMs.push(performance.now() - t0);
-    window.consoleStats.serverMs.push(p.server_ms);
-    window.consoleStats.previews += 1;
+    const t3 = performance.now(), cs = window.consoleStats;
+    cs.previewMs.push(t3 - t0);
+    cs.waitMs.push(t1 - t0);
+    cs.fetchMs.push(t2 - t1);
+    cs.drawMs.push(t3 - t2);
+    cs.serverMs.push(p.server_ms);
+    cs.previews += 1;
   }).catch((e) => {
     S.shown = null;
     showError(`preview: ${e.message}`);
