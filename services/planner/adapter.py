@@ -19,6 +19,7 @@ nothing is published to the controller then.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import queue
 import threading
@@ -52,40 +53,19 @@ class Refused(Exception):
         self.code, self.message, self.details = code, message, details
 
 
+@dataclasses.dataclass
 class _Latest:
-    """The latest message on a key, decoded only when it is read (latest wins).
+    """A single slot written by a Zenoh callback and read by the worker (latest wins)."""
 
-    The Zenoh callback only keeps the payload and its arrival time: robot and controller state come 500
-    times a second each and the planner needs one of them per plan, so a callback that decoded every one
-    spent a tenth of a core on messages nobody reads. `fresh` decodes the newest payload once; one that
-    does not decode is counted (`on_bad`) and dropped, and the last good message stays (with its own
-    arrival time), as when each was decoded on arrival.
-    """
-
-    def __init__(self, cls, on_bad) -> None:
-        self._cls, self._on_bad = cls, on_bad
-        self._raw: tuple[bytes, float] | None = None  # written by the callback (one assignment: atomic)
-        self._good: tuple[Any, float] = (None, 0.0)
-        self._seen: tuple[bytes, float] | None = None  # the payload decoded last
-        self._lock = threading.Lock()  # two readers (the worker and the map thread) decode once
-
-    def offer(self, payload: bytes, at_s: float) -> None:
-        self._raw = (payload, at_s)
+    message: Any = None
+    at_s: float = 0.0  # time.monotonic() of arrival
 
     def fresh(self, max_age_s: float) -> Any:
         return self.fresh_with_time(max_age_s)[0]
 
     def fresh_with_time(self, max_age_s: float) -> tuple[Any, float]:
         """The message and its arrival time (time.monotonic()), or (None, 0.0) when older than max_age_s."""
-        with self._lock:
-            raw = self._raw
-            if raw is not None and raw is not self._seen:
-                self._seen = raw
-                try:
-                    self._good = (self._cls.decode(raw[0]), raw[1])
-                except ProtoError as e:
-                    self._on_bad(e)
-            m, at = self._good
+        m, at = self.message, self.at_s
         return (m, at) if m is not None and time.monotonic() - at <= max_age_s else (None, 0.0)
 
 
@@ -94,8 +74,7 @@ class PlannerAdapter:
                  keys: Keys = KEYS):
         self.session, self.planner, self.settings = session, planner, settings
         self.events, self.metrics, self.keys = events, metrics, keys
-        self._robot = _Latest(RobotState, lambda e: self._bad(keys.robot_state, e))
-        self._controller = _Latest(ControllerState, lambda e: self._bad(keys.controller_state, e))
+        self._robot, self._controller = _Latest(), _Latest()
         self._jobs: queue.Queue = queue.Queue(maxsize=16)
         self._map_jobs: queue.Queue = queue.Queue(maxsize=2)  # feasibility queries: one computing, two waiting
         self.maps = FeasibilityMap(planner, workers=settings.feasibility_workers,
@@ -130,14 +109,19 @@ class PlannerAdapter:
     # --- Zenoh callbacks: decode, hand over, never block ---------------------------------------------
 
     def _on_robot_state(self, sample) -> None:
-        self._robot.offer(sample.payload.to_bytes(), time.monotonic())
+        self._keep(self._robot, RobotState, sample, self.keys.robot_state)
 
     def _on_controller_state(self, sample) -> None:
-        self._controller.offer(sample.payload.to_bytes(), time.monotonic())
+        self._keep(self._controller, ControllerState, sample, self.keys.controller_state)
 
-    def _bad(self, key: str, e: ProtoError) -> None:
-        self.metrics.bad_messages.labels(key).inc()  # the controller judges bad state; here it is only ignored
-        log.debug("ignored a bad message on %s: %s", key, e)
+    def _keep(self, slot: _Latest, cls, sample, key: str) -> None:
+        try:
+            msg = cls.decode(sample.payload.to_bytes())
+        except ProtoError as e:
+            self.metrics.bad_messages.labels(key).inc()  # the controller judges bad state; here it is only ignored
+            log.debug("ignored a bad message on %s: %s", key, e)
+            return
+        slot.message, slot.at_s = msg, time.monotonic()
 
     def _on_latent(self, sample) -> None:
         self._submit(("latent", sample.payload.to_bytes(), _encoding(sample.encoding), time.monotonic()),

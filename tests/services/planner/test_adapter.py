@@ -1,15 +1,14 @@
-"""The planner's out-of-distribution refusal, worded for the distribution the model server measured to; the
-slots that keep the latest robot and controller state; what the planner's processes import."""
+"""The planner's out-of-distribution refusal, worded for the distribution the model server measured to; what
+the planner's processes import."""
 
 import subprocess
 import sys
-import time
 
 import numpy as np
 
 from curvvae_proto.messages import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
-                                    LatentCommand, RobotState, TrajectoryReply)
-from services.planner.adapter import _Latest, out_of_distribution
+                                    LatentCommand, TrajectoryReply)
+from services.planner.adapter import out_of_distribution
 
 
 def _reply(model: str, flags: list[str], distance: float) -> TrajectoryReply:
@@ -37,30 +36,6 @@ def test_a_latent_far_from_the_prior_is_refused_naming_the_prior():
 def test_unflagged_and_range_only_latents_are_not_refused_here():
     assert out_of_distribution(LatentCommand(latent=[0.0, -3.4, -3.1]), _reply("banana-authors", [], 4.6)) is None
     assert out_of_distribution(LatentCommand(latent=[1.0, 2.0, 3.0]), _reply("curvvae", [FLAG_OUTSIDE_RANGE], 2.0)) is None
-
-
-def _state(seq: int) -> RobotState:
-    z = np.zeros(7)
-    return RobotState(q_rad=z + seq * 1e-3, dq_rad_s=z, tau_nm=z, tip_position_m=np.zeros(3),
-                      tip_quat_wxyz=np.array([1.0, 0, 0, 0]), contacts=[], stamp_s=float(seq), seq=seq)
-
-
-def test_the_latest_state_is_decoded_once_when_read_and_a_bad_one_keeps_the_last_good():
-    bad = []
-    slot = _Latest(RobotState, bad.append)
-    assert slot.fresh(1.0) is None  # nothing arrived yet
-    now = time.monotonic()
-    for seq in range(5):  # a stream: only the newest payload is ever decoded
-        slot.offer(_state(seq).encode(), now)
-    first = slot.fresh(1.0)
-    assert first.seq == 4 and slot.fresh(1.0) is first  # read twice, decoded once
-    slot.offer(b"\x93not a state", now + 0.01)
-    assert slot.fresh(1.0) is first and len(bad) == 1  # counted once, however often it is read
-    assert slot.fresh(1.0) is first and len(bad) == 1
-    assert slot.fresh_with_time(1.0) == (first, now)  # the good message keeps its own arrival time
-    slot.offer(_state(9).encode(), time.monotonic())
-    assert slot.fresh(1.0).seq == 9
-    assert slot.fresh(-1.0) is None  # older than asked for
 
 
 def test_the_planner_process_does_not_import_torch():
