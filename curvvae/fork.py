@@ -35,7 +35,6 @@ if TYPE_CHECKING:  # torch: the planner's processes judge tilts of decoded poses
     from curvvae.model import LatentModel
 
 
-
 def start_quats(model: LatentModel, z: np.ndarray) -> np.ndarray:
     """Latents (K, L) -> (K, 4) fork orientations (w, x, y, z) at the first waypoint (t = 0)."""
     q = model.quat_slice

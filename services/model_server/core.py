@@ -47,7 +47,6 @@ from curvvae_proto.messages import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIO
 log = logging.getLogger(__name__)
 
 
-
 class RequestError(Exception):
     """A request the server refuses; `code` is machine-readable, the message says what was wrong."""
 
@@ -307,5 +306,3 @@ def _times(n: int, duration_s: float) -> np.ndarray:
     t = np.linspace(0.0, duration_s, n)
     t.flags.writeable = False
     return t
-
-

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from curvvae import fork
-from curvvae_proto.messages import LatentSearchReply, LatentSearchRequest, TrajectoryReply, TrajectoryRequest
 from curvvae.fork import start_tilt_deg
-from curvvae_proto.messages import FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE
+from curvvae_proto.messages import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
+                                    LatentSearchReply, LatentSearchRequest, TrajectoryReply, TrajectoryRequest)
 from services.model_server.core import ModelService, ModelStore, RequestError, ServiceConfig
 
 from tests.services.model_server import DEFAULTS, service_over
