@@ -181,8 +181,9 @@ class PlannerAdapter:
         t0 = time.perf_counter()
         try:
             self.maps.start()
-            log.info("feasibility map: %d worker processes ready in %.1f s", self.maps.workers,
-                     time.perf_counter() - t0)
+            if self.maps.workers:
+                log.info("feasibility map: %d worker processes ready in %.1f s", self.maps.workers,
+                         time.perf_counter() - t0)
         except Exception as e:  # the maps then fail, each with this reason; plans and dry runs go on
             if self._stop.is_set():  # closed while they started
                 return

@@ -9,7 +9,7 @@ model server flags as out of its model's distribution is refused (`ood_flagged`)
 `allow_out_of_distribution` is on, and the rest is `Planner.plan` of its decoded motion from the arm's
 pose, whose PlanError code is the verdict. `Planner.plan` runs in a pool of worker processes (pinocchio
 and numpy hold the GIL), each with its own Planner of the same configuration, at a lower CPU priority
-than the planner's execution path. The start tilt is the model server's (`curvvae.fork.start_tilt_deg`).
+than the planner's execution path. The start tilt is `curvvae.fork.start_tilt_deg` of the decoded motion.
 
 The cache: a map is a function of the decoded motions (so of the model's weights), the model server's
 flags, the timing (`duration_s` / `fastest`), the out-of-distribution setting and the arm's pose. Every

@@ -13,8 +13,8 @@ const S = {
 // what the browser tests and bench/console_preview.py read
 // previewMs: slider input -> preview drawn; of it waitMs (queued behind the request in flight), fetchMs (request sent
 // -> reply parsed; serverMs of it is the console's own answer) and drawMs (reply -> text and plots updated)
-window.consoleStats = { previewMs: [], serverMs: [], waitMs: [], fetchMs: [], drawMs: [], previews: 0, states: 0, events: 0, snapshots: 0, mode: null,
-                        modes: [], maps: 0, errors: 0, lastError: "" };
+window.consoleStats = { previewMs: [], serverMs: [], waitMs: [], fetchMs: [], drawMs: [], previews: 0, states: 0,
+                        events: 0, snapshots: 0, mode: null, modes: [], maps: 0, errors: 0, lastError: "" };
 
 // --- talking to the console ------------------------------------------------------------------------------
 
