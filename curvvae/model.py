@@ -133,6 +133,24 @@ class LatentModel:
                 return self._grid(self._check_latents(z), self._waypoint_times(n), self._metric_params())
         return self.to_metric(self.decode_normalised(z, n))
 
+    def trusted_decoder(self):
+        """`decode` for a caller whose latents are checked already (the model server's codec checked them):
+        `(z, n) -> (poses, finite)`, z C-contiguous float64 (K, latent_dim) and finite, 2 <= n <= MAX_WAYPOINTS;
+        poses as `decode` gives them and whether every number in them is finite. A trajectory model's only.
+
+        The fused decoder's check of its inputs and outputs is then one C call with the decoding (the
+        model server's hot path); other families decode through `decode` and check with numpy."""
+        if not self.is_trajectory_model:
+            raise ValueError(f"a {self.family} pose model has no trajectories")
+        if self.family != "pca" and isinstance(self._trajectory_decoder(), fused.GridDecoder):
+            grid, metric = self._grid, self._metric_params()
+            return lambda z, n: grid.decode(z, _unit_times32(n), metric)
+
+        def decode(z: np.ndarray, n: int) -> tuple[np.ndarray, bool]:
+            poses = self.decode(z, n)
+            return poses, bool(np.isfinite(poses).all())
+        return decode
+
     def _trajectory_decoder(self):
         # The fused C decoder for the architecture it supports (NativeUnavailable where it is not built);
         # torch for any other.
@@ -166,5 +184,13 @@ class LatentModel:
 def _unit_times(n: int) -> np.ndarray:
     """n times evenly spaced on [0, 1] (read-only: shared between calls; linspace costs ~15 µs)."""
     t = np.linspace(0.0, 1.0, n)
+    t.flags.writeable = False
+    return t
+
+
+@functools.lru_cache(maxsize=64)
+def _unit_times32(n: int) -> np.ndarray:
+    """`_unit_times(n)` in the fused decoder's float32."""
+    t = _unit_times(n).astype(np.float32)
     t.flags.writeable = False
     return t

@@ -1,5 +1,7 @@
 """LatentModel: latents in, metric trajectories with unit quaternions out; bad requests are ValueErrors."""
 
+import dataclasses
+
 import numpy as np
 import torch
 import pytest
@@ -119,6 +121,24 @@ def test_unknown_family_is_rejected(tiny_fits):
     m = tiny_fits["pca", "trajectory"].model
     with pytest.raises(ValueError, match="unknown model family 'gan'"):
         LatentModel("gan", m.net, m.normaliser, m.names, m.kinds)
+
+
+def test_the_trusted_decoder_decodes_as_decode_does_and_says_whether_every_pose_is_finite(traj_model):
+    z = _latents(2)
+    poses, finite = traj_model.trusted_decoder()(z, 17)
+    assert finite is True and np.array_equal(poses, traj_model.decode(z, 17))
+    # a NaN in the de-normalisation (for the fused decoder: in the same C pass) shows in the answer
+    nan_mean = traj_model.normaliser.mean.copy()
+    nan_mean[2] = np.nan
+    broken = LatentModel(traj_model.family, traj_model.net, dataclasses.replace(traj_model.normaliser, mean=nan_mean),
+                         traj_model.names, traj_model.kinds)
+    poses, finite = broken.trusted_decoder()(z, 5)
+    assert finite is False and np.isnan(poses[..., 2]).all()
+
+
+def test_a_pose_model_has_no_trusted_trajectory_decoder(pose_model):
+    with pytest.raises(ValueError, match="pose model has no trajectories"):
+        pose_model.trusted_decoder()
 
 
 def test_fused_and_torch_trajectory_decoders_agree():

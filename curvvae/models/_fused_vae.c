@@ -734,7 +734,8 @@ INLINE void decode_grid_impl(const int K, const int n, const int n_lat, const in
                  const float *restrict wz_t,  /* (n_lat, hidden): decoder[0].weight[:, :L]^T */
                  const float *restrict wt,    /* (hidden,): decoder[0].weight[:, L] */
                  const float *restrict b1, const float *restrict w2, const float *restrict b2,
-                 const float *restrict z, const float *restrict t, double *restrict out, /* (K, n, D) */
+                 const double *restrict z,    /* (K, n_lat), rounded to float as it is read */
+                 const float *restrict t, double *restrict out, /* (K, n, D) */
                  float *restrict scratch,     /* (hidden,) */
                  const double *restrict metric) /* NULL, or (2 D + 5): scale, mean, quaternion index, reference */
 {
@@ -743,7 +744,7 @@ INLINE void decode_grid_impl(const int K, const int n, const int n_lat, const in
     for (int k = 0; k < K; ++k) {
         for (int j = 0; j < hidden; j += VW) { /* latent part of the pre-activation */
             vf a = vload(b1 + j);
-            for (int l = 0; l < n_lat; ++l) a += vload(wz_t + (size_t)l * hidden + j) * z[(size_t)k * n_lat + l];
+            for (int l = 0; l < n_lat; ++l) a += vload(wz_t + (size_t)l * hidden + j) * (float)z[(size_t)k * n_lat + l];
             vstore(scratch + j, a);
         }
         double *y = out + (size_t)k * n * out_dim;
@@ -756,7 +757,7 @@ INLINE void decode_grid_impl(const int K, const int n, const int n_lat, const in
 
 static void decode_grid(int K, int n, int n_lat, int hidden, int out_dim,
                  const float *wz_t, const float *wt, const float *b1, const float *w2, const float *b2,
-                 const float *z, const float *t, double *out, float *scratch, const double *metric)
+                 const double *z, const float *t, double *out, float *scratch, const double *metric)
 {
     if (out_dim > MAX_D || hidden % VW) return;
     if (n_lat == 3 && out_dim == 7) /* the fork model: the output accumulators stay in registers */
@@ -1113,7 +1114,9 @@ static PyObject *py_decoder_new(PyObject *self, PyObject *args)
     return cap;
 }
 
-/* decode(decoder, z (K, L) float32, t (n,) float32, out (K, n, D) float64, metric (2 D + 5) float64 | None) */
+/* decode(decoder, z (K, L) float64, t (n,) float32, out (K, n, D) float64, metric (2 D + 5) float64 | None)
+ *   -> True when every number written to out is finite (False: the weights or latents made a NaN or inf).
+ * The latents are rounded to float32 as they are read, as the kernels compute. */
 static PyObject *py_decode(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     if (nargs != 5) {
@@ -1124,10 +1127,10 @@ static PyObject *py_decode(PyObject *self, PyObject *const *args, Py_ssize_t nar
     if (!box) return NULL;
     const int L = box->n_lat, D = box->out_dim;
     Py_buffer z, t, o, m;
-    if (get_view(args[1], &z, 'f', -1, 0, "z") < 0) return NULL;
-    const Py_ssize_t K = z.len / 4 / L;
-    if (K * L * 4 != z.len) {
-        PyErr_Format(PyExc_ValueError, "z has %zd numbers, not whole latents of %d", z.len / 4, L);
+    if (get_view(args[1], &z, 'd', -1, 0, "z") < 0) return NULL;
+    const Py_ssize_t K = z.len / 8 / L;
+    if (K * L * 8 != z.len) {
+        PyErr_Format(PyExc_ValueError, "z has %zd numbers, not whole latents of %d", z.len / 8, L);
         PyBuffer_Release(&z);
         return NULL;
     }
@@ -1149,9 +1152,13 @@ static PyObject *py_decode(PyObject *self, PyObject *const *args, Py_ssize_t nar
     decode_grid((int)K, (int)n, L, box->hidden, D, box->views[DV_WZ_T].buf, box->views[DV_WT].buf,
                 box->views[DV_B1].buf, box->views[DV_W2].buf, box->views[DV_B2].buf, z.buf, t.buf, o.buf,
                 box->scratch, metric);
+    /* x - x is 0 for every finite x and NaN (which compares unequal to 0) for NaN and inf */
+    const double *y = o.buf;
+    int bad = 0;
+    for (Py_ssize_t i = 0; i < K * n * D; ++i) bad |= (y[i] - y[i]) != 0.0;
     if (metric) PyBuffer_Release(&m);
     PyBuffer_Release(&z); PyBuffer_Release(&t); PyBuffer_Release(&o);
-    Py_RETURN_NONE;
+    return PyBool_FromLong(!bad);
 }
 
 /* to_metric(x, metric): undo the normalisation of every pose of x in place (to_metric_row on each row of

@@ -160,11 +160,15 @@ class GridDecoder:
 
     def __call__(self, z: np.ndarray, t: np.ndarray, metric: np.ndarray | None = None) -> np.ndarray:
         """Normalised outputs; with `metric` (see `metric_params`) metric poses, as LatentModel.to_metric."""
-        z32 = np.ascontiguousarray(z, dtype=np.float32)
-        t32 = np.ascontiguousarray(t, dtype=np.float32)
-        out = np.empty((z32.shape[0], t32.shape[0], self._dims[2]), np.float64)  # de-normalised in double
-        self._decode(self._handle, z32, t32, out, metric)
+        out, _ = self.decode(np.ascontiguousarray(z, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float32),
+                             metric)
         return out
+
+    def decode(self, z: np.ndarray, t32: np.ndarray, metric: np.ndarray | None) -> tuple[np.ndarray, bool]:
+        """`__call__` for arrays already in the kernel's types: z C-contiguous float64 (K, L), t32 C-contiguous
+        float32 (n,). Also says whether every output is finite (checked in the same C call)."""
+        out = np.empty((len(z), len(t32), self._dims[2]), np.float64)  # de-normalised in double
+        return out, self._decode(self._handle, z, t32, out, metric)
 
     @staticmethod
     def metric_params(scale: np.ndarray, mean: np.ndarray, quat: slice | None, reference: np.ndarray | None):

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,11 +69,15 @@ class Served:
     latent_max: np.ndarray
     latent_source: str = "training"  # what latent_stats describe: "training" or "prior" (module docstring)
     screen_stats: np.ndarray = field(default=None, repr=False)  # the four above packed for fused.latent_screen
+    # a trajectory model's LatentModel.trusted_decoder (None for a pose model): the codec checked the latents
+    decode: object = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.screen_stats is None:
             object.__setattr__(self, "screen_stats", fused.latent_screen_stats(
                 self.latent_mean, self.latent_prec, self.latent_min, self.latent_max))
+        if self.decode is None and self.model.is_trajectory_model:
+            object.__setattr__(self, "decode", self.model.trusted_decoder())
 
     @property
     def far_flag(self) -> str:
@@ -95,11 +98,10 @@ class Served:
         ranged = source == "training"  # the prior has no range: its bounds never flag
         lo = np.asarray(stats.get("min", [-np.inf] * L) if ranged else [-np.inf] * L, dtype=np.float64)
         hi = np.asarray(stats.get("max", [np.inf] * L) if ranged else [np.inf] * L, dtype=np.float64)
-        if model.is_trajectory_model and L:
-            # decode once now: builds the decoder (the fused kernel's weight copies), so the first real
-            # query is as fast as the rest
-            model.decode(mean[None, :], 2)
-        return cls(name, path, model, signature, mean, prec, lo, hi, source)
+        served = cls(name, path, model, signature, mean, prec, lo, hi, source)
+        if served.decode is not None:
+            served.decode(mean[None, :], 2)  # once now, so the first real query is as fast as the rest
+        return served
 
 
 def _signature(path: Path) -> tuple:
@@ -207,8 +209,8 @@ class ModelService:
         if len(z) > self.config.max_latents:
             raise RequestError("bad_request", f"at most {self.config.max_latents} latents per request, got {len(z)}")
         n = request.n_waypoints
-        poses = m.decode(z, n)
-        if not math.isfinite(float(poses.sum())):  # the reply is built unchecked: never send a NaN
+        poses, finite = served.decode(z, n)
+        if not finite:  # the reply is built unchecked: never send a NaN
             raise RequestError("internal", f"model {served.name!r} produced non-finite poses for these latents")
         dist, flags = self.screen(served, z)
         # The request was validated by the codec and the poses just now: build the reply without
