@@ -13,9 +13,10 @@ Construction and decoding run the same checks: ``Message(...)`` turns each value
 form (``Kind.to_wire``), validates that with ``msgspec.convert`` against the same schema and
 finishes with the same ``from_wire`` step as ``decode``.  So a message object that exists is a
 valid message, and both name a problem the same way.  ``decode`` first tries a stricter schema
-from the same kinds (``Kind.strict_type``: finite floats and their ranges, fixed vector lengths
-checked by msgspec too) and then needs only what is left (``Kind.from_strict``); bytes the strict
-schema refuses take the path above, which decides and names the problem.
+from the same kinds (``Kind.strict_type``: finite floats and their ranges, fixed vector lengths,
+float64 typed arrays with every axis within the message's DIMS, checked by msgspec too) and then
+needs only what is left (``Kind.from_strict``); bytes the strict schema refuses take the path
+above, which decides and names the problem, in the same words either path would use.
 
 Wire form: one msgpack map, ``schema_version`` first, then the fields in declaration order
 (deterministic bytes, see proto/README.md).  Float arrays are plain msgpack float lists (small
@@ -186,19 +187,31 @@ class Kind:
 
     # --- decode's fast path: a stricter schema that checks in C what ``from_wire`` checks in Python
 
-    def strict_type(self) -> Any:
+    def strict_type(self, limits: Mapping[str, tuple[int, int]]) -> Any:
         """The msgspec annotation for decode's fast path: ``wire_type`` plus whatever of ``from_wire``'s
-        checks msgspec can make (finite floats and their ranges, fixed lengths). It accepts a subset of
-        what ``wire_type`` + ``from_wire`` accept, never more; a payload it refuses takes the full path,
-        which has the last word and names the problem."""
+        checks msgspec can make (finite floats and their ranges, fixed lengths, the bounds of a typed
+        array's shape from the message's DIMS ``limits``). It accepts a subset of what ``wire_type`` +
+        ``from_wire`` accept, never more; a payload it refuses takes the full path, which has the last
+        word and names the problem."""
         return self.wire_type()
 
     # False where ``strict_type`` says everything and the decoder keeps the value as it is
     strict_residual: ClassVar[bool] = True
 
-    def from_strict(self, raw: Any, dims: _Dims) -> Any:
-        """A wire value that passed ``strict_type`` -> the message's value (what ``strict_type`` left)."""
+    def from_strict(self, raw: Any, dims: _Dims | None) -> Any:
+        """A wire value that passed ``strict_type`` -> the message's value (what ``strict_type`` left).
+        ``dims`` is None only for a kind whose ``strict_binds`` is false."""
         return self.from_wire(raw, dims)
+
+    def symbols(self) -> tuple[str, ...]:
+        """The shape symbols this field binds, once per use (e.g. ("K", "L") for a (K, L) array)."""
+        return ()
+
+    def strict_binds(self, shared: frozenset[str]) -> bool:
+        """Whether ``from_strict`` needs the message's dims: False where the strict schema checked this
+        field's shape symbols against their limits and no other field of the message uses them
+        (``shared``: the symbols used more than once)."""
+        return True
 
     def to_meaning(self, value: Any) -> Any:
         """JSON-compatible view used by golden vectors and ``Message.to_dict``."""
@@ -287,7 +300,7 @@ class Float(Kind):
 
     strict_residual = False
 
-    def strict_type(self) -> Any:
+    def strict_type(self, limits: Mapping[str, tuple[int, int]]) -> Any:
         t = Annotated[float, _float_meta(self.lo, self.hi, self.lo_open)]
         return Union[t, None] if self.optional else t
 
@@ -351,16 +364,40 @@ class Floats(Kind):
     def wire_type(self) -> Any:
         return Annotated[list[float], Meta(max_length=64)] if self.wire == "list" else _TypedArray
 
-    def strict_type(self) -> Any:
+    def strict_type(self, limits: Mapping[str, tuple[int, int]]) -> Any:
         if self.wire == "bin":
-            return _TypedArray
+            # float64 only (float32 is converted on the full path), a shape of the right rank with every
+            # axis within its limits
+            axes = tuple(Annotated[int, Meta(ge=n, le=n)] if type(n) is int else Annotated[int, Meta(ge=0)]
+                         if n is None else Annotated[int, Meta(ge=limits[n][0], le=limits[n][1])]
+                         for n in self.shape)
+            return msgspec.defstruct("StrictFloat64Array", [("dtype", Literal["<f8"]), ("shape", tuple[axes]),
+                                                             ("data", bytes)], forbid_unknown_fields=True)
         n = self._fixed_shape[0] if self._fixed_shape is not None else None
         length = Meta(min_length=n, max_length=n) if n is not None and n <= 64 else Meta(max_length=64)
         return Annotated[list[Annotated[float, _float_meta(self.lo, self.hi, self.lo_open)]], length]
 
-    def from_strict(self, raw: Any, dims: _Dims) -> np.ndarray:
-        if self.wire == "bin":
-            return self.from_wire(raw, dims)
+    def symbols(self) -> tuple[str, ...]:
+        return tuple(n for n in self.shape if type(n) is str)
+
+    def strict_binds(self, shared: frozenset[str]) -> bool:
+        return self.wire != "bin" or any(n in shared for n in self.symbols())
+
+    def from_strict(self, raw: Any, dims: _Dims | None) -> np.ndarray:
+        if self.wire == "bin":  # float64, its shape's rank and bounds checked (strict_type)
+            shape, data = raw.shape, raw.data
+            count = math.prod(shape)
+            if 8 * count != len(data):
+                raise _Invalid(f"expected {8 * count} bytes for shape {list(shape)} <f8, got {len(data)}", ".data")
+            try:
+                a = np.frombuffer(data, _F64).reshape(shape)  # read-only: a view of the payload's bytes
+            except ValueError:  # e.g. a zero-size array with an axis beyond numpy's limits
+                raise _Invalid(f"expected a shape numpy can hold, got {_got(list(shape))}", ".shape") from None
+            if dims is not None and shape != self._fixed_shape:
+                self._bind_shape(shape, dims)
+            if not self._values_ok(a):
+                self._explain(a)
+            return a
         # finite, in range and (for a fixed shape) of its length: what is left is the shape symbols,
         # increasing values and unit norm
         if self._fixed_shape is None:
@@ -541,8 +578,11 @@ class ListOf(Kind):
     def wire_type(self) -> Any:
         return Annotated[list[self.item.wire_type()], Meta(max_length=self.max_items)]
 
-    def strict_type(self) -> Any:
-        return Annotated[list[self.item.strict_type()], Meta(max_length=self.max_items)]
+    def strict_type(self, limits: Mapping[str, tuple[int, int]]) -> Any:
+        return Annotated[list[self.item.strict_type(limits)], Meta(max_length=self.max_items)]
+
+    def symbols(self) -> tuple[str, ...]:
+        return ((self.length,) if type(self.length) is str else ()) + self.item.symbols()
 
     def from_strict(self, raw: list, dims: _Dims) -> list | tuple:
         return self._items(raw, dims, self.item.from_strict if self.item.strict_residual else None)
@@ -652,6 +692,9 @@ class Record(Json):
         self.required = dict(required)
         self._types = {k: kind.wire_type() for k, kind in self.required.items()}
 
+    def symbols(self) -> tuple[str, ...]:
+        return tuple(n for kind in self.required.values() for n in kind.symbols())
+
     def from_wire(self, raw: dict, dims: _Dims) -> dict:
         out = super().from_wire(raw, dims)
         missing = [k for k in self.required if k not in out]
@@ -749,6 +792,9 @@ _VERSION_DECODER = msgspec.msgpack.Decoder(_Version)
 # messages
 
 
+_NO_DEFAULT = object()  # a required field's place in Message._TEMPLATE (trusted checks it is given)
+
+
 def wire(kind: Kind, default: Any = dataclasses.MISSING, default_factory: Any = dataclasses.MISSING) -> Any:
     """Declare a message field: its kind plus an optional default."""
     return dataclasses.field(default=default, default_factory=default_factory, metadata={"kind": kind})
@@ -775,7 +821,17 @@ class Message:
     # decode's fast path: the stricter schema (``Kind.strict_type``); _PLAN's last entry per field is
     # the kind whose ``from_strict`` it still needs (None: none)
     _STRICT_DECODER: ClassVar[msgspec.msgpack.Decoder]
-    _ENCODE: ClassVar[tuple[tuple[str, Any], ...]]  # per field: name, Kind.encode_value
+    # decode's fast path after the strict schema, for the fields with something left to check: name, kind,
+    # and whether it needs the dims (Kind.strict_binds); _STRICT_DIMS: whether any does
+    _STRICT_PLAN: ClassVar[tuple[tuple[str, Kind, bool], ...]]
+    _STRICT_DIMS: ClassVar[bool]
+    # encode: the fields whose Python value is not its wire form, with their Kind.encode_value
+    _ENCODE: ClassVar[tuple[tuple[str, Any], ...]]
+    # trusted: every field in order with its default (_NO_DEFAULT where there is none), the fields whose
+    # default is made per message, and the float arrays (made read-only)
+    _TEMPLATE: ClassVar[dict[str, Any]]
+    _FACTORIES: ClassVar[tuple[tuple[str, Any], ...]]
+    _ARRAYS: ClassVar[tuple[str, ...]]
 
     def __post_init__(self) -> None:
         cls = type(self)
@@ -823,23 +879,22 @@ class Message:
         here. Decoding is never trusted: whatever this sends is checked again by the receiver's
         `decode`.
         """
-        self = object.__new__(cls)
-        for name, kind in cls._FIELDS:
-            if name in values:
-                value = values.pop(name)
-            else:
-                f = cls.__dataclass_fields__[name]
-                if f.default is not dataclasses.MISSING:
-                    value = f.default
-                elif f.default_factory is not dataclasses.MISSING:
-                    value = f.default_factory()
-                else:
-                    raise TypeError(f"{cls.__name__}.trusted: missing field {name!r}")
+        if not cls._REQUIRED <= values.keys():
+            missing = sorted(cls._REQUIRED - values.keys())
+            raise TypeError(f"{cls.__name__}.trusted: missing field(s) {', '.join(map(repr, missing))}")
+        if not values.keys() <= cls._NAMES:
+            raise TypeError(f"{cls.__name__}.trusted: unknown field(s) {', '.join(sorted(values.keys() - cls._NAMES))}")
+        fields = cls._TEMPLATE.copy()  # declaration order, which encode writes
+        fields.update(values)
+        for name, make in cls._FACTORIES:
+            if name not in values:
+                fields[name] = make()
+        for name in cls._ARRAYS:
+            value = fields[name]
             if type(value) is np.ndarray and value.flags.writeable:
                 value.setflags(write=False)
-            object.__setattr__(self, name, value)
-        if values:
-            raise TypeError(f"{cls.__name__}.trusted: unknown field(s) {', '.join(sorted(values))}")
+        self = object.__new__(cls)
+        self.__dict__.update(fields)
         return self
 
     def _check_message(self) -> None:
@@ -871,10 +926,11 @@ class Message:
     # --- wire
 
     def encode(self) -> bytes:
-        out: dict[str, Any] = {"schema_version": self.SCHEMA_VERSION}
+        # a message's __dict__ is its fields in declaration order (construction, decode and trusted set
+        # them so; a frozen dataclass takes no other attribute)
+        out: dict[str, Any] = {"schema_version": self.SCHEMA_VERSION, **self.__dict__}
         for name, convert in self._ENCODE:
-            value = getattr(self, name)
-            out[name] = value if convert is None else convert(value)
+            out[name] = convert(out[name])
         return _ENCODER.encode(out)
 
     @classmethod
@@ -903,7 +959,22 @@ class Message:
         if checked.schema_version not in cls.SUPPORTED_VERSIONS:
             raise cls._version_error(checked.schema_version)
         self = object.__new__(cls)
-        cls._fill(self, checked, strict)
+        if not strict:
+            cls._fill(self, checked)
+            return self
+        values = msgspec.structs.asdict(checked)  # the fields in order, as the strict schema left them
+        del values["schema_version"]
+        if UNSET in values.values():  # a field left out: its default is checked in full (_fill)
+            cls._fill(self, checked, strict)
+            return self
+        dims = _Dims(cls.DIMS) if cls._STRICT_DIMS else None
+        for name, kind, binds in cls._STRICT_PLAN:
+            try:
+                values[name] = kind.from_strict(values[name], dims if binds else None)
+            except _Invalid as e:
+                raise cls._error(name, e) from None
+        self.__dict__.update(values)
+        self._check_message()
         return self
 
     @classmethod
@@ -976,6 +1047,10 @@ def message(cls: type) -> type:
                               if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
     if cls.STREAM and not {"stamp_s", "seq"} <= cls._NAMES:
         raise TypeError(f"{cls.__name__}: a stream message needs stamp_s and seq")
+    uses = [n for _, kind in cls._FIELDS for n in kind.symbols()]  # each shape symbol, once per use
+    unknown = sorted(set(uses) - set(cls.DIMS))
+    if unknown:
+        raise TypeError(f"{cls.__name__}: shape symbol(s) {', '.join(unknown)} have no limits in DIMS")
     # The wire schema: schema_version first, then the fields in order. A field with a default may be
     # omitted on the wire (UNSET after decoding, then its default); encoding always writes it.
     # The strict schema (decode's fast path) is the same with each kind's `strict_type`.
@@ -986,11 +1061,11 @@ def message(cls: type) -> type:
         kind = f.metadata["kind"]
         if f.name in cls._REQUIRED:
             schema.append((f.name, kind.wire_type()))
-            strict_schema.append((f.name, kind.strict_type()))
+            strict_schema.append((f.name, kind.strict_type(cls.DIMS)))
             default = UNSET
         else:
             schema.append((f.name, Union[kind.wire_type(), UnsetType], UNSET))
-            strict_schema.append((f.name, Union[kind.strict_type(), UnsetType], UNSET))
+            strict_schema.append((f.name, Union[kind.strict_type(cls.DIMS), UnsetType], UNSET))
             if f.default_factory is not dataclasses.MISSING:
                 default = (lambda make=f.default_factory, kind=kind: kind.to_wire(make()))
             else:
@@ -1003,5 +1078,12 @@ def message(cls: type) -> type:
     strict_wire = msgspec.defstruct(f"{cls.__name__}StrictWire", strict_schema, kw_only=True,
                                     forbid_unknown_fields=True, module=cls.__module__)
     cls._STRICT_DECODER = msgspec.msgpack.Decoder(strict_wire)
-    cls._ENCODE = tuple((name, kind.encode_value) for name, kind in cls._FIELDS)
+    shared = frozenset(n for n in uses if uses.count(n) > 1)
+    cls._STRICT_PLAN = tuple((name, kind, kind.strict_binds(shared)) for name, kind in cls._FIELDS
+                             if kind.strict_residual)
+    cls._STRICT_DIMS = any(binds for _, _, binds in cls._STRICT_PLAN)
+    cls._ENCODE = tuple((name, kind.encode_value) for name, kind in cls._FIELDS if kind.encode_value is not None)
+    cls._TEMPLATE = {f.name: f.default if f.default is not dataclasses.MISSING else _NO_DEFAULT for f in fields}
+    cls._FACTORIES = tuple((f.name, f.default_factory) for f in fields if f.default_factory is not dataclasses.MISSING)
+    cls._ARRAYS = tuple(name for name, kind in cls._FIELDS if isinstance(kind, Floats))
     return cls

@@ -9,6 +9,7 @@ import os
 import warnings
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -71,6 +72,65 @@ def test_decode_of_mutated_messages(name, data):
     else:
         wire[key] = data.draw(structures)
     decode_all(msgpack.packb(wire, use_bin_type=True))
+
+
+class _NoStrictSchema:
+    """Stands in for a message's strict decoder: refuses everything, so decode takes its full path."""
+
+    def decode(self, data):
+        raise msgspec.ValidationError("the strict schema is switched off")
+
+
+def _decided(cls, data: bytes):
+    try:
+        return cls.decode(data)
+    except ProtoError as e:
+        return f"ProtoError: {e}"
+
+
+def _mutated_typed_array(data, arr: dict) -> dict:
+    """A message's typed array with its dtype, shape or data changed a little (or not at all)."""
+    arr = dict(arr)
+    what = data.draw(st.sampled_from(["dtype", "shape", "data", "nan", "none"]))
+    if what == "dtype":
+        arr["dtype"] = data.draw(st.sampled_from(["<f4", "<f8", ">f8"]))
+    elif what == "shape":
+        shape = list(arr["shape"])
+        i = data.draw(st.integers(0, len(shape) - 1))
+        shape[i] = data.draw(st.integers(-1, shape[i] + 2))
+        arr["shape"] = shape
+    elif what == "data":
+        arr["data"] = arr["data"][:data.draw(st.integers(0, len(arr["data"]) + 8))]
+    elif what == "nan" and arr["data"]:
+        i = data.draw(st.integers(0, len(arr["data"]) // 8 - 1)) * 8
+        arr["data"] = arr["data"][:i] + data.draw(st.sampled_from([b"\x00" * 6 + b"\xf8\x7f", b"\x00" * 6 + b"\xf0\x7f"])) \
+            + arr["data"][i + 8:]
+    return arr
+
+
+@SETTINGS
+@given(st.sampled_from(sorted(EXAMPLES)), st.data())
+def test_the_strict_fast_path_decides_every_payload_as_the_full_path_does(name, data):
+    # decode's fast path (the strict schema, then only what it left) is an optimisation: the same message
+    # or the same error, word for word, as the schema decoder and every kind's full check
+    cls = type(EXAMPLES[name])
+    wire = msgpack.unpackb(EXAMPLES[name].encode(), raw=False)
+    for _ in range(data.draw(st.integers(1, 2))):
+        arrays = sorted(k for k, v in wire.items() if isinstance(v, dict) and v.keys() == {"dtype", "shape", "data"}
+                        and isinstance(v["shape"], list) and v["shape"] and isinstance(v["data"], bytes))
+        if arrays and data.draw(st.booleans()):
+            key = data.draw(st.sampled_from(arrays))
+            wire[key] = _mutated_typed_array(data, wire[key])
+        else:
+            wire[data.draw(st.sampled_from(sorted(wire)))] = data.draw(structures)
+    payload = msgpack.packb(wire, use_bin_type=True)
+    fast = _decided(cls, payload)
+    strict, cls._STRICT_DECODER = cls._STRICT_DECODER, _NoStrictSchema()
+    try:
+        full = _decided(cls, payload)
+    finally:
+        cls._STRICT_DECODER = strict
+    assert fast == full if isinstance(fast, Message) else fast == full, (fast, full)
 
 
 @SETTINGS

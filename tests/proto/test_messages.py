@@ -423,7 +423,7 @@ def test_trusted_fills_defaults_and_refuses_unknown_or_missing_fields():
     assert ok.request_id == "" and ok == ErrorReply(code="bad_request", message="no")
     with pytest.raises(TypeError, match="unknown field"):
         ErrorReply.trusted(code="x", message="y", colour="red")
-    with pytest.raises(TypeError, match="missing field 'message'"):
+    with pytest.raises(TypeError, match=r"missing field\(s\) 'message'"):
         ErrorReply.trusted(code="x")
 
 
@@ -442,3 +442,13 @@ def test_a_trajectory_reply_holds_as_many_trajectories_as_a_request_may_ask_for(
                             flags=[[] for _ in range(k)], latent_mahalanobis=np.ones(k))
     back = TrajectoryReply.decode(reply.encode())
     assert len(back.flags) == k and back.poses.shape == (k, 2, 3)
+
+
+def test_a_shape_symbol_without_limits_is_refused_where_the_message_is_declared():
+    from curvvae_proto.codec import Floats, Message, message, wire
+
+    with pytest.raises(TypeError, match=r"Orphan: shape symbol\(s\) M have no limits in DIMS"):
+        @message
+        class Orphan(Message):
+            DIMS = {"K": (1, 4)}
+            values: np.ndarray = wire(Floats(("K", "M"), wire="bin"))
