@@ -730,14 +730,6 @@ INLINE void decode_rows(const int B, const int hidden, const int out_dim,
     }
 }
 
-/* Waypoints per pass over the hidden units: 3 where AVX-512's 32 vector registers hold 3 x 7 accumulators; with
- * 16 registers (AVX2, SSE) they spill, and one waypoint at a time is faster (x86-64-v3, 64 waypoints of the
- * default model: 16.8 us against 21.5 us). The rows are independent, so the results do not depend on it. */
-#ifdef __AVX512F__
-#define DECODE_ROWS 3
-#else
-#define DECODE_ROWS 1
-#endif
 INLINE void decode_grid_impl(const int K, const int n, const int n_lat, const int hidden, const int out_dim,
                  const float *restrict wz_t,  /* (n_lat, hidden): decoder[0].weight[:, :L]^T */
                  const float *restrict wt,    /* (hidden,): decoder[0].weight[:, L] */
@@ -747,7 +739,8 @@ INLINE void decode_grid_impl(const int K, const int n, const int n_lat, const in
                  float *restrict scratch,     /* (hidden,) */
                  const double *restrict metric) /* NULL, or (2 D + 5): scale, mean, quaternion index, reference */
 {
-    const int B = out_dim <= 8 ? DECODE_ROWS : 1;
+    /* 3 rows x 7 outputs = 21 accumulators: they and the operands fit the 32 vector registers of AVX-512VL */
+    const int B = out_dim <= 8 ? 3 : 1;
     for (int k = 0; k < K; ++k) {
         for (int j = 0; j < hidden; j += VW) { /* latent part of the pre-activation */
             vf a = vload(b1 + j);
