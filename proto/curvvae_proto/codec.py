@@ -390,7 +390,7 @@ class Floats(Kind):
             if 8 * count != len(data):
                 raise _Invalid(f"expected {8 * count} bytes for shape {list(shape)} <f8, got {len(data)}", ".data")
             try:
-                a = np.frombuffer(data, _F64).reshape(shape)  # read-only: a view of the payload's bytes
+                a = np.ndarray(shape, _F64, data)  # read-only: a view of the payload's bytes
             except ValueError:  # e.g. a zero-size array with an axis beyond numpy's limits
                 raise _Invalid(f"expected a shape numpy can hold, got {_got(list(shape))}", ".shape") from None
             if dims is not None and shape != self._fixed_shape:

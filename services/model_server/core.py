@@ -199,13 +199,13 @@ class ModelService:
     def trajectory(self, request: TrajectoryRequest, model_name: str = "") -> TrajectoryReply:
         """Decode the request's latents; the model is named by the key or, failing that, the request."""
         served = self._served(model_name or request.model)
-        m = served.model
         z = request.latents  # the codec guarantees (K, L), finite, K <= 10000, 2 <= n_waypoints <= 4096
-        if not m.is_trajectory_model:
+        if served.decode is None:
             raise RequestError("bad_request", f"model {served.name!r} is a pose model; it has no trajectories")
-        if z.shape[1] != m.latent_dim:
-            raise RequestError("bad_request", f"latents must have {m.latent_dim} entries each for model "
-                                              f"{served.name!r}, got shape {tuple(z.shape)}")
+        L = len(served.latent_mean)  # the model's latent size
+        if z.shape[1] != L:
+            raise RequestError("bad_request", f"latents must have {L} entries each for model {served.name!r}, "
+                                              f"got shape {tuple(z.shape)}")
         if len(z) > self.config.max_latents:
             raise RequestError("bad_request", f"at most {self.config.max_latents} latents per request, got {len(z)}")
         n = request.n_waypoints
@@ -216,7 +216,7 @@ class ModelService:
         # The request was validated by the codec and the poses just now: build the reply without
         # re-checking every field (TrajectoryReply.trusted).
         return TrajectoryReply.trusted(model=served.name, t_s=_times(n, request.duration_s), poses=poses,
-                                       pose_names=m.names, flags=flags, latent_mahalanobis=dist,
+                                       pose_names=served.model.names, flags=flags, latent_mahalanobis=dist,
                                        request_id=request.request_id)
 
     def latent_search(self, request: LatentSearchRequest, model_name: str = "") -> LatentSearchReply:
