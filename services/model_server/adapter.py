@@ -93,12 +93,13 @@ class ModelServerAdapter:
     def _count_served(self, flags: list[list[str]], model: str, request_id: str) -> None:
         """Metrics and the flag event for served trajectories."""
         self.metrics.trajectories.inc(len(flags))
+        if not any(flags):  # most latents earn no flag
+            return
         flagged = [f for fl in flags for f in fl]
-        if flagged:
-            for f in set(flagged):
-                self.metrics.flagged.labels(f).inc(flagged.count(f))
-            self.events.accept("latent_flagged", f"served {len(flags)} trajectories from {model}; "
-                               f"flags: {sorted(set(flagged))}", model=model, request_id=request_id)
+        for f in set(flagged):
+            self.metrics.flagged.labels(f).inc(flagged.count(f))
+        self.events.accept("latent_flagged", f"served {len(flags)} trajectories from {model}; "
+                           f"flags: {sorted(set(flagged))}", model=model, request_id=request_id)
 
     def _on_latent_search(self, query) -> None:
         self._answer(query, "latent_search", self._latent_search)
