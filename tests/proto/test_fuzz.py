@@ -101,7 +101,7 @@ def _mutated_typed_array(data, arr: dict) -> dict:
         arr["shape"] = shape
     elif what == "data":
         arr["data"] = arr["data"][:data.draw(st.integers(0, len(arr["data"]) + 8))]
-    elif what == "nan" and arr["data"]:
+    elif what == "nan" and len(arr["data"]) >= 8:
         i = data.draw(st.integers(0, len(arr["data"]) // 8 - 1)) * 8
         arr["data"] = arr["data"][:i] + data.draw(st.sampled_from([b"\x00" * 6 + b"\xf8\x7f", b"\x00" * 6 + b"\xf0\x7f"])) \
             + arr["data"][i + 8:]
@@ -117,7 +117,8 @@ def test_the_strict_fast_path_decides_every_payload_as_the_full_path_does(name, 
     wire = msgpack.unpackb(EXAMPLES[name].encode(), raw=False)
     for _ in range(data.draw(st.integers(1, 2))):
         arrays = sorted(k for k, v in wire.items() if isinstance(v, dict) and v.keys() == {"dtype", "shape", "data"}
-                        and isinstance(v["shape"], list) and v["shape"] and isinstance(v["data"], bytes))
+                        and isinstance(v["shape"], list) and v["shape"] and all(type(n) is int for n in v["shape"])
+                        and isinstance(v["data"], bytes))
         if arrays and data.draw(st.booleans()):
             key = data.draw(st.sampled_from(arrays))
             wire[key] = _mutated_typed_array(data, wire[key])
