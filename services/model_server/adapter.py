@@ -48,29 +48,44 @@ class ModelServerAdapter:
         undeclare_all(self._queryables)
         self._queryables = []
 
-    def _answer(self, query, endpoint: str, handle) -> None:
-        """Run `handle(key, payload) -> message`, reply, and account for the outcome."""
+    def _answer(self, query, endpoint: str, handle, account=None) -> None:
+        """Run `handle(key, payload) -> message`, reply, then `account(message)` (metrics, events) and the
+        outcome's metrics.
+
+        The query is finalized (`drop`) as soon as its answer is sent: the client has it then, not after the
+        bookkeeping (nor whenever Python would finalize the query object)."""
         t0 = time.perf_counter()
         key_expr = query.key_expr
         key = str(key_expr)
-        outcome = "ok"
+        message = refused = failed = None
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            query.reply(key_expr, handle(key, payload).encode())
+            message = handle(key, payload)
+            query.reply(key_expr, message.encode())
         except (ProtoError, RequestError) as e:
-            code = e.code if isinstance(e, RequestError) else "bad_request"
-            outcome = code
-            reply_error(query, code, str(e))
-            self.events.reject(code, f"{endpoint} query on {key} refused: {e}", key=key)
+            refused = e
+            reply_error(query, e.code if isinstance(e, RequestError) else "bad_request", str(e))
         except Exception as e:  # a bug must not take the server down: answer, report, keep serving
-            outcome = "internal"
+            failed = e
             reply_error(query, "internal", f"internal error: {type(e).__name__}: {e}")
-            self.events.fault("internal_error", f"{endpoint} query on {key} failed: {type(e).__name__}: {e}",
-                              key=key)
-            log.exception("%s query failed", endpoint)
         finally:
-            (self._ok[endpoint] if outcome == "ok" else self.metrics.requests.labels(endpoint, outcome)).inc()
-            self._latency[endpoint].observe(time.perf_counter() - t0)
+            query.drop()
+        outcome = "ok"
+        if refused is not None:
+            outcome = refused.code if isinstance(refused, RequestError) else "bad_request"
+            self.events.reject(outcome, f"{endpoint} query on {key} refused: {refused}", key=key)
+        elif failed is not None:
+            outcome = "internal"
+            self.events.fault("internal_error", f"{endpoint} query on {key} failed: {type(failed).__name__}: "
+                                                f"{failed}", key=key)
+            log.error("%s query failed", endpoint, exc_info=failed)
+        elif account is not None:
+            try:
+                account(message)
+            except Exception:  # answered already: report it, keep serving
+                log.exception("%s query answered, its accounting failed", endpoint)
+        (self._ok[endpoint] if outcome == "ok" else self.metrics.requests.labels(endpoint, outcome)).inc()
+        self._latency[endpoint].observe(time.perf_counter() - t0)
 
     def _model_name(self, key: str) -> str:
         """The model a concrete key names (parsed once per key: a handful of keys carry all the traffic)."""
@@ -82,31 +97,31 @@ class ModelServerAdapter:
         return name
 
     def _on_trajectory(self, query) -> None:
-        self._answer(query, "trajectory", self._trajectory)
+        self._answer(query, "trajectory", self._trajectory, self._count_served)
 
     def _trajectory(self, key: str, payload: bytes):
-        request = TrajectoryRequest.decode(payload)
-        reply = self.service.trajectory(request, self._model_name(key))
-        self._count_served(reply.flags, reply.model, request.request_id)
-        return reply
+        return self.service.trajectory(TrajectoryRequest.decode(payload), self._model_name(key))
 
-    def _count_served(self, flags: list[list[str]], model: str, request_id: str) -> None:
+    def _count_served(self, reply) -> None:
         """Metrics and the flag event for served trajectories."""
+        flags = reply.flags
         self.metrics.trajectories.inc(len(flags))
         if not any(flags):  # most latents earn no flag
             return
         flagged = [f for fl in flags for f in fl]
         for f in set(flagged):
             self.metrics.flagged.labels(f).inc(flagged.count(f))
-        self.events.accept("latent_flagged", f"served {len(flags)} trajectories from {model}; "
-                           f"flags: {sorted(set(flagged))}", model=model, request_id=request_id)
+        self.events.accept("latent_flagged", f"served {len(flags)} trajectories from {reply.model}; "
+                           f"flags: {sorted(set(flagged))}", model=reply.model, request_id=reply.request_id)
 
     def _on_latent_search(self, query) -> None:
-        self._answer(query, "latent_search", self._latent_search)
+        self._answer(query, "latent_search", self._latent_search, self._count_searched)
 
     def _latent_search(self, key: str, payload: bytes):
-        request = LatentSearchRequest.decode(payload)
-        reply = self.service.latent_search(request, self.keys.model_name(key))
+        return self.service.latent_search(LatentSearchRequest.decode(payload), self.keys.model_name(key))
+
+    def _count_searched(self, reply) -> None:
+        """Metrics, and the event for targets no latent reaches."""
         n_reached = sum(reply.reached)
         self.metrics.search_targets.labels("reached").inc(n_reached)
         if n_reached < len(reply.reached):
@@ -114,8 +129,7 @@ class ModelServerAdapter:
             missed = [f"{t:g}" for t, ok in zip(reply.target_tilt_deg.tolist(), reply.reached) if not ok]
             self.events.accept("tilt_unreachable", f"model {reply.model}: no latent for tilt(s) {', '.join(missed)} "
                                f"deg; {[n for n in reply.notes if n][0]}", model=reply.model,
-                               request_id=request.request_id)
-        return reply
+                               request_id=reply.request_id)
 
     def _on_info(self, query) -> None:
         self._answer(query, "info", lambda key, payload: self.service.info(self.keys.model_name(key)))

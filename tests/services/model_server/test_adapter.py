@@ -23,17 +23,31 @@ KEYS = Keys(prefix="test")
 
 
 class FakeQuery:
-    def __init__(self, key: str, payload: bytes | None):
+    """A zenoh Query as the adapter sees it: a dropped (finalized) query refuses replies, as zenoh's does."""
+
+    def __init__(self, key: str, payload: bytes | None, events: "Events | None" = None):
         self.key_expr = key
         self.payload = None if payload is None else type("Payload", (), {"to_bytes": lambda _s: payload})()
         self.ok: bytes | None = None
         self.err: bytes | None = None
+        self.events = events
+        self.dropped = False
+        self.events_when_dropped: int | None = None  # how many events had been sent when it was finalized
 
     def reply(self, key, data: bytes) -> None:
+        if self.dropped:
+            raise RuntimeError("Dropped query")
         self.ok = data
 
     def reply_err(self, data: bytes) -> None:
+        if self.dropped:
+            raise RuntimeError("Dropped query")
         self.err = data
+
+    def drop(self) -> None:
+        if not self.dropped and self.events is not None:
+            self.events_when_dropped = len(self.events.seen)
+        self.dropped = True
 
 
 class FakeSession:
@@ -78,6 +92,7 @@ def wired(served):
 def _ask(session, model: str, payload: bytes | None) -> FakeQuery:
     query = FakeQuery(KEYS.model_latent_search(model), payload)
     session.queryables[KEYS.model_latent_search_all](query)
+    assert query.dropped
     return query
 
 
@@ -128,9 +143,10 @@ def test_bad_searches_get_reply_err_with_a_clear_message_and_are_counted(wired, 
 # --- trajectories
 
 
-def _traj(session, model: str, payload: bytes | None) -> FakeQuery:
-    query = FakeQuery(KEYS.model_trajectory(model), payload)
+def _traj(session, model: str, payload: bytes | None, events: Events | None = None) -> FakeQuery:
+    query = FakeQuery(KEYS.model_trajectory(model), payload, events)
     session.queryables[KEYS.model_trajectory_all](query)
+    assert query.dropped  # every query is finalized, answered or refused
     return query
 
 
@@ -151,9 +167,10 @@ def test_a_flagged_latent_is_counted_and_reported(wired, served):
     session, events, metrics = wired
     far = served.store.models["curvvae"].latent_max + 10.0
     for i in range(2):
-        q = _traj(session, "curvvae", TrajectoryRequest(latents=far[None], request_id=f"far{i}").encode())
+        q = _traj(session, "curvvae", TrajectoryRequest(latents=far[None], request_id=f"far{i}").encode(), events)
         assert TrajectoryReply.decode(q.ok).flags == [["latent_outside_training_distribution",
                                                        "latent_outside_training_range"]]
+        assert q.events_when_dropped == i  # the client had its answer before the event was sent
     assert [d["request_id"] for d in events.details] == ["far0", "far1"]
     assert events.seen[0][2] == events.seen[1][2] and "served 1 trajectories from curvvae" in events.seen[0][2]
     assert _count(metrics, "curvvae_model_server_flagged_latents_total",
@@ -176,3 +193,31 @@ def test_bad_requests_get_an_error_naming_the_problem_and_others_an_answer(wired
     err = ErrorReply.decode(q.err)
     assert q.ok is None and err.code == code and words in err.message
     assert _count(metrics, "curvvae_model_server_requests_total", endpoint="trajectory", outcome=code) == 1
+
+
+def test_a_refusal_is_finalized_before_its_event_is_sent(wired):
+    session, events, _ = wired
+    q = _traj(session, "curvvae", b"\x93garbage", events)
+    assert q.err is not None and q.events_when_dropped == 0 and events.seen[-1][:2] == ("reject", "bad_request")
+
+
+def test_a_bug_in_answering_gets_an_internal_error_and_a_fault_event_and_the_server_keeps_serving(wired, served,
+                                                                                                  monkeypatch):
+    session, events, metrics = wired
+    monkeypatch.setattr(served, "trajectory", lambda request, name: 1 / 0)
+    q = _traj(session, "curvvae", TrajectoryRequest(latents=[[0.0, 0.0, 0.0]]).encode(), events)
+    err = ErrorReply.decode(q.err)
+    assert q.ok is None and err.code == "internal" and "ZeroDivisionError" in err.message
+    assert q.events_when_dropped == 0 and events.seen[-1][:2] == ("fault", "internal_error")
+    assert _count(metrics, "curvvae_model_server_requests_total", endpoint="trajectory", outcome="internal") == 1
+    monkeypatch.undo()
+    assert _traj(session, "curvvae", TrajectoryRequest(latents=[[0.0, 0.0, 0.0]]).encode()).ok is not None
+
+
+def test_a_bug_in_the_accounting_after_an_answer_leaves_the_answer_alone(wired, monkeypatch, caplog):
+    session, events, metrics = wired
+    monkeypatch.setattr(ModelServerAdapter, "_count_served", lambda self, reply: 1 / 0)
+    q = _traj(session, "curvvae", TrajectoryRequest(latents=[[0.0, 0.0, 0.0]]).encode(), events)
+    assert q.err is None and TrajectoryReply.decode(q.ok).poses.shape == (1, 64, 7)
+    assert "its accounting failed" in caplog.text and events.seen == []
+    assert _count(metrics, "curvvae_model_server_requests_total", endpoint="trajectory", outcome="ok") == 1
