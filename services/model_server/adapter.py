@@ -63,16 +63,17 @@ class ModelServerAdapter:
             message = handle(key, payload)
             query.reply(key_expr, message.encode())
         except (ProtoError, RequestError) as e:
-            refused = e
-            reply_error(query, e.code if isinstance(e, RequestError) else "bad_request", str(e))
+            refused, code = e, (e.code if isinstance(e, RequestError) else "bad_request")
+            reply_error(query, code, str(e))
         except Exception as e:  # a bug must not take the server down: answer, report, keep serving
             failed = e
             reply_error(query, "internal", f"internal error: {type(e).__name__}: {e}")
         finally:
             query.drop()
+            answered_s = time.perf_counter() - t0  # the request-latency histogram: query to answer sent
         outcome = "ok"
         if refused is not None:
-            outcome = refused.code if isinstance(refused, RequestError) else "bad_request"
+            outcome = code
             self.events.reject(outcome, f"{endpoint} query on {key} refused: {refused}", key=key)
         elif failed is not None:
             outcome = "internal"
@@ -85,7 +86,7 @@ class ModelServerAdapter:
             except Exception:  # answered already: report it, keep serving
                 log.exception("%s query answered, its accounting failed", endpoint)
         (self._ok[endpoint] if outcome == "ok" else self.metrics.requests.labels(endpoint, outcome)).inc()
-        self._latency[endpoint].observe(time.perf_counter() - t0)
+        self._latency[endpoint].observe(answered_s)
 
     def _model_name(self, key: str) -> str:
         """The model a concrete key names (parsed once per key: a handful of keys carry all the traffic)."""
