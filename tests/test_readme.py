@@ -25,6 +25,19 @@ def test_readme_has_a_setup_plus_main_job_and_a_setup_plus_tests_command():
     assert (ROOT / "scripts/setup.sh").is_file()
 
 
+def test_setup_installs_every_program_a_test_skips_without():
+    """A fresh machine's test run skips nothing: each program a test looks up (`shutil.which`, the browser's
+    paths) is one scripts/setup.sh installs as root. `curvvae` is the project's own; `systemctl` has a stand-in."""
+    setup = (ROOT / "scripts/setup.sh").read_text()
+    declared = set(re.findall(r"\[([\w-]+)\]=[\w-]+", setup))
+    looked_up = set()
+    for path in (ROOT / "tests").rglob("*.py"):
+        looked_up |= set(re.findall(r'shutil\.which\("([\w-]+)"', path.read_text()))
+    from tests.services.console.browser import CHROMEDRIVER, CHROMIUM
+    looked_up |= {CHROMIUM.name, CHROMEDRIVER.name}
+    assert looked_up - {"curvvae", "systemctl"} <= declared, sorted(looked_up - declared)
+
+
 def test_ci_runs_exactly_the_readme_test_command():
     _, tests = _readme_commands()
     ci = (ROOT / ".ci/run").read_text()

@@ -32,9 +32,9 @@ GRAFANA = REPO / "deploy" / "grafana"
 ALERT_TESTS = Path(__file__).parent / "prometheus" / "alerts_test.yml"
 JOBS = {f"curvvae-{s.replace('_', '-')}": s for s in SERVICES}  # job name -> service
 needs_promtool = pytest.mark.skipif(shutil.which("promtool") is None,
-                                    reason="promtool is not installed (Debian: apt-get install prometheus)")
+                                    reason="promtool is not installed (sudo apt-get install prometheus; scripts/setup.sh installs it when run as root)")
 needs_prometheus = pytest.mark.skipif(shutil.which("prometheus") is None,
-                                      reason="prometheus is not installed (Debian: apt-get install prometheus)")
+                                      reason="prometheus is not installed (sudo apt-get install prometheus; scripts/setup.sh installs it when run as root)")
 
 
 def _promtool(*args: str) -> subprocess.CompletedProcess:
@@ -184,7 +184,7 @@ def _get(base: str, path: str) -> dict:
 def prometheus(lab, tmp_path_factory):
     """Debian's prometheus on the shipped config, scraping the running units twice a second."""
     if shutil.which("prometheus") is None:
-        pytest.skip("prometheus is not installed (Debian: apt-get install prometheus)")
+        pytest.skip("prometheus is not installed (sudo apt-get install prometheus; scripts/setup.sh installs it when run as root)")
     deployment = lab.running()
     d = tmp_path_factory.mktemp("prometheus")
     config = (PROMETHEUS / "prometheus.yml").read_text()

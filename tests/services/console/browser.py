@@ -21,7 +21,7 @@ def missing() -> str | None:
     """Why no browser test can run here, or None."""
     for path in (CHROMIUM, CHROMEDRIVER):
         if not path.exists():
-            return f"{path} is not installed (apt-get install chromium chromium-driver; .ci/run installs them)"
+            return f"{path} is not installed (sudo apt-get install chromium chromium-driver; scripts/setup.sh installs them when run as root)"
     try:
         import selenium  # noqa: F401
     except ImportError:
