@@ -8,7 +8,8 @@ model's latent mean, spanning the mean +- 3 standard deviations of its latent Ga
 slider box), every other latent held at the mean. Measured from the client: the first map as soon as the
 planner is ready (its worker processes start with it and may still be starting; `--core`: the first map
 starts them), the same slice planned again once they run (held coordinate moved by 1e-9, so nothing
-is cached), and the cached re-query. Goal (issue 15): the 41 x 41 map in <= 10 s on 2 cores.
+is cached), and the cached re-query. Goal: the 41 x 41 map in <= 10 s on 2 cores, a wait a console user sits
+through for a new slice.
 `--core`: the same three maps without the stack or Zenoh, the model server's core decoding and the
 planner's FeasibilityMap judging in this process (the engine alone, with both cores to itself: no sim
 or controller running beside it). Last line JSON.

@@ -15,9 +15,10 @@ set in the sweep's units. In one run, alternating, each `rounds` times (the best
   GPU       where torch sees one: the ensemble of --gpu-models members vs the same code with one
             member at a time; otherwise reported as not measured
 
-Prints ms per model-batch for each, the goal (<= 4 ms on this CPU; the authors' trainer takes
-11.75 ms per batch here, issue 7) and the load average before and after (other work on the
-machine slows every figure). The last line is JSON.
+Prints ms per model-batch for each, the goal (<= 4 ms on 2 cores: the paper's Fig. 4 sweep, 870 models x
+24,000 batches, then runs in about a day; the authors' trainer takes 11.75 ms per batch of this setting,
+the reference in docs/benchmarks.md) and the load average before and after (other work on the machine
+slows every figure). The last line is JSON.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import time
 from pathlib import Path
 
 GOAL_MS = 4.0
-AUTHORS_MS = 11.75  # the authors' trainer for this setting on this machine (issue 7)
+AUTHORS_MS = 11.75  # the authors' trainer for this setting on 2 cores: the reference figure (docs/benchmarks.md)
 GPU_GOAL_RATIO = 20.0
 
 
@@ -55,7 +56,7 @@ def _members(cfg, n: int, batches: int):
 
 
 def _train_in_worker(member) -> float:
-    from curvvae.sweep import _WORKER
+    from curvvae.sweep.training import _WORKER  # what the pool's workers hold: the config and the data
     from curvvae.train import train_vae
 
     mc, tc = member

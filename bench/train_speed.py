@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 GOAL_S_PER_1000 = 4.0
-REFERENCE_S_PER_1000 = 16.0  # a straightforward public implementation, measured on this machine class (issue 2)
+REFERENCE_S_PER_1000 = 16.0  # a straightforward public implementation on 2 cores: the reference (docs/benchmarks.md)
 
 
 def _rss_mb() -> float:

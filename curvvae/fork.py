@@ -122,7 +122,7 @@ def level_axis(quats: np.ndarray) -> np.ndarray:
 
 
 def authors_start_angle_deg(quats: np.ndarray) -> np.ndarray:
-    """(K, 4) -> (K,) the start angle as the paper's authors measured it (shared/data/authors-banana-curvvae).
+    """(K, 4) -> (K,) the start angle as the paper's authors measured it (docs/reproduction.md, section 1).
 
     q' = (0, 0, 1, 0) q (a half turn about the world's Y), e_x its first static-xyz Euler angle, and
     angle = PRONG_BEND_RAD - e_x. It equals `tilt_deg` when the prong line is level (e_y = 0) and drifts

@@ -45,7 +45,7 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be imported; the message names the file and the problem."""
 
 
-# --- the authors' published banana model (shared/data/authors-banana-curvvae/README.md) -----------
+# --- the authors' published banana model (docs/reproduction.md, section 1) -------------------------
 
 AUTHORS_REPOSITORY = "travers-rhodes/IROS2022CurvVAE"
 AUTHORS_BRANCH = "banana_demo"

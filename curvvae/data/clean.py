@@ -1,6 +1,6 @@
 """The paper's cleaning pipeline: raw fork recordings -> aligned 64-sample attempts (a DemoSet).
 
-Nine steps (shared/reference/food_dataset.md, paper section IV-A):
+Nine steps (paper section IV-A; docs/dataset.md has them with their sources):
 
 1. raw marker pose -> fork-tip pose in the robot-style frame (raw.marker_to_tip_pose);
 2. drop left-to-right recordings (lateral plate->mouth travel against the majority);

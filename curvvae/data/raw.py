@@ -1,6 +1,6 @@
 """Reader and writer for the raw fork-demonstration CSV format, and the frame conversion.
 
-Format (shared/reference/food_dataset.md): folders `subjectK_<food>/` holding
+Format (the dataset's publication; docs/dataset.md): folders `subjectK_<food>/` holding
 one `N.csv` per trial; header
 `Time(s),F_x(N),F_y(N),F_z(N),T_x(Nm),T_y(Nm),T_z(Nm),P_x(m),P_y(m),P_z(m),O_x(rad),O_y(rad),O_z(rad)`;
 P is the motion-capture marker origin in a Y-up world, O are ZYX Euler angles.
@@ -45,7 +45,7 @@ _WRENCH = slice(1, 7)
 _POS = slice(7, 10)
 _EULER = slice(10, 13)
 
-# Step 1 constants (food_dataset.md).
+# Step 1 constants (docs/dataset.md).
 TIP_OFFSET_M = 0.274  # fork tip along the fork frame's +z
 MARKER_TO_FORK_QUAT = np.array([0.5, 0.5, -0.5, 0.5])  # right-multiplied: the fork frame (below)
 # The fork frame: +z is the fork's centre line, from the marker at the handle's end to the tip; +x points

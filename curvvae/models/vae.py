@@ -8,7 +8,7 @@ Two settings share this code:
   * pose model g(z) (the paper's Fig. 4 setting): no time input.
 
 The losses are written exactly as in the paper (section III) and the
-authors' code (shared/reference/paper_results.md); they are what the
+authors' code (docs/paper.md); they are what the
 autograd training step uses and the readable reference that the fused C
 trainer (`curvvae.models.fused`) is tested against. Where the curvature is
 measured (points and steps) is drawn by the samplers in `curvvae.train`.

@@ -1,6 +1,6 @@
 """The Kinova Gen3 7-DOF with a Robotiq 2F-85 and a fork: limits and a URDF, written from the table.
 
-Every number comes from shared/reference/gen3_7dof.md (Kinova's Gen3 "V12"
+Every number comes from docs/gen3.md (Kinova's Gen3 "V12" robot
 description and user guide). Collision shapes are primitives (no meshes). The
 fork tip is a fixed frame `fork_tip` whose offset and rotation in the gripper
 come from `ForkMount` (the paper's "calibrated location and orientation in the
@@ -127,7 +127,7 @@ _COLLISION = {
 }
 
 GRIPPER_MASS_KG = 0.925
-GRIPPER_GRASP_Z_M = 0.14  # the 2F-85's grasp point beyond end_effector_link (reference: 0.12-0.16 m)
+GRIPPER_GRASP_Z_M = 0.14  # the 2F-85's grasp point beyond end_effector_link (0.12-0.16 m, docs/gen3.md)
 FORK_MASS_KG = 0.05
 FORK_TINES_M = 0.04  # length of the bent head (tines) of the fork, back from the tip
 

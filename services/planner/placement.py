@@ -1,7 +1,7 @@
 """Fork-tip waypoints in the robot's base frame: the learned motion placed at the food, plus an approach.
 
 The model's trajectories live in the demonstrations' frame, aligned so the
-impact point is at X/Y = 0 and the lowest point at Z = 0 (food_dataset.md).
+impact point is at X/Y = 0 and the lowest point at Z = 0 (docs/dataset.md, step 8).
 `place` puts that frame at the food (a position and a heading in the base
 frame). The approach to the trajectory's start: a straight lift when the fork
 is low (`descent` run upward), `transfer`, a

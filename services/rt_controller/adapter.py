@@ -62,8 +62,8 @@ class RtControllerAdapter:
         self.timer = LoopTimer(settings.period_s, settings.spin_tail_us * 1e-6)
         self.crashed: BaseException | None = None
         # housekeeping runs right after a tick, in the loop's idle time: a Python thread that wakes at
-        # an arbitrary moment takes the GIL from a tick every switch interval (tick compute p50 rose
-        # from ~130 to ~400 µs that way)
+        # an arbitrary moment takes the GIL from a tick every switch interval, which triples a tick's
+        # compute time (docs/benchmarks.md, "Realtime settings on one machine")
         self._idle = threading.Event()
         self._idle_every = max(1, int(round(0.005 * settings.rate_hz)))
         self.heartbeat_s = time.monotonic()

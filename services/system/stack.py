@@ -106,19 +106,17 @@ def realtime_permitted() -> bool:
 # Where realtime scheduling is permitted, the two 500 Hz processes get it (their loop threads only):
 # on a small machine the other services, the client and Zenoh's threads otherwise preempt them for
 # longer than the controller's 10 ms stale-state limit. The sim, standing in for the arm, comes first.
-# With SCHED_FIFO a wake-up is precise enough for short spin tails, and short tails matter: on two
-# cores, two loops spinning 500 + 150 µs of every period starved Zenoh's own (normal-priority) threads
-# into 10-15 ms delivery gaps, ~20 stale-state faults a minute; with these tails, none in 30 s.
+# With SCHED_FIFO a wake-up is precise enough for short spin tails, and short tails matter: long ones
+# starve Zenoh's own (normal-priority) threads on a small machine into delivery gaps longer than the
+# stale-state limit.
 # Zenoh's threads in those two processes get SCHED_FIFO too, below the loops: a burst of other work
 # (a snapshot render, a plan) otherwise delays the 500 Hz messages themselves.
 # On two or more CPUs the two loops are pinned apart (the sim, at the higher priority, would otherwise
 # preempt a controller tick on the same CPU: on the real system it is another computer).
-# keep_cpu_awake (an idle-priority spinner on each loop's CPU) is not among them: on this project's
-# virtual machines it cut the controller's period deviation p99 from 217-332 µs to 0.5-64 µs and its
-# tick p99 from 242-255 to 168-200 µs, but the runs with it had more multi-millisecond stalls (a vCPU
-# that never idles gets descheduled by the host) and more stale-state faults, and one demo run with it
-# faulted (bench/control_jitter.py --keep-cpu-awake measures it). A stack that must work first time does without; pass
-# --keep-cpu-awake to try it.
+# keep_cpu_awake (an idle-priority spinner on each loop's CPU) is not among them: on a virtual machine
+# it makes typical wake-ups faster but brings longer stalls (a vCPU that never idles gets descheduled
+# by the host) and stale-state faults. A stack that must work first time does without; pass
+# --keep-cpu-awake to try it. Figures: docs/benchmarks.md, "Realtime settings on one machine".
 _TWO_CPUS = (os.cpu_count() or 1) >= 2
 REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", "--spin-us", "50",
                                *(["--cpu-affinity", "0"] if _TWO_CPUS else [])],
@@ -127,11 +125,10 @@ REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", 
 
 
 # The controller's stale-state limit on one machine. Its default, 10 ms, is the real robot's (a Gen3
-# that stops sending state is faulted within a tick of that). Here the "robot" is a process sharing two
-# CPUs with everything else, and on this project's virtual machines cyclictest alone sees ~20 ms stalls
-# a minute (bench/control_jitter.py runs it): at 10 ms the demo faulted about one execution in
-# three on an idle machine. 50 ms still faults within 25 ticks when the sim dies, equal to the sim's own
-# brake timeout; the deployment units keep the 10 ms default.
+# that stops sending state is faulted within a tick of that). Here the "robot" is a process sharing the
+# CPUs with everything else, and a small virtual machine stalls for longer than 10 ms on its own
+# (docs/benchmarks.md, "Realtime settings on one machine"). 50 ms still faults within 25 ticks when the
+# sim dies, equal to the sim's own brake timeout; the deployment units keep the 10 ms default.
 ONE_MACHINE_ARGS = {"rt_controller": ["--stale-timeout-s", "0.05"]}
 
 
