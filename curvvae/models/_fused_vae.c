@@ -24,6 +24,9 @@
  *
  * The kernels never allocate and never call back into Python; the trainer splits rows across its
  * own threads and gives each its own gradient accumulators. Every call keeps the GIL.
+ *
+ * Deterministic mode (a sampler made with deterministic=1, and its trainer) computes the same bits in
+ * every build, on any number of threads: see "deterministic mode" below.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -45,6 +48,92 @@ INLINE vf vsplat(float x) { return (vf){0} + x; }
 INLINE vf vmask(vf x, vi m) { return (vf)((vi)x & m); } /* x where m, else 0 */
 INLINE vf vrelu(vf x) { return vmask(x, x > (vf){0}); }
 INLINE float vsum(vf v) { float s = 0.f; for (int i = 0; i < VW; ++i) s += v[i]; return s; }
+
+/* ---- deterministic mode -----------------------------------------------------------------------
+ * A sampler and trainer in deterministic mode compute the same bits in every build of this file (baseline,
+ * x86-64-v3, x86-64-v4, aarch64), whatever the CPU, and on any number of threads:
+ *  - their code is compiled without multiply-add contraction (EXACT): an FMA rounds once where a multiply
+ *    and an add round twice, and only some builds have FMA instructions. What is left are IEEE-754
+ *    operations in the source's order (no -ffast-math, no reassociation), which every build computes alike;
+ *  - they call nothing from libm but sqrt (correctly rounded) and frexp / ldexp (exact). glibc picks its
+ *    exp, log and pow by CPU at run time, and those round differently now and then; det_exp, det_log and
+ *    det_powi below are written in those operations alone;
+ *  - they run in IEEE-754's default floating-point environment (round to nearest, subnormals kept),
+ *    whatever the caller set: torch.set_flush_denormal, for one, sets flush-to-zero, which the worker
+ *    threads inherit;
+ *  - the trainer's sums over the batch run over DET_PARTS fixed parts of the rows, each summed in row order
+ *    into its own accumulator, and the parts are then added in a fixed tree: the thread count decides which
+ *    thread computes a part, never how a sum is rounded.
+ * Contraction is turned off per function (GCC's optimize attribute), so the default mode keeps its FMAs;
+ * the kernels inlined into an EXACT function are compiled with its options. Other compilers have no such
+ * attribute, and their builds refuse deterministic mode (DETERMINISTIC_BUILD 0). */
+#define DET_PARTS 16
+#if defined(__GNUC__) && !defined(__clang__)
+#define EXACT __attribute__((noinline, optimize("fp-contract=off")))
+#define DETERMINISTIC_BUILD 1
+#else
+#define EXACT __attribute__((noinline))
+#define DETERMINISTIC_BUILD 0
+#endif
+
+/* exp(x), from a Taylor polynomial on |r| <= ln2 / 2 (truncation below 2^-57) and an exact scaling by 2^k */
+INLINE double det_exp(double x)
+{
+    static const double inv_fact[14] = {1.0, 1.0, 1.0 / 2, 1.0 / 6, 1.0 / 24, 1.0 / 120, 1.0 / 720, 1.0 / 5040,
+                                        1.0 / 40320, 1.0 / 362880, 1.0 / 3628800, 1.0 / 39916800,
+                                        1.0 / 479001600, 1.0 / 6227020800.0};
+    if (!(x < 709.0)) return x > 0.0 ? HUGE_VAL : x; /* overflow; NaN stays NaN */
+    if (x < -745.0) return 0.0;
+    const double ln2_hi = 0x1.62e42feep-1, ln2_lo = 0x1.a39ef35793c76p-33; /* k * ln2_hi is exact */
+    const double k = (x * 0x1.71547652b82fep0 + 0x1.8p52) - 0x1.8p52;     /* nearest integer to x / ln2 */
+    const double r = (x - k * ln2_hi) - k * ln2_lo;
+    double p = inv_fact[13];
+    for (int i = 12; i >= 0; --i) p = p * r + inv_fact[i];
+    return ldexp(p, (int)k);
+}
+
+INLINE float det_expf(float x) { return (float)det_exp((double)x); }
+
+/* log(x) for finite x > 0: x = m 2^e with m in [sqrt(1/2), sqrt(2)), log m = 2 atanh(s), s = (m - 1) / (m + 1),
+ * |s| <= 0.172, as its series to s^25 (truncation below 2^-60) */
+INLINE double det_log(double x)
+{
+    static const double inv_odd[13] = {1.0, 1.0 / 3, 1.0 / 5, 1.0 / 7, 1.0 / 9, 1.0 / 11, 1.0 / 13, 1.0 / 15,
+                                       1.0 / 17, 1.0 / 19, 1.0 / 21, 1.0 / 23, 1.0 / 25};
+    int e;
+    double m = frexp(x, &e); /* [0.5, 1) */
+    if (m < 0x1.6a09e667f3bcdp-1) { m *= 2.0; e -= 1; }
+    const double f = m - 1.0, s = f / (2.0 + f), s2 = s * s; /* m - 1 is exact (Sterbenz) */
+    double p = inv_odd[12];
+    for (int i = 11; i >= 0; --i) p = p * s2 + inv_odd[i];
+    return (double)e * 0x1.62e42feep-1 + (2.0 * s * p + (double)e * 0x1.a39ef35793c76p-33);
+}
+
+/* b^n, n >= 0, by squaring: Adam's bias corrections */
+INLINE double det_powi(double b, long n)
+{
+    double r = 1.0;
+    for (; n > 0; n >>= 1, b *= b)
+        if (n & 1) r *= b;
+    return r;
+}
+
+/* The default floating-point environment for the calling thread, returning the one it replaces. */
+#if defined(__x86_64__)
+typedef unsigned fp_env;
+INLINE fp_env fp_env_default(void)
+{
+    const unsigned old = __builtin_ia32_stmxcsr();
+    __builtin_ia32_ldmxcsr(old & ~0xE040u); /* flush-to-zero (0x8000), rounding (0x6000), denormals-are-zero (0x40) */
+    return old;
+}
+INLINE void fp_env_restore(fp_env old) { __builtin_ia32_ldmxcsr(old); }
+#else
+#include <fenv.h>
+typedef fenv_t fp_env;
+INLINE fp_env fp_env_default(void) { fenv_t old; fegetenv(&old); fesetenv(FE_DFL_ENV); return old; }
+INLINE void fp_env_restore(fp_env old) { fesetenv(&old); }
+#endif
 
 /* ---- curvature ------------------------------------------------------------------------------
  *   g(u) = W2 relu(W1 u + b1) + b2,  u = (z, t)
@@ -152,6 +241,7 @@ INLINE double recon_impl(
     const float *restrict xb,    /* (rows, out_dim) */
     const float *restrict eps,   /* (rows, n_lat) */
     const float beta,
+    const int exact,             /* deterministic mode: det_expf, not libm's expf */
     float *restrict z_out,       /* (rows, n_lat) */
     float *restrict g_we_t, float *restrict g_be, float *restrict g_wh, float *restrict g_bh,
     float *restrict g_wd_t, float *restrict g_bd, float *restrict g_wo, float *restrict g_bo,
@@ -181,7 +271,7 @@ INLINE double recon_impl(
         for (int l = 0; l < n_lat; ++l) {
             const float mu = vsum(acc[l]) + bh[l], lv = vsum(acc[n_lat + l]) + bh[n_lat + l];
             head[l] = mu; head[n_lat + l] = lv;
-            sd[l] = expf(0.5f * lv);
+            sd[l] = exact ? det_expf(0.5f * lv) : expf(0.5f * lv);
             din[l] = mu + sd[l] * e[l];
             z_out[(size_t)m * n_lat + l] = din[l];
             kl += 0.5 * ((double)mu * mu + (double)sd[l] * sd[l] - lv - 1.0);
@@ -254,7 +344,7 @@ INLINE double recon_impl(
 
 #define CURV_ARGS w1t, b1, w2, pts, steps, coef, div_eps, g_w1t, g_b1, g_w2, scratch
 
-static double curv_fused(int rows, int n_in, int n_lat, int hidden, int out_dim,
+INLINE double curv_dispatch(int rows, int n_in, int n_lat, int hidden, int out_dim,
                   const float *w1t, const float *b1, const float *w2, const float *pts, const float *steps,
                   float coef, float div_eps, float *g_w1t, float *g_b1, float *g_w2, float *scratch)
 {
@@ -266,13 +356,21 @@ static double curv_fused(int rows, int n_in, int n_lat, int hidden, int out_dim,
     return curv_impl(rows, n_in, n_lat, hidden, out_dim, CURV_ARGS);
 }
 
-#define RECON_ARGS we_t, be, wh, bh, wd_t, bd, wo, bo, xin, tb, xb, eps, beta, z_out, \
+#define CURV_PARAMS int rows, int n_in, int n_lat, int hidden, int out_dim, const float *w1t, const float *b1, \
+    const float *w2, const float *pts, const float *steps, float coef, float div_eps, float *g_w1t, float *g_b1, \
+    float *g_w2, float *scratch
+#define CURV_CALL rows, n_in, n_lat, hidden, out_dim, CURV_ARGS
+
+static double curv_fused(CURV_PARAMS) { return curv_dispatch(CURV_CALL); }
+static EXACT double curv_exact(CURV_PARAMS) { return curv_dispatch(CURV_CALL); } /* deterministic mode */
+
+#define RECON_ARGS we_t, be, wh, bh, wd_t, bd, wo, bo, xin, tb, xb, eps, beta, exact, z_out, \
     g_we_t, g_be, g_wh, g_bh, g_wd_t, g_bd, g_wo, g_bo, scratch, kl_sum
 
-static double recon_fused(int rows, int batch, int n_ein, int n_lat, int n_t, int hidden, int out_dim,
+INLINE double recon_dispatch(int rows, int batch, int n_ein, int n_lat, int n_t, int hidden, int out_dim,
                    const float *we_t, const float *be, const float *wh, const float *bh,
                    const float *wd_t, const float *bd, const float *wo, const float *bo,
-                   const float *xin, const float *tb, const float *xb, const float *eps, float beta,
+                   const float *xin, const float *tb, const float *xb, const float *eps, float beta, const int exact,
                    float *z_out, float *g_we_t, float *g_be, float *g_wh, float *g_bh,
                    float *g_wd_t, float *g_bd, float *g_wo, float *g_bo, float *scratch, double *kl_sum)
 {
@@ -283,6 +381,17 @@ static double recon_fused(int rows, int batch, int n_ein, int n_lat, int n_t, in
         return recon_impl(rows, batch, 7, 3, 0, hidden, 7, RECON_ARGS);
     return recon_impl(rows, batch, n_ein, n_lat, n_t, hidden, out_dim, RECON_ARGS);
 }
+
+#define RECON_PARAMS int rows, int batch, int n_ein, int n_lat, int n_t, int hidden, int out_dim, \
+    const float *we_t, const float *be, const float *wh, const float *bh, const float *wd_t, const float *bd, \
+    const float *wo, const float *bo, const float *xin, const float *tb, const float *xb, const float *eps, float beta, \
+    float *z_out, float *g_we_t, float *g_be, float *g_wh, float *g_bh, float *g_wd_t, float *g_bd, float *g_wo, \
+    float *g_bo, float *scratch, double *kl_sum
+#define RECON_CALL(exact) rows, batch, n_ein, n_lat, n_t, hidden, out_dim, we_t, be, wh, bh, wd_t, bd, wo, bo, xin, \
+    tb, xb, eps, beta, exact, z_out, g_we_t, g_be, g_wh, g_bh, g_wd_t, g_bd, g_wo, g_bo, scratch, kl_sum
+
+static double recon_fused(RECON_PARAMS) { return recon_dispatch(RECON_CALL(0)); }
+static EXACT double recon_exact(RECON_PARAMS) { return recon_dispatch(RECON_CALL(1)); } /* deterministic mode */
 
 /* =============================================================================================
  * The whole training step in one call: sampling, both loss kernels, the gradient reduction and
@@ -342,7 +451,7 @@ static inline int rng_below(Rng *r, int n) /* [0, n), Lemire's multiply; bias < 
     return (int)(((unsigned __int128)rng_next(r) * (uint64_t)n) >> 64);
 }
 
-static double rng_normal(Rng *r)
+INLINE double rng_normal(Rng *r, const int exact) /* exact: det_log (deterministic mode) */
 {
     if (r->has_spare) { r->has_spare = 0; return r->spare; }
     double u, v, q;
@@ -351,7 +460,7 @@ static double rng_normal(Rng *r)
         v = 2.0 * rng_uniform(r) - 1.0;
         q = u * u + v * v;
     } while (q >= 1.0 || q == 0.0);
-    const double f = sqrt(-2.0 * log(q) / q);
+    const double f = sqrt(-2.0 * (exact ? det_log(q) : log(q)) / q);
     r->spare = v * f; r->has_spare = 1;
     return u * f;
 }
@@ -364,16 +473,18 @@ typedef struct {
     int n_rows, T, dim, n_t, batch, n_lat, m;
     float *xin, *xb, *tb, *eps, *points, *steps; /* (B, dim+n_t), (B, dim), (B, n_t), (B, L), (M, L+n_t), (M, L) */
     Rng rng;
+    int exact; /* deterministic mode, for the sampler and the trainer that draws through it */
 } Sampler;
 
 static Sampler *sampler_new(const float *table, const float *times, int n_rows, int T, int dim, int n_t,
                      int batch, int n_lat, int m, float *xin, float *xb, float *tb, float *eps,
-                     float *points, float *steps, uint64_t seed)
+                     float *points, float *steps, uint64_t seed, int exact)
 {
     if (n_lat + n_t > MAX_D || batch < 2 || m < 1 || n_rows < 1 || (n_t && n_rows % T)) return NULL;
     Sampler *s = calloc(1, sizeof *s);
     if (!s) return NULL;
-    *s = (Sampler){table, times, n_rows, T, dim, n_t, batch, n_lat, m, xin, xb, tb, eps, points, steps, {{0}, 0, 0.0}};
+    *s = (Sampler){table, times, n_rows, T, dim, n_t, batch, n_lat, m, xin, xb, tb, eps, points, steps, {{0}, 0, 0.0},
+                   exact != 0};
     rng_seed(&s->rng, seed);
     return s;
 }
@@ -382,7 +493,7 @@ static void sampler_free(Sampler *s) { free(s); }
 
 /* Trajectory setting: a demonstration and two of its time indices a (encode) and b (decode);
  * pose setting: one pose, x_a = x_b. Then the reparameterisation noise. */
-static void sampler_batch(Sampler *s)
+INLINE void sampler_batch_impl(Sampler *s, const int exact)
 {
     const int width = s->dim + s->n_t;
     for (int i = 0; i < s->batch; ++i) {
@@ -398,13 +509,27 @@ static void sampler_batch(Sampler *s)
             s->tb[i] = s->times[b];
         }
     }
-    for (int i = 0; i < s->batch * s->n_lat; ++i) s->eps[i] = (float)rng_normal(&s->rng);
+    for (int i = 0; i < s->batch * s->n_lat; ++i) s->eps[i] = (float)rng_normal(&s->rng, exact);
+}
+
+static EXACT void sampler_batch_exact(Sampler *s)
+{
+    const fp_env env = fp_env_default();
+    sampler_batch_impl(s, 1);
+    fp_env_restore(env);
+}
+
+static void sampler_batch(Sampler *s)
+{
+    if (s->exact) sampler_batch_exact(s);
+    else sampler_batch_impl(s, 0);
 }
 
 /* Curvature points from a Gaussian fitted to the batch's noisy embeddings z (with their times,
  * as in the authors' code), and steps of length step * U(lo, hi) uniform on the sphere.
  * Returns 0, or -1 if the fitted covariance is not positive definite. */
-static int sampler_curvature(Sampler *s, const float *z, double step, double lo, double hi, double cov_jitter)
+INLINE int sampler_curvature_impl(Sampler *s, const float *z, double step, double lo, double hi, double cov_jitter,
+                                  const int exact)
 {
     const int K = s->n_lat + s->n_t, B = s->batch, width = s->dim + s->n_t;
     double mean[MAX_D] = {0}, cov[MAX_D * MAX_D] = {0}, chol[MAX_D * MAX_D] = {0}, e[MAX_D];
@@ -436,7 +561,7 @@ static int sampler_curvature(Sampler *s, const float *z, double step, double lo,
     }
     for (int j = 0; j < s->m; ++j) {
         double n[MAX_D];
-        for (int k = 0; k < K; ++k) n[k] = rng_normal(&s->rng);
+        for (int k = 0; k < K; ++k) n[k] = rng_normal(&s->rng, exact);
         for (int k = 0; k < K; ++k) {
             double acc = mean[k];
             for (int l = 0; l <= k; ++l) acc += chol[k * K + l] * n[l];
@@ -448,12 +573,27 @@ static int sampler_curvature(Sampler *s, const float *z, double step, double lo,
         double h[MAX_D], norm;
         do { /* an exact zero has no direction: draw again, as the authors do */
             norm = 0.0;
-            for (int l = 0; l < s->n_lat; ++l) { h[l] = rng_normal(&s->rng); norm += h[l] * h[l]; }
+            for (int l = 0; l < s->n_lat; ++l) { h[l] = rng_normal(&s->rng, exact); norm += h[l] * h[l]; }
         } while (norm == 0.0);
         norm = sqrt(norm);
         for (int l = 0; l < s->n_lat; ++l) s->steps[(size_t)j * s->n_lat + l] = (float)(h[l] / norm * radius);
     }
     return 0;
+}
+
+static EXACT int sampler_curvature_exact(Sampler *s, const float *z, double step, double lo, double hi,
+                                         double cov_jitter)
+{
+    const fp_env env = fp_env_default();
+    const int rc = sampler_curvature_impl(s, z, step, lo, hi, cov_jitter, 1);
+    fp_env_restore(env);
+    return rc;
+}
+
+static int sampler_curvature(Sampler *s, const float *z, double step, double lo, double hi, double cov_jitter)
+{
+    return s->exact ? sampler_curvature_exact(s, z, step, lo, hi, cov_jitter)
+                    : sampler_curvature_impl(s, z, step, lo, hi, cov_jitter, 0);
 }
 
 /* ---- the trainer ------------------------------------------------------------------------------ */
@@ -465,15 +605,17 @@ enum { JOB_RECON, JOB_CURV, JOB_APPLY, JOB_REDUCE, JOB_STOP };
 typedef struct {
     Sampler *s;
     int n_ein, n_lat, n_t, hidden, out_dim, threads;
+    int exact;            /* deterministic mode (its sampler's) */
+    int parts;            /* the batch's rows split in this many parts: the thread count, DET_PARTS when exact */
     long off[9], n_params;
     float *w, *m1, *m2;   /* weights and Adam moments, (n_params,) */
-    float *acc;           /* (threads, n_params) gradient accumulators, zeroed after each reduction */
+    float *acc;           /* (parts, n_params) gradient accumulators, zeroed after each reduction */
     float *scratch;       /* (threads, 4, hidden) */
     float *z;             /* (batch, n_lat) noisy embeddings of the current batch */
     float *grad_out;      /* JOB_REDUCE target, (n_params,) */
     float beta, gamma, div_eps, lr, adam_b1, adam_b2, adam_eps;
     long adam_t;
-    double sse[MAX_THREADS], kl[MAX_THREADS], curv[MAX_THREADS];
+    double sse[MAX_THREADS], kl[MAX_THREADS], curv[MAX_THREADS]; /* per part */
     int job;
     atomic_uint generation;
     atomic_int done;
@@ -493,48 +635,71 @@ static void span(int n, int parts, int i, int *lo, int *hi)
     *hi = (int)((long)n * (i + 1) / parts);
 }
 
-static void run_job(Trainer *tr, int job, int id)
+/* The sum of part i of every accumulator, which it zeroes: in part order, or (exact) in a fixed tree. */
+INLINE float sum_parts(Trainer *tr, long i, const int exact)
+{
+    float *a = tr->acc + i;
+    const long stride = tr->n_params;
+    if (!exact) {
+        float grad = 0.f;
+        for (int p = 0; p < tr->parts; ++p, a += stride) { grad += *a; *a = 0.f; }
+        return grad;
+    }
+    float v[DET_PARTS];
+    for (int p = 0; p < DET_PARTS; ++p) { v[p] = a[p * stride]; a[p * stride] = 0.f; }
+    for (int w = 1; w < DET_PARTS; w *= 2)
+        for (int p = 0; p + w < DET_PARTS; p += 2 * w) v[p] += v[p + w];
+    return v[0];
+}
+
+/* Thread `id`'s share of a job: the parts of the rows span(parts, threads, id), each into its own accumulator
+ * (one part per thread unless exact); the parameters span(n_params, threads, id) for the reductions. */
+INLINE void job_impl(Trainer *tr, int job, int id, const int exact)
 {
     Sampler *s = tr->s;
-    float *g = tr->acc + (size_t)id * tr->n_params, *scr = tr->scratch + (size_t)id * 4 * tr->hidden;
-    int lo, hi;
+    float *scr = tr->scratch + (size_t)id * 4 * tr->hidden;
+    int lo, hi, first, last;
+    span(tr->parts, tr->threads, id, &first, &last);
     switch (job) {
     case JOB_RECON:
-        span(s->batch, tr->threads, id, &lo, &hi);
-        tr->sse[id] = tr->kl[id] = 0.0;
-        if (hi > lo)
-            tr->sse[id] = recon_fused(
-                hi - lo, s->batch, tr->n_ein, tr->n_lat, tr->n_t, tr->hidden, tr->out_dim,
-                P(tr, tr->w, 0), P(tr, tr->w, 1), P(tr, tr->w, 2), P(tr, tr->w, 3),
-                P(tr, tr->w, 4), P(tr, tr->w, 5), P(tr, tr->w, 6), P(tr, tr->w, 7),
-                s->xin + (size_t)lo * tr->n_ein, s->tb + (size_t)lo * tr->n_t, s->xb + (size_t)lo * tr->out_dim,
-                s->eps + (size_t)lo * tr->n_lat, tr->beta, tr->z + (size_t)lo * tr->n_lat,
-                P(tr, g, 0), P(tr, g, 1), P(tr, g, 2), P(tr, g, 3), P(tr, g, 4), P(tr, g, 5), P(tr, g, 6), P(tr, g, 7),
-                scr, &tr->kl[id]);
+        for (int part = first; part < last; ++part) {
+            float *g = tr->acc + (size_t)part * tr->n_params;
+            span(s->batch, tr->parts, part, &lo, &hi);
+            tr->sse[part] = tr->kl[part] = 0.0;
+            if (hi > lo)
+                tr->sse[part] = (exact ? recon_exact : recon_fused)(
+                    hi - lo, s->batch, tr->n_ein, tr->n_lat, tr->n_t, tr->hidden, tr->out_dim,
+                    P(tr, tr->w, 0), P(tr, tr->w, 1), P(tr, tr->w, 2), P(tr, tr->w, 3),
+                    P(tr, tr->w, 4), P(tr, tr->w, 5), P(tr, tr->w, 6), P(tr, tr->w, 7),
+                    s->xin + (size_t)lo * tr->n_ein, s->tb + (size_t)lo * tr->n_t, s->xb + (size_t)lo * tr->out_dim,
+                    s->eps + (size_t)lo * tr->n_lat, tr->beta, tr->z + (size_t)lo * tr->n_lat,
+                    P(tr, g, 0), P(tr, g, 1), P(tr, g, 2), P(tr, g, 3), P(tr, g, 4), P(tr, g, 5), P(tr, g, 6),
+                    P(tr, g, 7), scr, &tr->kl[part]);
+        }
         break;
     case JOB_CURV:
-        span(s->m, tr->threads, id, &lo, &hi);
-        tr->curv[id] = 0.0;
-        if (hi > lo)
-            tr->curv[id] = curv_fused(
-                hi - lo, tr->n_lat + tr->n_t, tr->n_lat, tr->hidden, tr->out_dim,
-                P(tr, tr->w, 4), P(tr, tr->w, 5), P(tr, tr->w, 6),
-                s->points + (size_t)lo * (tr->n_lat + tr->n_t), s->steps + (size_t)lo * tr->n_lat,
-                tr->gamma / (float)s->m, tr->div_eps, P(tr, g, 4), P(tr, g, 5), P(tr, g, 6), scr);
+        for (int part = first; part < last; ++part) {
+            float *g = tr->acc + (size_t)part * tr->n_params;
+            span(s->m, tr->parts, part, &lo, &hi);
+            tr->curv[part] = 0.0;
+            if (hi > lo)
+                tr->curv[part] = (exact ? curv_exact : curv_fused)(
+                    hi - lo, tr->n_lat + tr->n_t, tr->n_lat, tr->hidden, tr->out_dim,
+                    P(tr, tr->w, 4), P(tr, tr->w, 5), P(tr, tr->w, 6),
+                    s->points + (size_t)lo * (tr->n_lat + tr->n_t), s->steps + (size_t)lo * tr->n_lat,
+                    tr->gamma / (float)s->m, tr->div_eps, P(tr, g, 4), P(tr, g, 5), P(tr, g, 6), scr);
+        }
         break;
-    case JOB_APPLY: { /* sum the threads' gradients and take an Adam step, on this thread's slice */
+    case JOB_APPLY: { /* sum the parts' gradients and take an Adam step, on this thread's slice */
         span((int)tr->n_params, tr->threads, id, &lo, &hi);
         const float b1 = tr->adam_b1, b2 = tr->adam_b2;
-        const float bias1 = (float)(1.0 - pow(b1, (double)tr->adam_t));
-        const float bias2_sqrt = (float)sqrt(1.0 - pow(b2, (double)tr->adam_t));
+        const double pow1 = exact ? det_powi(b1, tr->adam_t) : pow(b1, (double)tr->adam_t);
+        const double pow2 = exact ? det_powi(b2, tr->adam_t) : pow(b2, (double)tr->adam_t);
+        const float bias1 = (float)(1.0 - pow1);
+        const float bias2_sqrt = (float)sqrt(1.0 - pow2);
         const float step_size = tr->lr / bias1;
         for (int i = lo; i < hi; ++i) {
-            float grad = 0.f;
-            for (int t = 0; t < tr->threads; ++t) {
-                float *a = tr->acc + (size_t)t * tr->n_params + i;
-                grad += *a;
-                *a = 0.f;
-            }
+            const float grad = sum_parts(tr, i, exact);
             /* torch.optim.Adam's update, in the same order of operations */
             tr->m1[i] += (grad - tr->m1[i]) * (1.f - b1);
             tr->m2[i] = tr->m2[i] * b2 + (1.f - b2) * grad * grad;
@@ -545,17 +710,22 @@ static void run_job(Trainer *tr, int job, int id)
     }
     case JOB_REDUCE:
         span((int)tr->n_params, tr->threads, id, &lo, &hi);
-        for (int i = lo; i < hi; ++i) {
-            float grad = 0.f;
-            for (int t = 0; t < tr->threads; ++t) {
-                float *a = tr->acc + (size_t)t * tr->n_params + i;
-                grad += *a;
-                *a = 0.f;
-            }
-            tr->grad_out[i] = grad;
-        }
+        for (int i = lo; i < hi; ++i) tr->grad_out[i] = sum_parts(tr, i, exact);
         break;
     }
+}
+
+static EXACT void run_job_exact(Trainer *tr, int job, int id)
+{
+    const fp_env env = fp_env_default();
+    job_impl(tr, job, id, 1);
+    fp_env_restore(env);
+}
+
+static void run_job(Trainer *tr, int job, int id)
+{
+    if (tr->exact) run_job_exact(tr, job, id);
+    else job_impl(tr, job, id, 0);
 }
 
 static void *worker_main(void *p)
@@ -597,7 +767,7 @@ static Trainer *trainer_new(Sampler *s, const int *dims, const float *hyper, flo
                      float *acc, float *scratch, float *z)
 {
     const int n_ein = dims[0], n_lat = dims[1], n_t = dims[2], hidden = dims[3], out_dim = dims[4];
-    const int threads = dims[5];
+    int threads = dims[5];
     if (!s || threads < 1 || threads > MAX_THREADS || hidden % VW || out_dim > MAX_D || 2 * n_lat > MAX_D
         || n_ein > MAX_D || n_lat + n_t > MAX_D || s->n_lat != n_lat || s->n_t != n_t || s->dim != out_dim)
         return NULL;
@@ -605,7 +775,10 @@ static Trainer *trainer_new(Sampler *s, const int *dims, const float *hyper, flo
     if (!tr) return NULL;
     tr->s = s;
     tr->n_ein = n_ein; tr->n_lat = n_lat; tr->n_t = n_t; tr->hidden = hidden; tr->out_dim = out_dim;
+    if (s->exact && threads > DET_PARTS) threads = DET_PARTS; /* a part is the smallest share of the work */
     tr->threads = threads;
+    tr->exact = s->exact;
+    tr->parts = s->exact ? DET_PARTS : threads;
     const long sizes[8] = {(long)n_ein * hidden, hidden, 2L * n_lat * hidden, 2L * n_lat,
                            (long)(n_lat + n_t) * hidden, hidden, (long)out_dim * hidden, out_dim};
     tr->off[0] = 0;
@@ -645,7 +818,7 @@ static void trainer_recon(Trainer *tr, double *out)
 {
     dispatch(tr, JOB_RECON);
     double sse = 0.0, kl = 0.0;
-    for (int t = 0; t < tr->threads; ++t) { sse += tr->sse[t]; kl += tr->kl[t]; }
+    for (int p = 0; p < tr->parts; ++p) { sse += tr->sse[p]; kl += tr->kl[p]; }
     out[0] = sse / tr->s->batch;
     out[1] = kl / tr->s->batch;
 }
@@ -655,7 +828,7 @@ static double trainer_curvature(Trainer *tr)
 {
     dispatch(tr, JOB_CURV);
     double c = 0.0;
-    for (int t = 0; t < tr->threads; ++t) c += tr->curv[t];
+    for (int p = 0; p < tr->parts; ++p) c += tr->curv[p];
     return c;
 }
 
@@ -847,16 +1020,22 @@ static Sampler *get_sampler(PyObject *cap)
     return box->s;
 }
 
-/* sampler_new(table, times, T, dim, n_t, batch, latent_dim, curv_samples, xin, xb, tb, eps, points, steps, seed) */
+/* sampler_new(table, times, T, dim, n_t, batch, latent_dim, curv_samples, xin, xb, tb, eps, points, steps, seed,
+ *             deterministic=False): deterministic mode for the sampler and any trainer that draws through it */
 static PyObject *py_sampler_new(PyObject *self, PyObject *args)
 {
     PyObject *obj[SV_N];
-    int T, dim, n_t, batch, n_lat, m;
+    int T, dim, n_t, batch, n_lat, m, exact = 0;
     unsigned long long seed;
-    if (!PyArg_ParseTuple(args, "OOiiiiiiOOOOOOK:sampler_new", &obj[SV_TABLE], &obj[SV_TIMES], &T, &dim, &n_t,
+    if (!PyArg_ParseTuple(args, "OOiiiiiiOOOOOOK|p:sampler_new", &obj[SV_TABLE], &obj[SV_TIMES], &T, &dim, &n_t,
                           &batch, &n_lat, &m, &obj[SV_XIN], &obj[SV_XB], &obj[SV_TB], &obj[SV_EPS],
-                          &obj[SV_POINTS], &obj[SV_STEPS], &seed))
+                          &obj[SV_POINTS], &obj[SV_STEPS], &seed, &exact))
         return NULL;
+    if (exact && !DETERMINISTIC_BUILD) {
+        PyErr_SetString(PyExc_ValueError, "sampler: deterministic mode needs the kernels built by GCC (this build "
+                        "cannot turn off multiply-add contraction per function)");
+        return NULL;
+    }
     if (T < 1 || dim < 1 || n_t < 0 || n_t > 1 || batch < 2 || n_lat < 1 || m < 1 || n_lat + n_t > MAX_D) {
         PyErr_Format(PyExc_ValueError, "sampler: unsupported sizes (T %d, dim %d, n_t %d, batch %d, latent %d, "
                      "%d curvature samples; batch >= 2, latent + n_t <= %d)", T, dim, n_t, batch, n_lat, m, MAX_D);
@@ -883,7 +1062,7 @@ static PyObject *py_sampler_new(PyObject *self, PyObject *args)
     for (int i = 0; i < SV_N; ++i) buf[i] = box->views[i].buf;
     /* the pose setting has T = 1: any number of rows */
     box->s = sampler_new(buf[SV_TABLE], buf[SV_TIMES], (int)n_rows, T, dim, n_t, batch, n_lat, m, buf[SV_XIN],
-                         buf[SV_XB], buf[SV_TB], buf[SV_EPS], buf[SV_POINTS], buf[SV_STEPS], (uint64_t)seed);
+                         buf[SV_XB], buf[SV_TB], buf[SV_EPS], buf[SV_POINTS], buf[SV_STEPS], (uint64_t)seed, exact);
     if (!box->s) { release_views(box->views, SV_N); PyMem_Free(box); return PyErr_NoMemory(); }
     PyObject *cap = PyCapsule_New(box, SAMPLER_CAPSULE, sampler_capsule_destructor);
     if (!cap) { sampler_box_free(box); PyMem_Free(box); }
@@ -963,7 +1142,8 @@ static Trainer *get_trainer(PyObject *cap)
 
 /* trainer_new(sampler, (n_ein, n_lat, n_t, hidden, out_dim, threads),
  *             (beta, gamma, div_eps, lr, adam_b1, adam_b2, adam_eps), w, m1, m2, acc, scratch, z)
- * w, m1, m2: (n_params,); acc: (threads, n_params); scratch: (threads, 4, hidden); z: (batch, latent). */
+ * w, m1, m2: (n_params,); acc: (threads, n_params), in deterministic mode (the sampler's) (DETERMINISTIC_PARTS,
+ * n_params); scratch: (threads, 4, hidden); z: (batch, latent). */
 static PyObject *py_trainer_new(PyObject *self, PyObject *args)
 {
     PyObject *scap, *obj[TV_N];
@@ -986,7 +1166,8 @@ static PyObject *py_trainer_new(PyObject *self, PyObject *args)
     }
     const Py_ssize_t n_params = (Py_ssize_t)(n_ein + 1) * hidden + 2L * n_lat * (hidden + 1)
                                 + (Py_ssize_t)(n_lat + n_t + 1) * hidden + (Py_ssize_t)out_dim * (hidden + 1);
-    const Py_ssize_t counts[TV_N] = {n_params, n_params, n_params, threads * n_params, threads * 4L * hidden,
+    const Py_ssize_t parts = s->exact ? DET_PARTS : threads;
+    const Py_ssize_t counts[TV_N] = {n_params, n_params, n_params, parts * n_params, threads * 4L * hidden,
                                      (Py_ssize_t)s->batch * n_lat};
     static const char *names[TV_N] = {"weights", "adam m1", "adam m2", "accumulators", "scratch", "z"};
     TrainerBox *box = PyMem_Calloc(1, sizeof *box);
@@ -1315,6 +1496,8 @@ PyMODINIT_FUNC CAT(PyInit_, FUSED_MODULE)(void)
     if (!m) return NULL;
     if (PyModule_AddIntConstant(m, "VECTOR_WIDTH", VW) < 0 || PyModule_AddIntConstant(m, "MAX_DIM", MAX_D) < 0
         || PyModule_AddIntConstant(m, "MAX_THREADS", MAX_THREADS) < 0
+        || PyModule_AddIntConstant(m, "DETERMINISTIC_PARTS", DET_PARTS) < 0
+        || PyModule_AddIntConstant(m, "DETERMINISTIC_BUILD", DETERMINISTIC_BUILD) < 0
         || PyModule_AddStringConstant(m, "VARIANT", FUSED_VARIANT) < 0) {
         Py_DECREF(m);
         return NULL;

@@ -34,12 +34,16 @@ highest level the CPU runs, asked of the baseline module (`cpu_runs`, GCC's
 architectures get the baseline module only. Separate modules rather than GCC's target_clones:
 each is a plain build with one set of flags, so what a test imports is exactly what runs, and the
 tests can run every variant on the same inputs (tests/models/test_fused.py compares them). What
-is installed therefore does not depend on the build host: a level computes the same everywhere,
-and levels differ from each other by rounding only (FMA contraction, the compiler's vectorised
-reductions).
+is installed therefore does not depend on the build host: a level computes the same everywhere.
 
-Each thread owns its accumulators, summed in a fixed order, so a seed repeats exactly on the same
-variant and thread count.
+Rounding. By default each thread owns its gradient accumulators, summed in a fixed order, so a seed
+repeats exactly on the same variant and thread count; other levels and thread counts differ by
+rounding (FMA contraction, the order of the sums), which training amplifies. Deterministic mode
+(`CSampler(deterministic=True)`, and the trainer that draws through it) computes the same bits on
+every variant and on any number of threads: no multiply-add contraction in its functions, no libm
+functions that differ by CPU, IEEE-754's default floating-point environment, and the batch's sums
+over `DETERMINISTIC_PARTS` fixed parts of the rows added in a fixed tree (_fused_vae.c says how). It
+costs some speed (docs/benchmarks.md) and uses at most that many threads.
 """
 
 from __future__ import annotations
@@ -91,12 +95,15 @@ class CSampler(SampleBuffers):
     """
 
     def __init__(self, data: np.ndarray, times: np.ndarray | None, batch: int, latent_dim: int,
-                 curv_samples: int, seed: int, *, variant: str | None = None):
+                 curv_samples: int, seed: int, *, variant: str | None = None, deterministic: bool = False):
+        """deterministic: the same draws, and through a FusedTrainer the same weights, bit for bit on every
+        variant and thread count (the module docstring says how)."""
         self.lib = kernels(variant)
+        self.deterministic = bool(deterministic)
         super().__init__(data, times, batch, latent_dim, curv_samples)
         self.handle = self.lib.sampler_new(
             self.table, self.times, self.T, self.dim, self.n_t, batch, latent_dim, curv_samples, self.xin,
-            self.xb, self.tb, self.eps, self.points, self.steps, seed & (2**64 - 1))
+            self.xb, self.tb, self.eps, self.points, self.steps, seed & (2**64 - 1), self.deterministic)
 
     def sample_batch(self) -> None:
         self.lib.sampler_batch(self.handle)
@@ -212,7 +219,8 @@ class FusedTrainer:
 
     The weights are copied in at construction and live here (first-layer
     weights transposed, as the kernels stream over hidden units) until
-    `export()` writes them back into the torch model. Runs on the sampler's kernel variant.
+    `export()` writes them back into the torch model. Runs on the sampler's kernel variant, in its
+    mode: in deterministic mode on at most `DETERMINISTIC_PARTS` threads.
     """
 
     ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults, which the autograd path uses
@@ -233,9 +241,13 @@ class FusedTrainer:
         self._offs = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
         n = int(self._offs[-1])
         T = max(1, min(threads or len(os.sched_getaffinity(0)), lib.MAX_THREADS))
+        parts = T  # gradient accumulators: one per thread, or one per fixed part of the batch
+        if sampler.deterministic:
+            T = min(T, lib.DETERMINISTIC_PARTS)
+            parts = lib.DETERMINISTIC_PARTS
         self.w = np.zeros(n, np.float32)
         self._m1, self._m2 = np.zeros(n, np.float32), np.zeros(n, np.float32)
-        self._acc = np.zeros((T, n), np.float32)
+        self._acc = np.zeros((parts, n), np.float32)
         self._scratch = np.zeros((T, 4, c.hidden[0]), np.float32)
         self.z = np.zeros((sampler.batch, c.latent_dim), np.float32)
         self._out = np.zeros(3, np.float64)
