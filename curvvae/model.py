@@ -182,7 +182,7 @@ class LatentModel:
 
 @functools.lru_cache(maxsize=64)
 def _unit_times(n: int) -> np.ndarray:
-    """n times evenly spaced on [0, 1] (read-only: shared between calls; linspace costs ~15 µs)."""
+    """n times evenly spaced on [0, 1] (read-only: shared between calls, so a decode does not pay for linspace)."""
     t = np.linspace(0.0, 1.0, n)
     t.flags.writeable = False
     return t

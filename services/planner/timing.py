@@ -35,8 +35,8 @@ Why not Ruckig, or toppra, here: Ruckig's free version plans state to state, so 
 means chaining one segment per waypoint with invented waypoint velocities, and each segment must
 be long enough for its own jerk-limited profile; on dense waypoints that made motions 2 to 14 times
 slower than the time-optimal parameterisation of the same path. toppra computes that
-parameterisation but not a jerk bound, and takes 20-40 ms per plan on this project's 2-core machine
-(the whole plan's budget is 20 ms). Both are references in the tests and benchmarks
+parameterisation but not a jerk bound, and takes longer per plan than the whole plan's 20 ms budget
+(docs/benchmarks.md, "Planning"). Both are references in the tests and benchmarks
 (tests/services/planner/timing_reference.py): toppra for the time-optimal duration of the same path
 and limits, Ruckig for what a jerk-limited straight joint move takes.
 """
