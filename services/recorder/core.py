@@ -41,6 +41,7 @@ from curvvae_proto.baseline import parse_fork_command
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import BaselineCommand, ControllerState, Event, JointTrajectory, LatentCommand
 
+from .figures import planned_tips, tip_figures
 from .scene import ArmScene
 from .schemas import DERIVED_CHANNELS, QUERIED_CHANNELS, Channel, channel_for_key
 
@@ -157,7 +158,10 @@ class Execution:
     finishing: bool = False  # the adapter's queries are under way
     extra: dict[str, str] = dataclasses.field(default_factory=dict)
     tip_path: list = dataclasses.field(default_factory=list)
-    planned_tip: Any = None
+    planned_tip: Any = None  # (positions (N, 3), quaternions (N, 4)) of the trajectory's waypoints
+    trajectory: JointTrajectory | None = None
+    trajectory_wall_ns: int = 0
+    states: list = dataclasses.field(default_factory=list)  # (receive wall ns, tip position, tip quaternion)
     payload: tuple[bytes, str] | None = None  # the command's bytes and Zenoh encoding, as they came
 
     def summary(self) -> dict[str, str]:
@@ -169,8 +173,18 @@ class Execution:
                "report": json.dumps(self.report),
                "motion_s": repr(self.ended_mono_s - self.started_mono_s)
                if self.started_mono_s is not None and self.ended_mono_s is not None else ""}
+        out["figures"] = json.dumps(self.figures())
         out.update(self.extra)
         return out
+
+    def figures(self) -> dict[str, float]:
+        """The demo's tracking figures of this execution (figures.tip_figures), {} before a motion."""
+        if self.trajectory is None or not self.states or self.planned_tip is None:
+            return {}
+        t = np.array([s[0] for s in self.states]) * 1e-9
+        return tip_figures(self.trajectory_wall_ns * 1e-9, self.trajectory.time_to_goal_s,
+                           int(self.report.get("n_approach", 0)), self.planned_tip[0], self.planned_tip[1], t,
+                           np.array([s[1] for s in self.states]), np.array([s[2] for s in self.states]))
 
 
 def _utc_name(wall_ns: int) -> str:
@@ -204,6 +218,8 @@ class Recorder:
         self._budget_warned = False
         self._check_directory()
         self._open_rolling()
+        self._budget_checked = self._mono_s()
+        self.enforce_budget()
 
     # --- files -------------------------------------------------------------------------------------------
 
@@ -387,8 +403,9 @@ class Recorder:
 
         kin = getattr(self, "_kin", None) or Kinematics()
         self._kin = kin
-        tips = np.array([kin.tip_pose(q).translation for q in msg.q_rad])
-        ex.planned_tip = tips
+        ex.trajectory, ex.trajectory_wall_ns = msg, wall_ns
+        ex.planned_tip = planned_tips(msg.q_rad, kin)
+        tips = ex.planned_tip[0]
         self._emit(DERIVED_CHANNELS["scene"], self.scene.path("planned_tip_path", tips, wall_ns, (0.1, 0.5, 1.0, 1.0)),
                    wall_ns, wall_ns)
 
@@ -416,7 +433,10 @@ class Recorder:
             self._last_frames = mono_s
             self._emit(DERIVED_CHANNELS["frames"], self.scene.transforms(msg.q_rad, wall_ns), wall_ns, wall_ns)
         ex = self.execution
-        if ex is None or ex.started_mono_s is None or ex.ended_mono_s is not None:
+        if ex is None or ex.trajectory is None:
+            return
+        ex.states.append((wall_ns, msg.tip_position_m, msg.tip_quat_wxyz))
+        if ex.started_mono_s is None or ex.ended_mono_s is not None:
             return
         if mono_s - self._last_tip >= 1.0 / self.config.tip_path_hz:
             self._last_tip = mono_s
@@ -494,6 +514,9 @@ class Recorder:
         for f in (self.rolling, self.execution.file if self.execution is not None else None):
             if f is not None:
                 f.flush()
+        if now - self._budget_checked >= 5.0:  # the files being written grow too
+            self._budget_checked = now
+            self.enforce_budget()
         if now - self._rolling_since >= self.config.rolling_s:
             old = self.rolling
             self._open_rolling()

@@ -7,6 +7,7 @@
     curvvae demo --model banana-authors    # the authors' model of the real demonstrations: its stored tilts
     curvvae query 0 -1.2 0.1        # the model server's trajectory for one latent, summarised
     curvvae trials plan -o plan.json  # the paper's Fig. 7 experiment (services/trials): plan, run, report
+    curvvae recordings list         # the recorder's MCAP files (services/recorder); `replay FILE` runs one again
 
 `main` is the `curvvae` console script (pyproject.toml): the one place where the command line is
 composed. The library registers its own commands (`curvvae.cli.add_library_commands`) and never
@@ -25,6 +26,7 @@ from pathlib import Path
 from curvvae import __version__
 from curvvae.cli import add_library_commands
 from services.planner.config import PlannerSettings
+from services.recorder.cli import add_recordings_commands
 from services.runtime.client import PORT_OFFSET, add_client_arguments, client_settings, describe, unanswered
 from services.runtime.config import ConfigError
 from services.trials.cli import add_trials_command
@@ -91,6 +93,7 @@ def add_system_commands(sub) -> None:
     q.set_defaults(func=run_query)
 
     add_trials_command(sub)
+    add_recordings_commands(sub)
 
 
 def add_served_latent_search(ls: argparse.ArgumentParser) -> None:
