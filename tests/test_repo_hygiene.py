@@ -10,7 +10,8 @@ the code and docs must find every fact and reason in the repository itself, so n
     (ALLOWED_ABSOLUTE: where it installs, what it reads from the kernel, the console's URL routes) and
     the wire's keys written as topics ("/robot/state", wire_topics);
   * hold a Markdown link that does not resolve to a tracked file (or folder) of the repository, or to a
-    heading of the Markdown file it names.
+    heading of the Markdown file it names;
+  * name a Markdown document (`food_dataset.md`, `docs/x.md`) that is not one of the repository's.
 
 The checkers are plain functions of (path, text), so the last tests plant offenders in synthetic files
 and prove each one is caught.
@@ -60,6 +61,9 @@ PARENT_RE = re.compile(r"(?<![\w.-])((?:\.\./)+[\w.@+*-]*(?:/[\w.@+*-]+)*)")
 ABS_RE = re.compile(r"(?<![\w.~\\$%{}<>*+\-/)\]])(/[A-Za-z_][\w.@+-]*(?:/[\w.@+*-]+)+)")
 SHELL_VAR_RE = re.compile(r"\"\$\{?\w+\}?\"")  # "$REPO"/deploy/x: a path under a variable, not absolute
 
+MD_NAME_RE = re.compile(r"(?<![\w./-])((?:\.{1,2}/)?\w[\w./-]*\.md)\b")
+VAR_PATH_RE = re.compile(r"\"?\$\{?\w+\}?\"?/[\w./*-]*")  # "$REPO"/docs/x.md: computed, not cited
+GENERATED_MD = {"report.md": "written by `curvvae trials report` into a run's folder"}
 MD_LINK_RE = re.compile(r"!?\[[^\]\n]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 HTML_LINK_RE = re.compile(r"<(?:img|a)\b[^>]*?\b(?:src|href)=\"([^\"]+)\"", re.IGNORECASE)
 FENCE_RE = re.compile(r"^(```|~~~).*?^\1", re.MULTILINE | re.DOTALL)
@@ -129,6 +133,21 @@ def outside_pointers(rel: str, text: str) -> list[str]:
         if not allowed_absolute(m.group(1)):
             found.append(f"{rel}:{line_of(scanned, m.start())}: {m.group(1)!r} (an absolute path outside the "
                          "repository; product paths go in ALLOWED_ABSOLUTE)")
+    return found
+
+
+def missing_documents(rel: str, text: str, files: set[str]) -> list[str]:
+    """Markdown files named in `rel` that are not tracked: relative to the root, to `rel`'s folder, or as the
+    tail of a tracked path (`planner/README.md`)."""
+    found = []
+    scanned = VAR_PATH_RE.sub("", text)
+    for m in MD_NAME_RE.finditer(scanned):
+        name = m.group(1)
+        here = posixpath.normpath(posixpath.join(posixpath.dirname(rel), name))
+        if (name in GENERATED_MD or posixpath.normpath(name) in files or here in files
+                or any(f.endswith("/" + name) for f in files)):
+            continue
+        found.append(f"{rel}:{line_of(scanned, m.start())}: {name} is not a document of the repository")
     return found
 
 
@@ -212,6 +231,12 @@ def test_markdown_links_resolve_inside_the_repository(repo_texts):
     assert not found, "broken links:\n" + "\n".join(found)
 
 
+def test_every_markdown_document_named_is_in_the_repository(repo_texts):
+    files = set(tracked_files())
+    found = [hit for rel, text in repo_texts.items() for hit in missing_documents(rel, text, files)]
+    assert not found, "documents that are not in the repository:\n" + "\n".join(found)
+
+
 # --- the checkers catch what they are for ---------------------------------------------------------------
 
 
@@ -275,3 +300,14 @@ def test_link_checker_catches_planted_links():
     for text, expected in bad.items():
         hits = broken_links("docs/a.md", text, files, read=bodies.get)
         assert len(hits) == 1 and expected in hits[0], (text, hits)
+
+
+def test_document_checker_catches_planted_names():
+    files = {"README.md", "docs/gen3.md", "services/planner/README.md"}
+    clean = ("docs/gen3.md, gen3.md (from docs/), planner/README.md, ../README.md, README.md, "
+             'install "$REPO"/docs/x.md "$D_PREFIX/share/doc/x.md", writes report.md')
+    assert missing_documents("docs/a.md", clean, files) == []
+    for text in ("every number comes from food_dataset.md", "see shared/reference/gen3_7dof.md",
+                 "docs/architecture.md", "(paper_results.md)"):
+        hits = missing_documents("curvvae/x.py", text, files)
+        assert len(hits) == 1 and "not a document of the repository" in hits[0], (text, hits)
