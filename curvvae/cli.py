@@ -181,11 +181,17 @@ def _add_latent_commands(sub) -> None:
                                               "(same approach direction, prongs level)")
     ls.add_argument("artifact", type=Path, nargs="?", help="artifact folder (or --model: a served model)")
     ls.add_argument("--tilt", type=float, nargs="+", required=True, metavar="DEG", help="target tilts, degrees")
-    ls.add_argument("--tilt-tol", type=float, default=1.0, help="allowed tilt error, degrees (default 1)")
-    ls.add_argument("--azimuth-tol", type=float, default=5.0,
-                    help="allowed change of approach direction from the reference, degrees (default 5)")
-    ls.add_argument("--level-tol", type=float, default=2.0, help="allowed prong-line slope, degrees (default 2)")
-    ls.add_argument("--bound", type=float, default=3.0, help="search |z_i| <= bound (default 3)")
+    from curvvae.latent_search import SearchConfig  # its defaults are the flags' (and the wire's)
+
+    d = SearchConfig()
+    ls.add_argument("--tilt-tol", type=float, default=d.tilt_tol_deg,
+                    help=f"allowed tilt error, degrees (default {d.tilt_tol_deg:g})")
+    ls.add_argument("--azimuth-tol", type=float, default=d.azimuth_tol_deg,
+                    help="allowed change of approach direction from the reference, degrees "
+                         f"(default {d.azimuth_tol_deg:g})")
+    ls.add_argument("--level-tol", type=float, default=d.level_tol_deg,
+                    help=f"allowed prong-line slope, degrees (default {d.level_tol_deg:g})")
+    ls.add_argument("--bound", type=float, default=d.bound, help=f"search |z_i| <= bound (default {d.bound:g})")
     ls.add_argument("--reference", type=float, nargs="+", default=None, metavar="Z",
                     help="latent whose approach direction to keep (default: the training latents' mean)")
     ls.add_argument("--prong-axis", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),

@@ -41,6 +41,7 @@ import numpy as np
 
 from curvvae import __version__, artifact, fork
 from curvvae.model import LatentModel
+from curvvae_proto.messages import SEARCH_AZIMUTH_TOL_DEG, SEARCH_BOUND, SEARCH_LEVEL_TOL_DEG, SEARCH_TILT_TOL_DEG
 
 AZIMUTH_MIN_TILT_DEG = 5.0
 MAX_TARGETS = 16
@@ -69,10 +70,12 @@ def _check_range(name: str, value, lo: float, hi: float, *, lo_open: bool = True
 class SearchConfig:
     """How close is close enough, where to look, and how hard."""
 
-    tilt_tol_deg: float = 1.0
-    azimuth_tol_deg: float = 5.0
-    level_tol_deg: float = 2.0
-    bound: float = 3.0  # the box |z_i| <= bound, latent units (the prior's +-3 sigma, as in the paper)
+    # the wire's defaults (a LatentSearchRequest that gives none gets these), so that a search asked of the
+    # model server and one run here on an artifact are the same search
+    tilt_tol_deg: float = SEARCH_TILT_TOL_DEG
+    azimuth_tol_deg: float = SEARCH_AZIMUTH_TOL_DEG
+    level_tol_deg: float = SEARCH_LEVEL_TOL_DEG
+    bound: float = SEARCH_BOUND  # the box |z_i| <= bound, latent units (the prior's +-3 sigma, as in the paper)
     reference_latent: tuple[float, ...] | None = None  # None: the training latents' mean
     prong_axis_fork: tuple[float, float, float] | None = None  # None: the fork's (curvvae.fork.PRONG_LINE_FORK)
     mahalanobis_weight: float = 0.05  # cost of one unit of Mahalanobis distance, in tolerances

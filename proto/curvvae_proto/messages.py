@@ -32,6 +32,8 @@ __all__ = [
     "FLAG_OUTSIDE_RANGE", "OUT_OF_DISTRIBUTION_FLAGS", "BaselineCommand",
     "PLATE_PRESETS", "PLATE_CUSTOM", "FoodPlaceRequest", "FoodState",
     "TRIAL_STEPS", "TRIAL_ANSWERS", "TRIAL_ANSWER_SOURCES", "TrialPrompt", "TrialAnswer",
+    "MAX_LATENTS", "WAYPOINTS_RANGE", "N_WAYPOINTS", "DURATION_S_DEFAULT", "SEARCH_TILT_TOL_DEG",
+    "SEARCH_AZIMUTH_TOL_DEG", "SEARCH_LEVEL_TOL_DEG", "SEARCH_BOUND",
 ]
 
 N_JOINTS = 7  # Kinova Gen3, 7 DoF
@@ -53,16 +55,24 @@ DURATION_S = Float(0.0, 3600.0, lo_open=True)
 JOINTS = Floats((N_JOINTS,))
 US = Float(0.0)
 
+# Defaults that the services and the library take from here, the lowest layer that states them
+MAX_LATENTS = 10000  # latents in one trajectory request (the model server may allow fewer)
+WAYPOINTS_RANGE = (2, 4096)  # fork-tip waypoints of one trajectory
+N_WAYPOINTS = 64  # what a trajectory request without n_waypoints gets, and the planner asks for
+DURATION_S_DEFAULT = 6.4  # the same, for the duration of a decoded motion (s)
+# a latent search's tolerances (degrees) and box |z_i| <= bound, when the request gives none
+SEARCH_TILT_TOL_DEG, SEARCH_AZIMUTH_TOL_DEG, SEARCH_LEVEL_TOL_DEG, SEARCH_BOUND = 1.0, 5.0, 2.0, 3.0
+
 
 @message
 class TrajectoryRequest(Message):
     """client -> model server (``model/<model>/trajectory``): decode K latents into trajectories."""
 
-    DIMS: ClassVar = {"K": (1, 10000), "L": (1, 64)}
+    DIMS: ClassVar = {"K": (1, MAX_LATENTS), "L": (1, 64)}
     latents: np.ndarray = wire(Floats(("K", "L"), wire="bin"))  # (K, L)
     model: str = wire(MODEL_OR_DEFAULT, "")
-    n_waypoints: int = wire(Int(2, 4096), 64)
-    duration_s: float = wire(DURATION_S, 6.4)
+    n_waypoints: int = wire(Int(*WAYPOINTS_RANGE), N_WAYPOINTS)
+    duration_s: float = wire(DURATION_S, DURATION_S_DEFAULT)
     request_id: str = wire(ID, "")
 
 
@@ -70,12 +80,12 @@ class TrajectoryRequest(Message):
 class TrajectoryReply(Message):
     """model server -> client: K trajectories of n timed poses with D named coordinates."""
 
-    DIMS: ClassVar = {"K": (1, 10000), "n": (2, 4096), "D": (1, 64)}
+    DIMS: ClassVar = {"K": (1, MAX_LATENTS), "n": WAYPOINTS_RANGE, "D": (1, 64)}
     model: str = wire(MODEL)
     t_s: np.ndarray = wire(Floats(("n",), wire="bin", lo=0.0, increasing=True))  # (n,)
     poses: np.ndarray = wire(Floats(("K", "n", "D"), wire="bin"))  # (K, n, D), units per pose_names
     pose_names: tuple[str, ...] = wire(ListOf(LABEL, length="D", as_tuple=True))
-    flags: list[list[str]] = wire(ListOf(ListOf(LABEL, max_items=64), length="K", max_items=10000))  # per trajectory (K as many as latents)
+    flags: list[list[str]] = wire(ListOf(ListOf(LABEL, max_items=64), length="K", max_items=MAX_LATENTS))  # per trajectory (K as many as latents)
     latent_mahalanobis: np.ndarray = wire(Floats(("K",), wire="bin", lo=0.0))  # (K,), to the model's latent stats
     request_id: str = wire(ID, "")
 
@@ -135,10 +145,10 @@ class LatentSearchRequest(Message):
     DIMS: ClassVar = {"K": (1, 16), "R": (0, 64)}
     tilt_deg: np.ndarray = wire(Floats(("K",), lo=0.0, hi=180.0))  # (K,) targets, degrees off vertical
     model: str = wire(MODEL_OR_DEFAULT, "")
-    tilt_tol_deg: float = wire(Float(0.0, 10.0, lo_open=True), 1.0)
-    azimuth_tol_deg: float = wire(Float(0.0, 180.0, lo_open=True), 5.0)
-    level_tol_deg: float = wire(Float(0.0, 90.0, lo_open=True), 2.0)
-    latent_bound: float = wire(Float(0.0, 100.0, lo_open=True), 3.0)  # search |z_i| <= latent_bound
+    tilt_tol_deg: float = wire(Float(0.0, 10.0, lo_open=True), SEARCH_TILT_TOL_DEG)
+    azimuth_tol_deg: float = wire(Float(0.0, 180.0, lo_open=True), SEARCH_AZIMUTH_TOL_DEG)
+    level_tol_deg: float = wire(Float(0.0, 90.0, lo_open=True), SEARCH_LEVEL_TOL_DEG)
+    latent_bound: float = wire(Float(0.0, 100.0, lo_open=True), SEARCH_BOUND)  # search |z_i| <= latent_bound
     reference_latent: np.ndarray = wire(Floats(("R",)), ())  # (R,): R = 0 or the model's latent size
     request_id: str = wire(ID, "")
 

@@ -6,7 +6,8 @@ import dataclasses
 import ipaddress
 from typing import Literal
 
-from services.planner.config import PlannerSettings
+from curvvae_proto.messages import WAYPOINTS_RANGE
+from services.planner.config import DURATION_RANGE_S, PlannerSettings
 from services.runtime.config import ServiceSettings, setting
 
 # what a preview asks of the model server and the planner: the planner's own defaults, so the preview
@@ -42,9 +43,9 @@ class ConsoleSettings(ServiceSettings):
                                                     "secured deployment also the Zenoh identity it connects as")
     model: str = setting(PLANNER.model, help="model the page opens with (the planner's default)")
     n_waypoints: int = setting(PLANNER.n_waypoints, help="fork-tip waypoints of a preview (the planner's)",
-                               min=2, max=4096)
+                               min=WAYPOINTS_RANGE[0], max=WAYPOINTS_RANGE[1])
     duration_s: float = setting(PLANNER.duration_s, help="duration of a previewed motion when the page gives "
-                                "none (the planner's)", min=0.1, max=600.0)
+                                "none (the planner's)", min=DURATION_RANGE_S[0], max=DURATION_RANGE_S[1])
     query_timeout_s: float = setting(2.0, help="how long a preview waits for the model server and the planner",
                                      min=0.05, max=60.0)
     feasibility_timeout_s: float = setting(120.0, help="how long a feasibility map waits for the planner",

@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 
 import curvvae
+from curvvae_proto.messages import MAX_LATENTS
 from services.runtime.config import ServiceSettings, setting
 
 from .core import ServiceConfig
@@ -32,7 +33,8 @@ class ModelServerSettings(ServiceSettings):
     ood_prior_mahalanobis: float = setting(CORE.ood_prior_mahalanobis, help="the same limit for models whose training "
                                            "latents are not published (latent_stats source 'prior'): distance to "
                                            "N(0, I)", min=0.0, max=1e6)
-    max_latents: int = setting(CORE.max_latents, help="most latents in one trajectory request", min=1, max=10000)
+    max_latents: int = setting(CORE.max_latents, help="most latents in one trajectory request", min=1,
+                              max=MAX_LATENTS)
 
     def service_config(self) -> ServiceConfig:
         """The model service's configuration with these settings applied; the rest of it is the core's own."""

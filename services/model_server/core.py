@@ -45,7 +45,7 @@ from curvvae.latent_search import (OOD_MAHALANOBIS, OOD_PRIOR_MAHALANOBIS, Laten
 from curvvae.model import LatentModel
 from curvvae.models import fused
 from curvvae_proto.codec import ProtoError
-from curvvae_proto.messages import (FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
+from curvvae_proto.messages import (MAX_LATENTS, FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
                                     LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, TrajectoryReply,
                                     TrajectoryRequest)
 
@@ -225,7 +225,7 @@ class ServiceConfig:  # the defaults of the settings that set it (config.py)
     default_model: str = "curvvae"
     ood_mahalanobis: float = OOD_MAHALANOBIS  # flag latents farther than this from the training latents
     ood_prior_mahalanobis: float = OOD_PRIOR_MAHALANOBIS  # ... from N(0, I), for "prior" latent_stats
-    max_latents: int = 10000  # per request
+    max_latents: int = MAX_LATENTS  # per request: the most the wire allows
     search_cache: int = 256  # latent-search answers kept (searches are deterministic: a hit is exact)
 
 

@@ -6,6 +6,7 @@ import dataclasses
 import math
 from typing import Literal
 
+from curvvae_proto.messages import DURATION_S_DEFAULT, N_WAYPOINTS, WAYPOINTS_RANGE
 from services.runtime.config import ServiceSettings, setting
 from services.runtime.robot import RobotSettings
 
@@ -13,8 +14,10 @@ from .core import PlannerConfig
 
 # The planner core's configuration is the one source of every default below that it reads: each such
 # setting takes its default from it (in the setting's units), and `planner_config` gives back exactly
-# `PlannerConfig()` when nothing is set (tests/services/planner/test_config.py).
+# `PlannerConfig()` when nothing is set (tests/services/planner/test_config.py). What the planner asks of
+# the model server defaults to the wire's own defaults (curvvae_proto.messages).
 CORE = PlannerConfig()
+DURATION_RANGE_S = (0.1, 600.0)  # a learned motion's duration (the console's previews keep to it too)
 
 
 def _n(k: int):
@@ -28,10 +31,12 @@ class PlannerSettings(ServiceSettings):
     name: str = setting("planner", help="service name: liveliness key, event key and metric prefix")
     robot: RobotSettings = setting(default_factory=RobotSettings, help="the arm's description (fork mounting)")
     model: str = setting("curvvae", help="model used when a command names none")
-    n_waypoints: int = setting(64, help="fork-tip waypoints asked of the model server", min=2, max=4096)
-    duration_s: float = setting(6.4, help="duration of the learned motion when a command gives none (it lasts "
-                                "that long where the joint limits allow, else as short as they allow; a command "
-                                "may ask for the fastest outright)", min=0.1, max=600.0)
+    n_waypoints: int = setting(N_WAYPOINTS, help="fork-tip waypoints asked of the model server",
+                               min=WAYPOINTS_RANGE[0], max=WAYPOINTS_RANGE[1])
+    duration_s: float = setting(DURATION_S_DEFAULT, help="duration of the learned motion when a command gives "
+                                "none (it lasts that long where the joint limits allow, else as short as they "
+                                "allow; a command may ask for the fastest outright)",
+                                min=DURATION_RANGE_S[0], max=DURATION_RANGE_S[1])
     food_xyz_m: tuple[float, ...] = setting(CORE.food_xyz_m, help="where the trajectories' origin (impact "
                                             "point, lowest Z) goes in the robot base frame (m): the plate's top "
                                             "under the food", check=_n(3))

@@ -11,21 +11,30 @@ delay (README.md has the figures).
 The realtime options (rt_priority, cpu_affinity, mlockall) are off by default
 and never required: the systemd unit turns them on; a refusal is a warning.
 
-This module only declares settings: no zenoh, no pinocchio.
+This module only declares settings: no zenoh, no pinocchio (the core it takes defaults from needs neither).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import types
 from pathlib import Path
 from typing import Literal
 
-from curvvae.robot.gen3 import GEN3_LIMITS, N_JOINTS
-from services.runtime.config import ServiceSettings, setting
+from curvvae.robot.gen3 import N_JOINTS
+from services.runtime.config import RT_PRIORITY_MAX, ServiceSettings, setting
 from services.runtime.robot import RobotSettings
 
+from .core import ControllerConfig
+
 _W = 25.0  # rad/s, the default closed-loop bandwidth of every joint
+# The controller core's configuration is the one source of every default below that sets it, as in every
+# service: each such setting takes its default from ControllerConfig's declaration (it has none for the
+# gains, which are the settings' own), and `main.controller_config` gives back exactly those defaults when
+# nothing is set (tests/services/rt_controller/test_config.py).
+CORE = types.SimpleNamespace(**{f.name: f.default for f in dataclasses.fields(ControllerConfig)
+                                if f.default is not dataclasses.MISSING})
 
 
 def _per_joint(values: tuple[float, ...]) -> str | None:
@@ -53,11 +62,11 @@ class RtControllerSettings(ServiceSettings):
     clock: Literal["realtime", "lockstep"] = setting(
         "realtime", help="realtime: own timer at rate_hz; lockstep: one tick per new robot state (a lockstep sim), "
         "time = the state's stamp_s")
-    rate_hz: float = setting(500.0, help="control rate (Hz)", min=10.0, max=4000.0)
+    rate_hz: float = setting(1.0 / CORE.period_s, help="control rate (Hz)", min=10.0, max=4000.0)
     spin_tail_us: float = setting(500.0, help="sleep until this long before each deadline, then spin (µs)",
                                   min=0.0, max=100000.0)
-    stale_timeout_s: float = setting(0.010, help="realtime clock: no new robot state for this long -> FAULT "
-                                     "(safe hold)", min=0.001, max=10.0)
+    stale_timeout_s: float = setting(CORE.stale_timeout_s, help="realtime clock: no new robot state for this long "
+                                     "-> FAULT (safe hold)", min=0.001, max=10.0)
     lockstep_stale_timeout_s: float = setting(0.5, help="lockstep clock: no new robot state for this long "
                                               "(wall clock) -> FAULT (safe hold)", min=0.01, max=600.0)
     lockstep_resend_s: float = setting(0.03, help="lockstep: re-send the last effort when the sim re-publishes "
@@ -70,9 +79,9 @@ class RtControllerSettings(ServiceSettings):
     io_rt_priority: int = setting(0, help="SCHED_FIFO priority for Zenoh's threads (they inherit it from the "
                                   "thread that opens the session; 1..99, below rt_priority; 0 = normal "
                                   "scheduling): keeps state and efforts flowing when other work loads the CPUs",
-                                  min=0, max=99)
+                                  min=0, max=RT_PRIORITY_MAX)
     rt_priority: int = setting(0, help="SCHED_FIFO priority of the loop thread (1..99; 0 = normal scheduling)",
-                               min=0, max=99)
+                               min=0, max=RT_PRIORITY_MAX)
     cpu_affinity: tuple[int, ...] = setting((), help="CPUs the loop thread may run on (empty = any)", check=_cpus)
     keep_cpu_awake: bool = setting(False, help="spin an idle-priority (SCHED_IDLE) thread on each CPU of cpu_affinity, so those CPUs never halt between periods: on a virtual machine a halted vCPU wakes late and runs cold (the user-space stand-in for the kernel's idle=poll). Uses the rest of those CPUs at idle priority; needs cpu_affinity")
     mlockall: bool = setting(False, help="lock the process's memory (mlockall) so the loop never page-faults")
@@ -98,16 +107,13 @@ class RtControllerSettings(ServiceSettings):
                                 min=0.0, max=10.0)
 
     # -- safety
-    path_tolerance_rad: float = setting(0.2, help="|reference - measured| beyond this while tracking aborts "
+    path_tolerance_rad: float = setting(CORE.path_tolerance_rad, help="|reference - measured| beyond this while "
+                                        "tracking aborts "
                                         "the trajectory and holds (0 = off)", min=0.0, max=10.0)
-    state_position_tolerance_rad: float = setting(0.05, help="measured angles this far beyond a joint limit "
+    state_position_tolerance_rad: float = setting(CORE.state_position_tolerance_rad, help="measured angles this "
+                                                  "far beyond a joint limit "
                                                   "-> FAULT", min=0.0, max=1.0)
-    # 2 x the 0.8727 rad/s (50 deg/s) that every accepted trajectory keeps to (the URDF's limit, checked at
-    # intake), which is also the Gen3 user guide's hardware maximum of joints 1-4 (100 deg/s): a measured
-    # speed above it is either a bad measurement or a motion no accepted trajectory asks for (a controller
-    # going unstable), so the state is implausible. The wrist's hardware maximum (180 deg/s) is higher, but
-    # no plan moves it faster than 50 deg/s either; one threshold keeps the check simple and strict.
-    state_velocity_fault_rad_s: float = setting(2.0 * GEN3_LIMITS.velocity_rad_s[0],
+    state_velocity_fault_rad_s: float = setting(CORE.state_velocity_fault_rad_s,
                                                 help="measured joint speed above this -> FAULT (2 x the "
                                                 "trajectories' 0.8727 rad/s limit)", min=0.01, max=100.0)
 

@@ -45,17 +45,20 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from curvvae.robot.gen3 import GEN3_LIMITS, JointLimits
 from curvvae_proto.messages import CONTROLLER_MODES
 
-from .config import RtControllerSettings
-from .dynamics import ArmDynamics
 from .interpolation import PreparedTrajectory, WaypointFollower
 from .kernel import NJ, Kernel
 from .pid import JointPid, PidGains
 from .safety import StateCheck, Violation, check_start
+
+if TYPE_CHECKING:  # only its type: the state machine is given the arm's dynamics, built by main
+    from .dynamics import ArmDynamics
 
 __all__ = ["ControllerConfig", "Controller", "IDLE", "TRACKING", "HOLD", "FAULT", "MODES"]
 
@@ -71,23 +74,25 @@ _AT_END, _AT_ACTUAL, _SAFE = "end", "actual", "safe"
 INFO, WARNING, ERROR = "info", "warning", "error"  # EventLog levels: accept, reject, fault
 
 
-def _service_default(name: str):
-    """The service's default of setting `name` (config.py declares every default once)."""
-    return RtControllerSettings.__dataclass_fields__[name].default
-
-
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
     """What the state machine needs; built from the service settings (main.controller_config) or directly in
-    tests. Every default is the service's (config.RtControllerSettings), read from its declaration."""
+    tests. Its defaults are the service's: every setting that sets one of these fields takes its default from
+    here (config.py), as every service's settings take theirs from its core."""
 
     gains: PidGains
     limits: JointLimits = GEN3_LIMITS
-    period_s: float = 1.0 / _service_default("rate_hz")
-    stale_timeout_s: float = _service_default("stale_timeout_s")  # no new state for this long (wall-clock) -> FAULT
-    path_tolerance_rad: float = _service_default("path_tolerance_rad")  # |reference - measured| beyond -> HOLD; 0 = off
-    state_position_tolerance_rad: float = _service_default("state_position_tolerance_rad")  # beyond a limit -> FAULT
-    state_velocity_fault_rad_s: float = _service_default("state_velocity_fault_rad_s")  # measured speed above -> FAULT
+    period_s: float = 0.002  # 500 Hz
+    stale_timeout_s: float = 0.010  # no new state for this long (wall-clock) -> FAULT
+    path_tolerance_rad: float = 0.2  # |reference - measured| beyond -> HOLD; 0 = off
+    state_position_tolerance_rad: float = 0.05  # measured angles this far beyond a limit -> FAULT
+    # measured speed above -> FAULT: 2 x the 0.8727 rad/s (50 deg/s) that every accepted trajectory keeps to
+    # (the URDF's limit, checked at intake), which is also the Gen3 user guide's hardware maximum of joints
+    # 1-4 (100 deg/s): a measured speed above it is either a bad measurement or a motion no accepted
+    # trajectory asks for (a controller going unstable), so the state is implausible. The wrist's hardware
+    # maximum (180 deg/s) is higher, but no plan moves it faster than 50 deg/s either; one threshold keeps
+    # the check simple and strict.
+    state_velocity_fault_rad_s: float = 2.0 * GEN3_LIMITS.velocity_rad_s[0]
 
     def __post_init__(self) -> None:
         if self.gains.n_joints != len(self.limits.names):
@@ -253,7 +258,7 @@ class Controller:
         # 4. the effort: e = q_ref - q, the PID scaled by M(q) plus g(q), clipped
         k.configure()
         self.dynamics.compute(self._qp)
-        return self._checked_output(k.effort(dt, self._g, self._M))
+        return self._checked_output(k.effort(dt_s=dt, g=self._g, M=self._M))
 
     # -- transitions (rare: these may build strings) -------------------------------------------
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import ipaddress
+import os
 import re
 import types
 from collections.abc import Mapping, Sequence
@@ -27,8 +28,8 @@ from typing import Literal
 from .layering import (CONFIG_ENV, ENV_PREFIX, SERVICES, ConfigError, add_arguments, load_settings, setting,
                        settings_as_dict, settings_from_args)
 
-__all__ = ["CONFIG_ENV", "EMBEDDED_PORTS", "ENV_PREFIX", "ConfigError", "ServiceSettings", "ZenohSettings",
-           "add_arguments", "is_loopback_host", "load_settings", "setting", "settings_from_args",
+__all__ = ["CONFIG_ENV", "EMBEDDED_PORTS", "ENV_PREFIX", "RT_PRIORITY_MAX", "ConfigError", "ServiceSettings",
+           "ZenohSettings", "add_arguments", "is_loopback_host", "load_settings", "setting", "settings_from_args",
            "settings_as_dict"]
 
 #: Well-known loopback ports of the embedded mesh, one per service (in `SERVICES` order: router
@@ -36,6 +37,8 @@ __all__ = ["CONFIG_ENV", "EMBEDDED_PORTS", "ENV_PREFIX", "ConfigError", "Service
 #: 7447 is Zenoh's own router port, so a router started on the host is joined by the local peers.
 EMBEDDED_PORTS: Mapping[str, int] = types.MappingProxyType(
     dict(zip(SERVICES, (7447, 7451, 7452, 7453, 7454, 7455), strict=True)))
+#: The highest SCHED_FIFO priority (99 on Linux), the bound of every service's realtime priorities.
+RT_PRIORITY_MAX = os.sched_get_priority_max(os.SCHED_FIFO)
 
 
 _ENDPOINT = re.compile(r"^[a-z][a-z0-9+-]*/\S+$")

@@ -100,7 +100,7 @@ def _leaves(cls: type, prefix: tuple[str, ...] = ()) -> list[_Leaf]:
 
 
 def _path(tp: type, value: Any) -> Any:  # msgspec's dec_hook for the one type it lacks
-    if tp is Path and isinstance(value, str) and value:
+    if tp is Path and isinstance(value, (str, Path)) and str(value):
         return Path(value).expanduser()
     raise TypeError("not a path")
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Literal
 
 from curvvae.robot.gen3 import GEN3_LIMITS, HOME_Q_RAD, JOINT_NAMES
-from services.runtime.config import ServiceSettings, setting
+from services.runtime.config import RT_PRIORITY_MAX, ServiceSettings, setting
 from services.runtime.robot import RobotSettings
 
 
@@ -142,10 +142,10 @@ class SimRobotSettings(ServiceSettings):
     io_rt_priority: int = setting(0, help="SCHED_FIFO priority for Zenoh's threads (they inherit it from the "
                                   "thread that opens the session; 1..99, below rt_priority; 0 = normal "
                                   "scheduling): keeps state and efforts flowing when other work loads the CPUs",
-                                  min=0, max=99)
+                                  min=0, max=RT_PRIORITY_MAX)
     rt_priority: int = setting(0, help="free mode: SCHED_FIFO priority of the physics loop (1..99; 0 = normal "
                                "scheduling); refused without CAP_SYS_NICE / an rtprio limit, with a warning",
-                               min=0, max=99)
+                               min=0, max=RT_PRIORITY_MAX)
     cpu_affinity: tuple[int, ...] = setting((), help="CPUs the physics loop may run on (empty = any)")
     keep_cpu_awake: bool = setting(False, help="spin an idle-priority (SCHED_IDLE) thread on each CPU of cpu_affinity, so those CPUs never halt between periods: on a virtual machine a halted vCPU wakes late and runs cold (the user-space stand-in for the kernel's idle=poll). Uses the rest of those CPUs at idle priority; needs cpu_affinity")
     spin_us: int = setting(150, help="free mode: busy-wait this long before each step's deadline instead of "

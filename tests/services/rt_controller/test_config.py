@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 
 from services.runtime.config import ConfigError, load_settings
 from services.rt_controller.config import RtControllerSettings
 from services.rt_controller.core import ControllerConfig
 from services.rt_controller.main import controller_config
+from tests.services.defaults import differences
 
 
 def test_defaults_describe_the_500_hz_realtime_controller():
@@ -43,10 +42,15 @@ def test_bad_settings_are_refused_naming_the_setting(argv, words):
         load_settings(RtControllerSettings, argv, env={})
 
 
-def test_every_controller_config_default_is_the_services_default():
-    """ControllerConfig's defaults are read from the settings' declaration; this holds them to it."""
+def test_the_deployed_configuration_is_the_cores_default():
+    """The settings take ControllerConfig's defaults from its declaration, as every service's take its core's."""
     service = controller_config(load_settings(RtControllerSettings, [], env={}))
-    direct = ControllerConfig(gains=service.gains)
-    for f in dataclasses.fields(ControllerConfig):
-        assert getattr(direct, f.name) == getattr(service, f.name), f.name
-    assert direct.state_velocity_fault_rad_s == pytest.approx(2 * 0.8727)
+    assert differences(ControllerConfig(gains=service.gains), service) == []
+    assert service.state_velocity_fault_rad_s == pytest.approx(2 * 0.8727)
+
+
+def test_a_setting_that_drifts_from_the_core_is_found():
+    s = load_settings(RtControllerSettings, ["--rate-hz", "1000", "--path-tolerance-rad", "0.1"], env={})
+    service = controller_config(s)
+    assert [d.split(":")[0] for d in differences(ControllerConfig(gains=service.gains), service)] == [
+        "period_s", "path_tolerance_rad"]
