@@ -76,7 +76,7 @@ class RecorderAdapter:
                 now = time.monotonic()
                 if now >= next_tick:
                     next_tick = now + 0.1
-                    rec.tick(now)
+                    rec.tick(now if self._q.empty() else None)
                     self._update_metrics()
             except OSError as e:  # the disk: say so once per problem, keep the service up
                 self.events.fault("recording_failed", f"could not write a recording: {e}", error=str(e))

@@ -187,6 +187,42 @@ class Execution:
                            np.array([s[1] for s in self.states]), np.array([s[2] for s in self.states]))
 
 
+def _fast_classes() -> dict[type, frozenset[str]]:
+    """The messages whose msgpack map, decoded as it is, is their JSON meaning (no typed binary arrays), checked
+    on every example of the contract: these are read with msgspec alone, the rest through the codec."""
+    from curvvae_proto.examples import message_examples
+
+    plain = msgspec.msgpack.Decoder()
+    by_class: dict[type, bool] = {}
+    for ex in message_examples().values():
+        raw = plain.decode(ex.encode())
+        raw.pop("schema_version", None)
+        by_class[type(ex)] = by_class.get(type(ex), True) and raw == ex.to_dict()
+    return {c: frozenset(f.name for f in dataclasses.fields(c)) for c, ok in by_class.items() if ok}
+
+
+_PLAIN = msgspec.msgpack.Decoder(dict)
+_FAST: dict[type, frozenset[str]] | None = None
+
+
+def meaning(cls: type, payload: bytes) -> dict[str, Any]:
+    """A payload's JSON meaning (``cls.decode(payload).to_dict()``). The 500 Hz streams' maps are their meaning
+    already: for those, a map with exactly the message's fields and a version it reads is taken as it is
+    (the receiver validates it; the recorder keeps what was sent), anything else goes through the codec."""
+    global _FAST
+    if _FAST is None:
+        _FAST = _fast_classes()
+    names = _FAST.get(cls)
+    if names is not None:
+        try:
+            d = _PLAIN.decode(payload)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            d = None
+        if d is not None and d.pop("schema_version", None) in cls.SUPPORTED_VERSIONS and d.keys() == names:
+            return d
+    return cls.decode(payload).to_dict()
+
+
 def _utc_name(wall_ns: int) -> str:
     return datetime.datetime.fromtimestamp(wall_ns / 1e9, datetime.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z"
 
@@ -215,6 +251,7 @@ class Recorder:
         self._last_state_q = None
         self.stats = {"messages": 0, "bytes": 0, "bad": 0, "seq_gaps": 0, "files": 0, "rotated": 0}
         self._seq_last: dict[str, int] = {}
+        self._stream_mono_s = self._mono_s()
         self._budget_warned = False
         self._check_directory()
         self._open_rolling()
@@ -322,33 +359,37 @@ class Recorder:
         ch = channel_for_key(rel)
         if ch is None:
             return
+        self._stream_mono_s = max(self._stream_mono_s, mono_s)
         try:
             if ch.topic in ("/fork/latent", "/fork/baseline"):
                 self._on_command(ch, payload, encoding, wall_ns, mono_s)
                 return
-            msg = ch.message.decode(payload)
+            d = meaning(ch.message, payload)
         except ProtoError as e:
             self.stats["bad"] += 1
             log.debug("unreadable sample on %s: %s", rel, e)
             return
-        seq = getattr(msg, "seq", None)
-        if seq is not None:
+        seq = d.get("seq")
+        if type(seq) is int:
             last = self._seq_last.get(ch.topic)
             if last is not None and seq > last + 1:
                 self.stats["seq_gaps"] += seq - last - 1
             self._seq_last[ch.topic] = seq
-        stamp = getattr(msg, "stamp_s", None)
-        publish_ns = int(stamp * 1e9) if stamp else wall_ns
+        else:
+            seq = None
+        stamp = d.get("stamp_s")
+        publish_ns = int(stamp * 1e9) if isinstance(stamp, float) and stamp > 0 else wall_ns
         # the execution's state changes first: a trajectory the planner took for a new command opens its file
-        if isinstance(msg, Event):
-            self._on_event(msg, mono_s)
-        self._emit(ch, _JSON.encode(msg.to_dict()), wall_ns, publish_ns, seq)
-        if isinstance(msg, ControllerState):
-            self._on_controller(msg, mono_s)
-        elif isinstance(msg, JointTrajectory):
-            self._on_trajectory(msg, wall_ns)
+        cls = ch.message
+        if cls is Event:
+            self._on_event(d, mono_s)
+        self._emit(ch, _JSON.encode(d), wall_ns, publish_ns, seq)
+        if cls is ControllerState:
+            self._on_controller(d, mono_s)
+        elif cls is JointTrajectory:
+            self._on_trajectory(JointTrajectory.from_dict(d), wall_ns)
         elif rel == "robot/state":
-            self._on_robot_state(msg, wall_ns, mono_s)
+            self._on_robot_state(d, wall_ns, mono_s)
 
     def _on_command(self, ch: Channel, payload: bytes, encoding: str | None, wall_ns: int, mono_s: float) -> None:
         command = parse_fork_command(payload, encoding)
@@ -373,13 +414,13 @@ class Recorder:
         f = self._new_file(command_id or f"{kind}-{what}", {"kind": "execution", "command_id": command_id})
         self.execution = Execution(f, kind, meaning, command_id, mono_s, _utc_name(wall_ns))
 
-    def _on_event(self, ev: Event, mono_s: float) -> None:
+    def _on_event(self, ev: dict, mono_s: float) -> None:
         ex = self.execution
-        d = ev.details
-        if ev.service != "planner" or ex is None:
+        d = ev["details"]
+        if ev["service"] != "planner" or ex is None:
             return
         cid = str(d.get("command_id", ""))
-        if ev.code == "trajectory_sent":
+        if ev["code"] == "trajectory_sent":
             tid = str(d.get("trajectory_id", ""))
             if ex.trajectory_id and tid != ex.trajectory_id:
                 # the planner took a later command (it preempts): this execution is over, that one starts here
@@ -392,8 +433,8 @@ class Recorder:
             elif ex.trajectory_id or cid != ex.command_id:
                 return
             ex.trajectory_id, ex.report = tid, dict(d)
-        elif cid == ex.command_id and not ex.trajectory_id and ev.level != "info" and ex.ended_mono_s is None:
-            self._end(ex, "refused", f"{ev.code}: {ev.message}", mono_s)
+        elif cid == ex.command_id and not ex.trajectory_id and ev["level"] != "info" and ex.ended_mono_s is None:
+            self._end(ex, "refused", f"{ev['code']}: {ev['message']}", mono_s)
 
     def _on_trajectory(self, msg: JointTrajectory, wall_ns: int) -> None:
         ex = self.execution
@@ -409,38 +450,39 @@ class Recorder:
         self._emit(DERIVED_CHANNELS["scene"], self.scene.path("planned_tip_path", tips, wall_ns, (0.1, 0.5, 1.0, 1.0)),
                    wall_ns, wall_ns)
 
-    def _on_controller(self, st: ControllerState, mono_s: float) -> None:
+    def _on_controller(self, st: dict, mono_s: float) -> None:
         ex = self.execution
-        if ex is None or not ex.trajectory_id or st.trajectory_id != ex.trajectory_id or ex.ended_mono_s is not None:
+        if ex is None or not ex.trajectory_id or st["trajectory_id"] != ex.trajectory_id or ex.ended_mono_s is not None:
             return
-        if st.mode == "TRACKING":
+        mode = st["mode"]
+        if mode == "TRACKING":
             if ex.started_mono_s is None:
                 ex.started_mono_s = mono_s
-            e = st.tracking_error_rad
+            e = np.asarray(st["tracking_error_rad"], dtype=np.float64)
             ex.tracking_sq += float(np.dot(e, e)) / len(e)
             ex.tracking_n += 1
             ex.tracking_max_rad = max(ex.tracking_max_rad, float(np.abs(e).max()))
-        elif st.mode == "FAULT":
-            self._end(ex, "fault", st.reason, mono_s)
-        elif st.mode in ("HOLD", "IDLE") and st.progress >= 1.0:
-            self._end(ex, "done", st.reason, mono_s)
-        elif st.mode in ("HOLD", "IDLE") and ex.started_mono_s is not None:
-            self._end(ex, "stopped", st.reason, mono_s)
+        elif mode == "FAULT":
+            self._end(ex, "fault", st["reason"], mono_s)
+        elif mode in ("HOLD", "IDLE") and st["progress"] >= 1.0:
+            self._end(ex, "done", st["reason"], mono_s)
+        elif mode in ("HOLD", "IDLE") and ex.started_mono_s is not None:
+            self._end(ex, "stopped", st["reason"], mono_s)
 
     def _on_robot_state(self, msg, wall_ns: int, mono_s: float) -> None:
-        self._last_state_q = msg.q_rad
+        self._last_state_q = msg["q_rad"]
         if self.config.frames_hz > 0 and mono_s - self._last_frames >= 1.0 / self.config.frames_hz:
             self._last_frames = mono_s
-            self._emit(DERIVED_CHANNELS["frames"], self.scene.transforms(msg.q_rad, wall_ns), wall_ns, wall_ns)
+            self._emit(DERIVED_CHANNELS["frames"], self.scene.transforms(msg["q_rad"], wall_ns), wall_ns, wall_ns)
         ex = self.execution
         if ex is None or ex.trajectory is None:
             return
-        ex.states.append((wall_ns, msg.tip_position_m, msg.tip_quat_wxyz))
+        ex.states.append((wall_ns, msg["tip_position_m"], msg["tip_quat_wxyz"]))
         if ex.started_mono_s is None or ex.ended_mono_s is not None:
             return
         if mono_s - self._last_tip >= 1.0 / self.config.tip_path_hz:
             self._last_tip = mono_s
-            ex.tip_path.append(msg.tip_position_m)
+            ex.tip_path.append(msg["tip_position_m"])
         if mono_s - self._last_tip_pub >= 1.0 / self.config.tip_path_publish_hz and len(ex.tip_path) > 1:
             self._last_tip_pub = mono_s
             self._emit(DERIVED_CHANNELS["scene"], self.scene.path("executed_tip_path", ex.tip_path, wall_ns,
@@ -495,7 +537,10 @@ class Recorder:
     # --- time --------------------------------------------------------------------------------------------
 
     def tick(self, mono_s: float | None = None) -> None:
-        now = self._mono_s() if mono_s is None else mono_s
+        """Timeouts, the end of holds, rotation. `mono_s`: the time now; None while samples wait to be written:
+        then the receive time of the last one written, so a writer that fell behind never times out an
+        execution whose trajectory is still in its queue."""
+        now = self._stream_mono_s if mono_s is None else mono_s
         ex = self.execution
         if ex is not None and not ex.finishing:
             if ex.ended_mono_s is None and not ex.trajectory_id and now - ex.opened_mono_s > self.config.plan_timeout_s:

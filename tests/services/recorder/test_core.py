@@ -38,10 +38,10 @@ def test_one_execution_one_file_with_the_hold_and_the_rest_rolling(tmp_path):
     sent = execution(rec.handle, clock, "c1", states=600)
     assert rec.execution is not None and rec.execution.outcome == "done"
     clock.advance(0.5)
-    rec.tick()
+    rec.tick(clock.mono)
     assert not ended, "the file stays open for the hold"
     clock.advance(0.6)
-    rec.tick()
+    rec.tick(clock.mono)
     assert len(ended) == 1
     ex = ended[0]
     info = ModelInfo(model="curvvae", info={"family": "curvvae", "weights_sha256": "ab" * 32, "library_version": "0.1.0"})
@@ -80,7 +80,7 @@ def test_a_refused_command_closes_its_file_at_once(tmp_path):
     clock, events, ended = Clock(), [], []
     rec = _recorder(tmp_path, clock, events, ended)
     execution(rec.handle, clock, "c2", refuse=True)
-    rec.tick()
+    rec.tick(clock.mono)
     assert rec.execution is None and not ended  # nothing to ask after a refusal
     rec.close()
     exe = next(p for p in tmp_path.glob("*.mcap") if "c2" in p.name)

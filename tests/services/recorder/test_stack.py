@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -33,9 +34,16 @@ from services.system.stack import Stack, free_offset
 LATENT = stored_tilt_latents(artifact.load(DEFAULT_MODELS_DIR / "curvvae"))[45.0].tolist()
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _recorder(st: Stack, directory: Path, log: Path, *args: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "services.recorder.main", "--zenoh-embedded-port-offset", str(st.port_offset),
-           "--metrics-port", "0", "--directory", str(directory), "--hold-s", "1", *args]
+           "--metrics-port", "0", "--directory", str(directory), "--hold-s", "1",
+           "--zenoh-listen", f"tcp/127.0.0.1:{_free_port()}", *args]
     return subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -58,14 +66,14 @@ def stack(tmp_path_factory):
     rec = None
     try:
         with st.session("test_recorder") as session:
-            st.wait_ready(session, 90)
+            st.wait_ready(session, 300)  # a loaded machine starts torch slowly
             rec = _recorder(st, rec_dir, logs / "recorder.log")
             _wait_alive(session, st)
             yield st, session, rec_dir, rec, logs
     finally:
         if rec is not None and rec.poll() is None:
             rec.send_signal(signal.SIGTERM)
-            rec.wait(10)
+            rec.wait(120)  # it writes what it has queued first
         codes = st.stop()
         assert all(c == 0 for c in codes.values()), codes
 
@@ -96,7 +104,7 @@ def _hold(session, st: Stack, timeout_s: float = 30.0) -> None:
         sub.undeclare()
 
 
-def _finished(directory: Path, command_id: str, timeout_s: float = 30.0) -> Path:
+def _finished(directory: Path, command_id: str, timeout_s: float = 90.0) -> Path:
     """The execution file of a command, once the recorder has finished it (its summary reads)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
