@@ -28,6 +28,11 @@ finished model, e.g. the latents found for target start tilts
 this way (`update_meta`), each with its own check that `load` also runs; the
 weights are never rewritten, so their checksum stays valid.
 
+A trained VAE's "training" metadata records how to train it again: its TrainConfig (with
+"deterministic": the same weights bit for bit on every CPU and core count) and "kernel_variant" and
+"threads", the fused kernels' build and the thread count it was trained with (`trained_with`; an
+artifact written before they were recorded has neither, and loads).
+
 `latent_stats` says where a model's latents are expected to lie: "source"
 "training" (the embeddings of its training demonstrations, as `curvvae.fit`
 writes them; an artifact without the field is read as "training") or "prior"
@@ -134,6 +139,25 @@ def source_line(meta: dict) -> str:
     n = data.get("n_demonstrations")
     return f"trained on {n if n is not None else 'unknown'} demonstrations" + (
         f" ({data['source']})" if data.get("source") else "")
+
+
+def trained_with(meta: dict) -> dict:
+    """{"deterministic": bool, "kernel_variant": str | None, "threads": int | None}: how the model was trained,
+    None (and False) where the artifact does not say (a PCA, an imported model, an older artifact)."""
+    training = meta.get("training") if isinstance(meta.get("training"), dict) else {}
+    return {"deterministic": training.get("deterministic", False), "kernel_variant": training.get("kernel_variant"),
+            "threads": training.get("threads")}
+
+
+def _check_trained_with(meta: dict, where: Path) -> None:
+    ran = trained_with(meta)
+    if not isinstance(ran["deterministic"], bool):
+        raise ArtifactError(f"{where}: training.deterministic is {ran['deterministic']!r}, expected true or false")
+    if ran["kernel_variant"] is not None and not (isinstance(ran["kernel_variant"], str) and ran["kernel_variant"]):
+        raise ArtifactError(f"{where}: training.kernel_variant is {ran['kernel_variant']!r}, expected a build's name")
+    threads = ran["threads"]
+    if threads is not None and not (type(threads) is int and threads >= 1):
+        raise ArtifactError(f"{where}: training.threads is {threads!r}, expected a whole number >= 1")
 
 
 def _check_extra(meta: dict, where: Path) -> None:
@@ -256,6 +280,7 @@ def load(path: str | os.PathLike) -> LatentModel:
     if normaliser.mean.shape != (config.data_dim,) or len(names) != config.data_dim or len(kinds) != config.data_dim:
         raise ArtifactError(f"{meta_path}: normalisation/pose layout does not match data_dim {config.data_dim}")
     _check_extra(meta, meta_path)
+    _check_trained_with(meta, meta_path)
     if latent_stats_source(meta) not in LATENT_STATS_SOURCES:
         raise ArtifactError(f"{meta_path}: latent_stats source {latent_stats_source(meta)!r}, expected one of "
                             f"{LATENT_STATS_SOURCES}")

@@ -50,6 +50,7 @@ from curvvae.train import TrainConfig
 EXIT_USAGE = 2
 EXIT_UNREACHED = 1  # latent-search: a target tilt the model cannot reach (--store: none the planner executes)
 USER_ERRORS = (DataError, ArtifactError, ValueError, OSError, FloatingPointError)
+DETERMINISTIC_HELP = "the same weights bit for bit on every CPU and any number of cores (slower; docs/reproduction.md)"
 
 
 def _error(e: BaseException) -> int:
@@ -95,6 +96,7 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-points", type=int, default=200, help="pose setting: poses drawn for training")
     p.add_argument("--fused", choices=("auto", "on", "off"), default="auto",
                    help="fused C training kernels (auto: for the one-hidden-layer VAEs they run; off: autograd)")
+    p.add_argument("--deterministic", action="store_true", help=DETERMINISTIC_HELP)
 
 
 def add_library_commands(sub) -> None:
@@ -122,6 +124,7 @@ def add_library_commands(sub) -> None:
     pl.add_argument("--data-seed", type=int, default=0)
     pl.add_argument("--batches", type=int, default=3000)
     pl.add_argument("--seed", type=int, default=0)
+    pl.add_argument("--deterministic", action="store_true", help=DETERMINISTIC_HELP)
     pl.add_argument("--quiet", action="store_true")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=run_pipeline)
@@ -226,7 +229,8 @@ def _add_import_commands(sub) -> None:
 
 
 def _train_config(args) -> TrainConfig:
-    return TrainConfig(batches=args.batches, batch_size=args.batch_size, lr=args.lr, seed=args.seed, fused=args.fused)
+    return TrainConfig(batches=args.batches, batch_size=args.batch_size, lr=args.lr, seed=args.seed, fused=args.fused,
+                       deterministic=args.deterministic)
 
 
 def _fmt(v) -> str:
@@ -297,7 +301,7 @@ def run_pipeline(args) -> int:
         rows = []
         for i, family in enumerate(("curvvae", "betavae", "pca")):
             print(f"[3/4] training {family} ({i + 1}/3)")
-            tc = TrainConfig(batches=args.batches, seed=args.seed)
+            tc = TrainConfig(batches=args.batches, seed=args.seed, deterministic=args.deterministic)
             result = fit(demos, family, "trajectory", train=tc, progress=not args.quiet)
             path = save_fit(result, demos, out / "models" / family, tc, data_path=str(data_path))
             rows.append((family, result, path))

@@ -30,6 +30,8 @@ class FitResult:
     curve: dict
     seconds: float
     fused: bool
+    kernel_variant: str | None = None  # a VAE's: the fused kernels' build it was trained with (train.TrainResult)
+    threads: int | None = None  # and the threads its training step ran on
 
 
 def latent_stats(model: LatentModel, demos: DemoSet, split: Split) -> dict:
@@ -63,6 +65,7 @@ def fit(demos: DemoSet, family: str, setting: str = "trajectory", *, latent_dim:
     x_train = split_data(demos.normalised(), split, "train")
     t0 = time.perf_counter()
     fused = False
+    ran_on: tuple = (None, None)
     curve: dict = {}
     if family == "pca":
         cfg = PCAConfig(data_dim=demos.dim, latent_dim=latent_dim, time_input=time_input,
@@ -81,6 +84,7 @@ def fit(demos: DemoSet, family: str, setting: str = "trajectory", *, latent_dim:
                         beta=1e-3 if beta is None else beta, gamma=gamma)
         result = train_vae(cfg, train, x_train, demos.t if time_input else None, progress=progress)
         net, curve, fused = result.model, result.curve, result.fused
+        ran_on = (result.kernel_variant, result.threads)
     else:
         raise ValueError(f"unknown model family {family!r}; expected curvvae, betavae or pca")
     seconds = time.perf_counter() - t0
@@ -89,14 +93,19 @@ def fit(demos: DemoSet, family: str, setting: str = "trajectory", *, latent_dim:
     metrics["train_seconds"] = seconds
     if curve:
         metrics["final_loss"] = {k: curve[k][-1] for k in ("total", "recon", "kl", "curvature")}
-    return FitResult(model=model, split=split, metrics=metrics, curve=curve, seconds=seconds, fused=fused)
+    return FitResult(model=model, split=split, metrics=metrics, curve=curve, seconds=seconds, fused=fused,
+                     kernel_variant=ran_on[0], threads=ran_on[1])
 
 
 def save_fit(result: FitResult, demos: DemoSet, out_dir: str | Path, train: TrainConfig | None,
              data_path: str | None = None) -> Path:
+    """The fit as an artifact. Its training metadata holds the TrainConfig (deterministic included) and, for a
+    VAE, the kernels' build and the thread count it was trained with (`artifact.trained_with` reads them)."""
+    ran_on = {} if result.kernel_variant is None else {"kernel_variant": result.kernel_variant,
+                                                       "threads": result.threads}
     meta = {
         "training": {**(train.to_dict() if train and result.model.family != "pca" else {}),
-                     "fused_kernels": result.fused, "seconds": result.seconds},
+                     "fused_kernels": result.fused, **ran_on, "seconds": result.seconds},
         "data": {"fingerprint": demos.fingerprint(), "path": data_path, "n_demonstrations": int(demos.poses.shape[0]),
                  "n_times": int(demos.poses.shape[1]), "times": demos.t.tolist(),
                  "source": demos.meta.get("source")},

@@ -7,8 +7,15 @@ The two data settings of the paper:
 
 Every random draw of a run comes from one seeded sampler (the C sampler,
 `curvvae.models.fused.CSampler`, for both trainers), so a seed gives the same
-weights every time on a machine, and on machines of the same instruction-set
-level (other levels differ by rounding). The step runs in the fused C trainer
+weights every time on a machine with the same number of cores, and on machines
+of the same instruction-set level; other levels and core counts differ by
+rounding. With `TrainConfig(deterministic=True)` the fused trainer gives the
+same weights bit for bit on every CPU and any number of cores (the parameters
+are initialised from integer draws by IEEE-754 operations alone, and the
+kernels run in their deterministic mode, `curvvae.models.fused`); the autograd
+trainer then runs torch on one thread with its deterministic algorithms, which
+repeats across core counts on one machine but not across CPUs, whose torch
+kernels differ. The step runs in the fused C trainer
 (`curvvae.models.fused`) when the model has the paper's single hidden layer
 (fused="auto"; the choice depends on the model only), and through autograd
 and torch's Adam for other architectures or with fused="off"; both compute
@@ -40,6 +47,7 @@ class TrainConfig:
     seed: int = 0
     fused: str = "auto"  # "auto": the fused C trainer where the architecture allows; "on": require it; "off": autograd
     log_every: int = 25  # loss-curve resolution, in batches
+    deterministic: bool = False  # the same weights bit for bit on every CPU and core count (module docstring)
 
     def __post_init__(self) -> None:
         if self.batches < 1:
@@ -52,6 +60,8 @@ class TrainConfig:
             raise ValueError(f"fused must be auto, on or off, got {self.fused!r}")
         if self.log_every < 1:
             raise ValueError(f"log_every must be >= 1, got {self.log_every}")
+        if not isinstance(self.deterministic, bool):
+            raise ValueError(f"deterministic must be true or false, got {self.deterministic!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -64,6 +74,8 @@ class TrainResult:
     seconds: float
     fused: bool
     final: dict = field(default_factory=dict)  # last window's loss terms
+    kernel_variant: str | None = None  # the fused kernels' build that ran ("baseline", "x86-64-v3", ...)
+    threads: int | None = None  # the step's threads: the fused trainer's, or torch's on the autograd path
 
 
 class Progress:
@@ -132,12 +144,50 @@ def _autograd_step(model: VAE, opt: torch.optim.Optimizer, sampler) -> tuple[flo
     return float(recon.detach()), float(kl.detach()), curv_value
 
 
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """SplitMix64's output function over an array of uint64 counters (wrapping arithmetic)."""
+    z = x + _GOLDEN
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@torch.no_grad()
+def portable_init(model: torch.nn.Module, seed: int) -> None:
+    """Every nn.Linear's weight and bias drawn from U(-1/sqrt(fan_in), 1/sqrt(fan_in)), torch's default
+    distribution, computed the same to the bit on every machine: integer draws (SplitMix64 over a counter,
+    one stream per tensor), then IEEE-754 operations that each round once (torch's own initialisation
+    runs kernels picked by CPU, which may fuse a multiply and an add)."""
+    key = _splitmix64(np.array([seed & (2**64 - 1)], dtype=np.uint64))
+    stream = 0
+    for module in model.modules():
+        if not isinstance(module, torch.nn.Linear):
+            if any(True for _ in module.parameters(recurse=False)):
+                raise ValueError(f"portable_init initialises nn.Linear layers only, not {type(module).__name__}")
+            continue
+        bound = 1.0 / math.sqrt(module.in_features)
+        for p in (module.weight, module.bias):
+            if p is None:
+                continue
+            stream += 1
+            counters = _splitmix64(key + np.uint64(stream)) + np.arange(p.numel(), dtype=np.uint64) * _GOLDEN
+            u = (_splitmix64(counters) >> np.uint64(11)).astype(np.float64) * 2.0**-53  # exact: [0, 1)
+            w = ((2.0 * u - 1.0) * bound).astype(np.float32)  # 2u - 1 is exact; one rounding each after
+            p.copy_(torch.from_numpy(w.reshape(tuple(p.shape))))
+
+
 def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarray, times: np.ndarray | None,
-              progress: bool = True) -> TrainResult:
+              progress: bool = True, *, variant: str | None = None, threads: int | None = None) -> TrainResult:
     """Train a CurvVAE (gamma > 0) or beta-VAE (gamma = 0) on normalised data.
 
     data/times as in `curvvae.sampling.SampleBuffers`; model_config.time_input must match the setting.
-    NativeUnavailable where the native kernels (the sampler, the fused trainer) are not built.
+    variant: the fused kernels' build ("baseline", "x86-64-v3", ...; None: the best this CPU runs);
+    threads: the fused trainer's threads (None: every core this process may run on). In deterministic
+    mode neither changes the weights. NativeUnavailable where the native kernels (the sampler, the fused
+    trainer) are not built.
     """
     mc, tc = model_config, train_config
     if mc.time_input != (times is not None):
@@ -146,12 +196,20 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
         raise ValueError(f"data has {data.shape[-1]} pose dimensions, the model expects {mc.data_dim}")
     torch.manual_seed(tc.seed)  # parameter initialisation
     model = VAE(mc)
+    if tc.deterministic:
+        portable_init(model, tc.seed)
     use_fused = tc.fused != "off" and fused_kernels.supports(model)
     if tc.fused == "on" and not use_fused:
         raise ValueError(f"fused training requested (fused='on') but unusable: {fused_kernels.unsupported_reason()}")
-    sampler = fused_kernels.CSampler(data, times, tc.batch_size, mc.latent_dim, mc.curv_samples, tc.seed)
-    fused = fused_kernels.FusedTrainer(model, sampler, tc.lr) if use_fused else None
+    sampler = fused_kernels.CSampler(data, times, tc.batch_size, mc.latent_dim, mc.curv_samples, tc.seed,
+                                     variant=variant, deterministic=tc.deterministic)
+    fused = fused_kernels.FusedTrainer(model, sampler, tc.lr, threads=threads) if use_fused else None
     opt = None if use_fused else torch.optim.Adam(model.parameters(), lr=tc.lr)
+    torch_state = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled())
+    if tc.deterministic and not use_fused:  # one thread: torch's sums then do not depend on the core count
+        torch.set_num_threads(1)
+        torch.use_deterministic_algorithms(True)
+    ran_on = (sampler.lib.VARIANT, fused.threads if fused is not None else torch.get_num_threads())
 
     names = ("total", "recon", "kl", "curvature")
     curve = {"batch": [], **{k: [] for k in names}}
@@ -185,6 +243,10 @@ def train_vae(model_config: VAEConfig, train_config: TrainConfig, data: np.ndarr
             fused.export()
             fused.close()
         sampler.close()
+        if tc.deterministic and not use_fused:
+            torch.set_num_threads(torch_state[0])
+            torch.use_deterministic_algorithms(torch_state[1])
     seconds = time.perf_counter() - t0
     final = {k: curve[k][-1] for k in names}
-    return TrainResult(model=model.eval(), curve=curve, seconds=seconds, fused=fused is not None, final=final)
+    return TrainResult(model=model.eval(), curve=curve, seconds=seconds, fused=fused is not None, final=final,
+                       kernel_variant=ran_on[0], threads=ran_on[1])

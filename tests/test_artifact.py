@@ -10,6 +10,7 @@ import pytest
 from curvvae import artifact
 from curvvae.artifact import META, WEIGHTS, ArtifactError
 from curvvae.fit import save_fit
+from curvvae.models import fused
 from curvvae.train import TrainConfig
 from tests.users import modes, private_umask, published
 
@@ -69,6 +70,31 @@ def test_latent_stats_without_a_source_are_training_ones_and_an_unknown_source_i
     meta["latent_stats"]["source"] = "guessed"
     (copy / META).write_text(json.dumps(meta))
     _load_error(copy, "latent_stats source 'guessed'", "'training', 'prior'")
+
+
+def test_the_training_record_names_the_kernel_build_and_the_threads(saved, tiny_fits):
+    fit = tiny_fits["curvvae", "trajectory"]
+    meta = artifact.load(saved["curvvae"]).meta
+    assert fit.kernel_variant == fused.variant() and fit.threads >= 1
+    assert (meta["training"]["kernel_variant"], meta["training"]["threads"]) == (fit.kernel_variant, fit.threads)
+    assert artifact.trained_with(meta) == {"deterministic": False, "kernel_variant": fit.kernel_variant,
+                                           "threads": fit.threads}
+    pca = artifact.load(saved["pca"]).meta  # no kernels train a PCA
+    assert "kernel_variant" not in pca["training"]
+    assert artifact.trained_with(pca) == {"deterministic": False, "kernel_variant": None, "threads": None}
+
+
+def test_an_artifact_without_the_training_record_loads_and_a_bad_one_is_refused(copy):
+    meta = json.loads((copy / META).read_text())
+    for key in ("deterministic", "kernel_variant", "threads"):  # as written before they were recorded
+        del meta["training"][key]
+    (copy / META).write_text(json.dumps(meta))
+    assert artifact.trained_with(artifact.load(copy).meta) == {"deterministic": False, "kernel_variant": None,
+                                                               "threads": None}
+    for key, value, words in [("threads", 0, "a whole number >= 1"), ("threads", 2.0, "a whole number >= 1"),
+                              ("kernel_variant", 3, "a build's name"), ("deterministic", "no", "true or false")]:
+        (copy / META).write_text(json.dumps({**meta, "training": {**meta["training"], key: value}}))
+        _load_error(copy, f"training.{key} is {value!r}", words)
 
 
 def test_extra_files_are_written_with_the_artifact_and_plain_names_only(copy, tiny_fits):

@@ -361,3 +361,17 @@ def test_import_authors_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     _assert_user_error(*_run(capsys, "import", "authors", tmp_path / "none.pt", "-o", tmp_path / "out",
                              "--license", tmp_path / "src" / "LICENSE.txt"), "cannot read")
     assert not (tmp_path / "out").exists()
+
+
+def test_train_and_pipeline_take_deterministic_and_the_artifact_records_it(clean_npz, tmp_path, capsys):
+    from curvvae import artifact
+
+    code, out, err = _run(capsys, "train", "--data", clean_npz, "--model", "curvvae", "-o", tmp_path / "d",
+                          "--deterministic", *TINY)
+    assert code == 0, err
+    training = artifact.load(tmp_path / "d").meta["training"]
+    assert training["deterministic"] is True and training["kernel_variant"] and training["threads"] >= 1
+    for command in ("train", "pipeline"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        assert "--deterministic" in capsys.readouterr().out

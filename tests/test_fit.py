@@ -5,6 +5,7 @@ import pytest
 
 from curvvae.data.demos import FORK_POSE_KINDS
 from curvvae.fit import fit, latent_stats
+from curvvae.models import fused
 from curvvae.train import TrainConfig
 
 TINY = dict(hidden=(32,), train=TrainConfig(batches=30, batch_size=16, log_every=10), progress=False)
@@ -27,6 +28,12 @@ def test_any_pose_layout_trains_and_decodes(make_demos, layout, family, setting)
 def test_pca_with_zero_latent_dims_is_the_mean_model(small_demos, setting):
     r = fit(small_demos, "pca", setting, latent_dim=0)
     assert np.isfinite(r.metrics["train_rmse"]) and latent_stats(r.model, small_demos, r.split)["mean"] == []
+
+
+def test_a_vae_fit_says_which_kernel_build_and_threads_trained_it(tiny_fits):
+    vae, pca = tiny_fits["curvvae", "trajectory"], tiny_fits["pca", "trajectory"]
+    assert vae.fused and vae.kernel_variant == fused.variant() and vae.threads >= 1
+    assert (pca.kernel_variant, pca.threads) == (None, None)
 
 
 def test_latent_stats_describe_the_training_embeddings(tiny_fits, small_demos):

@@ -1,10 +1,15 @@
-"""Training: the loss falls, seeds repeat bitwise, the fused kernels agree with autograd, configs are checked."""
+"""Training: the loss falls, seeds repeat bitwise, deterministic mode repeats on any core count and kernel
+build, the fused kernels agree with autograd, configs are checked."""
 
+import math
+
+import numpy as np
 import pytest
 import torch
 
-from curvvae.models.vae import VAEConfig
-from curvvae.train import TrainConfig, train_vae
+from curvvae.models import fused as fused_kernels
+from curvvae.models.vae import VAE, VAEConfig
+from curvvae.train import TrainConfig, portable_init, train_vae
 
 FUSED = ["off", "on"]
 
@@ -45,7 +50,8 @@ def test_the_same_seed_gives_bitwise_identical_weights(small_demos, fused, kw, t
     (fused="off", both settings) and the autograd trainer "auto" picks for an architecture the kernels do not
     run. Every one draws through the C sampler, so nothing here depends on what else is installed. They run
     on this machine's kernel build (fused.variant()); another instruction-set level gives the same draws and
-    weights up to rounding (tests/models/test_fused.py compares the builds)."""
+    weights up to rounding (tests/models/test_fused.py compares the builds), and the same to the bit in
+    deterministic mode (below)."""
     x, t = small_demos.normalised(), small_demos.t
     x, t = (x, t) if trajectory else (x.reshape(-1, 7), None)
     a, b = _train(x, t, fused, **kw), _train(x, t, fused, **kw)
@@ -55,6 +61,67 @@ def test_the_same_seed_gives_bitwise_identical_weights(small_demos, fused, kw, t
     assert a.curve == b.curve
     c = _train(x, t, fused, seed=1, **kw)
     assert not torch.equal(a.model.decoder[0].weight, c.model.decoder[0].weight)
+
+
+def _deterministic(x, times, fused="on", **kw):
+    tc = TrainConfig(batches=8, batch_size=32, lr=3e-3, seed=3, fused=fused, log_every=4, deterministic=True)
+    return train_vae(_cfg(time_input=times is not None), tc, x, times, progress=False, **kw)
+
+
+def _assert_same_bits(a, b):
+    for (name, p), q in zip(a.model.state_dict().items(), b.model.state_dict().values()):
+        assert torch.equal(p.view(torch.int32), q.view(torch.int32)), name
+    assert a.curve == b.curve
+
+
+V3_RUNS = fused_kernels.kernels("baseline").cpu_runs("x86-64-v3")
+NO_V3 = pytest.mark.skipif(not V3_RUNS, reason="this CPU does not run the x86-64-v3 build (AVX2, FMA)")
+
+
+@pytest.mark.parametrize("variant,threads", [("baseline", 2), pytest.param("x86-64-v3", 1, marks=NO_V3),
+                                             pytest.param("x86-64-v3", 2, marks=NO_V3)])
+def test_deterministic_training_gives_the_same_weights_on_any_core_count_and_kernel_build(small_demos, variant,
+                                                                                         threads):
+    x, t = small_demos.normalised(), small_demos.t
+    want = _deterministic(x, t, variant="baseline", threads=1)
+    got = _deterministic(x, t, variant=variant, threads=threads)
+    assert (want.kernel_variant, want.threads, got.kernel_variant, got.threads) == ("baseline", 1, variant, threads)
+    _assert_same_bits(got, want)
+
+
+def test_deterministic_autograd_training_repeats_on_any_torch_thread_count_and_leaves_torch_as_it_was(small_demos):
+    x, t = small_demos.normalised(), small_demos.t
+    threads, flag = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    runs = []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            runs.append(_deterministic(x, t, fused="off"))
+            assert (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()) == (n, flag)
+    finally:
+        torch.set_num_threads(threads)
+    assert not runs[0].fused and runs[0].threads == runs[1].threads == 1  # torch on one thread while it trains
+    _assert_same_bits(*runs)
+
+
+def test_portable_init_draws_torchs_default_distribution_the_same_on_every_machine():
+    model = VAE(_cfg(time_input=True))
+    portable_init(model, 5)
+    first = model.encoder[0].weight.detach().numpy().ravel()[:4]
+    # float32 bits pinned: integer draws and single roundings give these on every IEEE-754 machine
+    assert [hex(v) for v in first.view(np.uint32)] == ["0x3dd1e100", "0xbea01a28", "0x3b99d858", "0xbcf88e20"]
+    for layer in (m for m in model.modules() if isinstance(m, torch.nn.Linear)):
+        bound = 1 / math.sqrt(layer.in_features)  # torch's nn.Linear default: U(-bound, bound)
+        for p in (layer.weight, layer.bias):
+            assert p.abs().max().item() < bound
+        assert layer.weight.std().item() == pytest.approx(bound / math.sqrt(3), rel=0.15)
+    again, other = VAE(_cfg(time_input=True)), VAE(_cfg(time_input=True))
+    portable_init(again, 5)
+    portable_init(other, 6)
+    assert all(torch.equal(p, q) for p, q in zip(model.parameters(), again.parameters()))
+    assert not torch.equal(model.decoder[0].weight, other.decoder[0].weight)
+    with pytest.raises(ValueError, match="nn.Linear layers only, not LayerNorm"):
+        portable_init(torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.LayerNorm(2)), 0)
 
 
 @pytest.mark.parametrize("kw,picks_fused", [({}, True), ({"hidden": (16, 16)}, False)])
@@ -115,7 +182,8 @@ def test_setting_and_layout_mismatches_are_rejected(small_demos):
 
 
 @pytest.mark.parametrize("field,value", [("batches", 0), ("batch_size", 1), ("lr", 0.0), ("lr", float("nan")),
-                                         ("lr", float("inf")), ("fused", "yes"), ("log_every", 0)])
+                                         ("lr", float("inf")), ("fused", "yes"), ("log_every", 0),
+                                         ("deterministic", "yes")])
 def test_train_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{field: value})
@@ -124,4 +192,5 @@ def test_train_config_rejects_bad_values_naming_the_field(field, value):
 def test_train_config_defaults_are_the_papers_trajectory_run():
     tc = TrainConfig()
     assert (tc.batches, tc.batch_size, tc.fused) == (3000, 256, "auto") and tc.to_dict()["seed"] == 0
+    assert tc.deterministic is False
 

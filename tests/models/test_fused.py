@@ -1,6 +1,8 @@
 """The fused C trainer computes the same losses, gradients and Adam steps as autograd and torch; every
-build of it computes the same up to rounding; its module checks what it is given."""
+build of it computes the same up to rounding, and in deterministic mode to the bit on any thread count;
+its module checks what it is given."""
 
+import hashlib
 import platform
 import subprocess
 import sys
@@ -12,20 +14,25 @@ import torch
 from curvvae import native
 from curvvae.models import fused
 from curvvae.models.vae import VAE, VAEConfig, curvature_penalty, kl_term, reconstruction_loss
+from curvvae.train import portable_init
 from tests.sampling_oracle import BatchSampler
 
 
 def _setup(time_input: bool, batch: int = 33, samples: int = 40, seed: int = 0, threads: int = 2, gamma=0.7,
-           beta=0.3, lr=1e-3, variant=None):
+           beta=0.3, lr=1e-3, variant=None, deterministic=False, scale=1.0, flush=False):
     torch.manual_seed(seed)
     cfg = VAEConfig(data_dim=7, latent_dim=3, hidden=(64,), time_input=time_input, beta=beta, gamma=gamma,
                     curv_samples=samples)
     m32 = VAE(cfg)
+    if deterministic:  # torch's own initialisation runs kernels picked by CPU
+        portable_init(m32, seed)
     m64 = VAE(cfg).double()
     m64.load_state_dict(m32.state_dict())
     rng = np.random.default_rng(seed)
     data, times = (rng.normal(size=(5, 16, 7)), np.linspace(0, 1, 16)) if time_input else (rng.normal(size=(80, 7)), None)
-    sampler = fused.CSampler(data, times, batch, 3, samples, seed, variant=variant)
+    sampler = fused.CSampler(data * scale, times, batch, 3, samples, seed, variant=variant, deterministic=deterministic)
+    if flush:  # flush-to-zero after numpy has read the data in, before the trainer's threads start (they inherit it)
+        torch.set_flush_denormal(True)
     trainer = fused.FusedTrainer(m32, sampler, lr=lr, threads=threads)
     return m32, m64, sampler, trainer
 
@@ -122,6 +129,88 @@ def test_thread_count_changes_the_result_only_by_rounding():
     # rounding may flip; all others agree to rounding.
     diff = (results[0][1] - results[1][1]).abs()
     assert (diff < 1e-6).float().mean().item() > 0.999 and diff.max().item() <= 2.1e-3
+
+
+# --- deterministic mode: the same bits on every build and thread count ----------------------------
+
+
+def _bits(*arrays) -> list[bytes]:
+    return [np.ascontiguousarray(a).tobytes() for a in arrays]
+
+
+def _steps(time_input=True, steps=4, flush=False, **kw):
+    """Weights, Adam moments and the losses after a few full steps (curvature term included), as bytes;
+    flush: with flush-to-zero set (torch.set_flush_denormal) while the trainer runs."""
+    try:
+        _, _, s, tr = _setup(time_input, batch=40, samples=48, seed=7, flush=flush, **kw)
+        losses = np.array([tr.step() for _ in range(steps)])
+        if flush:  # the caller's environment is still in force: the trainer restored it
+            assert np.float32(1e-39) * np.float32(1.0) == 0.0
+    finally:
+        if flush:
+            torch.set_flush_denormal(False)
+    out = _bits(tr.w, tr._m1, tr._m2, losses, s.eps, s.points, s.steps)
+    threads = tr.threads
+    tr.close()
+    s.close()
+    return out, threads
+
+
+def _leg(level: str, threads: int):
+    needs = {"x86-64-v3": "AVX2, FMA", "x86-64-v4": "AVX-512"}
+    return pytest.param(level, threads, id=f"{level}-{threads}-threads", marks=pytest.mark.skipif(
+        level != "baseline" and level not in RUNNABLE, reason=f"this CPU does not run the {level} build "
+                                                              f"({needs.get(level)})"))
+
+
+@pytest.mark.parametrize("variant,threads", [_leg("baseline", 2), _leg("baseline", 3), _leg("x86-64-v3", 1),
+                                             _leg("x86-64-v3", 2), _leg("x86-64-v4", 2)])
+@pytest.mark.parametrize("time_input", [True, False])
+def test_deterministic_mode_trains_the_same_bits_on_every_build_and_thread_count(time_input, variant, threads):
+    want, _ = _steps(time_input, variant="baseline", threads=1, deterministic=True)
+    got, ran = _steps(time_input, variant=variant, threads=threads, deterministic=True)
+    assert ran == threads
+    for name, g, w in zip(("weights", "adam m1", "adam m2", "losses", "eps", "points", "steps"), got, want):
+        assert g == w, name
+
+
+def test_the_default_mode_rounds_differently_on_other_thread_counts_and_builds():
+    """What deterministic mode removes (and what the test above would see): the default mode's sums follow
+    the thread count, and the x86-64-v3 build's multiply-adds round once."""
+    one, _ = _steps(variant="baseline", threads=1)
+    assert _steps(variant="baseline", threads=2)[0][0] != one[0]
+    if "x86-64-v3" in RUNNABLE:
+        assert _steps(variant="x86-64-v3", threads=1)[0][0] != one[0]
+
+
+def test_deterministic_mode_ignores_the_callers_flush_to_zero():
+    """torch.set_flush_denormal(True) makes subnormal numbers zero in this thread and in the trainer's workers,
+    which inherit it; deterministic mode computes in IEEE-754's default environment, then restores the caller's."""
+    if not torch.set_flush_denormal(False):
+        pytest.skip("this CPU cannot flush subnormal numbers to zero")
+    tiny = 1e-39  # subnormal floats in the data: flushing them to zero changes every step
+    det = dict(threads=2, deterministic=True, scale=tiny)
+    assert _steps(flush=True, **det)[0] == _steps(**det)[0]
+    assert _steps(threads=2, scale=tiny, flush=True)[0] != _steps(threads=2, scale=tiny)[0]  # the default mode's
+
+
+# sha256 of the weights after _steps(deterministic=True): the same on every CPU and build; a machine where
+# this fails computes deterministic mode differently (or the arithmetic was changed on purpose: update it)
+DETERMINISTIC_WEIGHTS_SHA256 = {True: "6dba3e751d9a0f76b86da8739dc3f4445ba99d035a8140033b178a50b532b845",
+                               False: "9b3c6790bed86f61633a617ff0aace334ebb1e0b25f8b1365f152e4457eadac4"}
+
+
+@pytest.mark.parametrize("time_input", [True, False])
+def test_deterministic_weights_are_the_recorded_ones(time_input):
+    got, _ = _steps(time_input, threads=2, deterministic=True)
+    assert hashlib.sha256(got[0]).hexdigest() == DETERMINISTIC_WEIGHTS_SHA256[time_input]
+
+
+def test_deterministic_mode_runs_on_at_most_its_parts():
+    lib = fused.kernels()
+    _, _, s, tr = _setup(True, threads=lib.DETERMINISTIC_PARTS + 1, deterministic=True)
+    assert tr.threads == lib.DETERMINISTIC_PARTS and tr._acc.shape[0] == lib.DETERMINISTIC_PARTS
+    tr.close()
 
 
 @pytest.mark.parametrize("time_input", [True, False])
