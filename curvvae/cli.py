@@ -40,7 +40,7 @@ from pathlib import Path
 
 from curvvae import artifact
 from curvvae.artifact import ArtifactError
-from curvvae.data.cli import add_data_commands
+from curvvae.data.cli import add_data_commands, output_file
 from curvvae.data.demos import DataError, DemoSet
 from curvvae.evaluate import Split, evaluate
 from curvvae.fit import fit, save_fit
@@ -56,18 +56,6 @@ DETERMINISTIC_HELP = "the same weights bit for bit on every CPU and any number o
 def _error(e: BaseException) -> int:
     print(f"error: {e}", file=sys.stderr)
     return EXIT_USAGE
-
-
-def output_file(path: Path | None) -> Path | None:
-    """An output file's path, checked before any work: its folder must exist and it must not be one."""
-    if path is None:
-        return None
-    if path.is_dir():
-        raise DataError(f"{path}: is a folder; give the file to write in it, e.g. {path / 'figure.png'}")
-    if not path.parent.is_dir():
-        raise DataError(f"{path}: the output folder {path.parent} does not exist; create it first "
-                        f"(mkdir -p {path.parent})")
-    return path
 
 
 def _hidden(text: str) -> tuple[int, ...]:

@@ -1,4 +1,7 @@
-"""Figures a person looks at: the pipeline summary and the latent sweep of Fig. 5 (PNG, headless matplotlib)."""
+"""Figures a person looks at (PNG, headless matplotlib): the pipeline summary, Fig. 5's latent sweep, tilt coverage.
+
+Fig. 4 belongs to the sweep that makes its numbers (curvvae.sweep.figure); it draws with `pyplot` here.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +13,8 @@ from curvvae.data.demos import DemoSet
 from curvvae.model import LatentModel
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend (imported on first use: the library loads without it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -24,7 +28,7 @@ def pipeline_summary(demos: DemoSet, models: dict[str, tuple[LatentModel, dict, 
 
     models: family -> (model, metrics, loss curve).
     """
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13.5, 4.0))
 
     ax = axes[0]
@@ -98,7 +102,7 @@ def latent_sweep(model: LatentModel, path: Path, latent_range: float = 3.0, step
     L = model.latent_dim
     if L < 1:
         raise ValueError(f"model {model.family!r} has no latents to sweep")
-    plt = _pyplot()
+    plt = pyplot()
     mean, _ = fork.latent_gaussian(model)
     axis = fork.PRONG_LINE_FORK if prong_axis_fork is None else fork.check_axis(prong_axis_fork)
     offsets = np.linspace(-latent_range, latent_range, steps)
@@ -141,78 +145,6 @@ def latent_sweep(model: LatentModel, path: Path, latent_range: float = 3.0, step
     return path
 
 
-def fig4_sweep(rows: list[dict], summary: dict, path: Path) -> Path:
-    """Fig. 4: train vs test RMSE of every swept model, beta-VAE and CurvVAE curves, PCA 0-3, the PCA-3 line.
-
-    Left: one dot per model; per learning rate, a line through the seed means of the grid points in
-    grid order (beta rising for the beta-VAE, gamma rising for CurvVAE). Right: test RMSE against
-    beta or gamma, seed mean with its min-max range. rows: `curvvae.sweep` CSV rows.
-    """
-    from curvvae.sweep import grid_points
-
-    plt = _pyplot()
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13.0, 5.2))
-    colours = {"betavae": "tab:blue", "curvvae": "tab:red"}
-    labels = {"betavae": "β-VAE (γ = 0)", "curvvae": "CurvVAE (β = {beta:g})"}
-    lrs = sorted({r["lr"] for r in rows if r["family"] != "pca"})
-    styles = dict(zip(lrs, ("-", "--", ":", "-.")))
-    markers = dict(zip(lrs, ("o", "s", "^", "D")))
-    for family in ("betavae", "curvvae"):
-        ok = [r for r in rows if r["family"] == family and r["status"] == "ok"]
-        if not ok:
-            continue
-        ax.scatter([r["train_rmse"] for r in ok], [r["test_rmse"] for r in ok], s=9, alpha=0.35,
-                   color=colours[family], linewidths=0)
-        hyper = "beta" if family == "betavae" else "gamma"
-        for lr in lrs:
-            pts = sorted((p for p in grid_points(rows, family) if p["lr"] == lr and "test" in p),
-                         key=lambda p: p[hyper])
-            if not pts:
-                continue
-            label = labels[family].format(beta=pts[0]["beta"]) + f", lr {lr:g}"
-            ax.plot([p["train"]["mean"] for p in pts], [p["test"]["mean"] for p in pts], styles[lr],
-                    marker=markers[lr], ms=3.5, color=colours[family], lw=1.2, label=label)
-            x = [p[hyper] for p in pts]
-            mean = np.array([p["test"]["mean"] for p in pts])
-            lo = np.array([p["test"]["min"] for p in pts])
-            hi = np.array([p["test"]["max"] for p in pts])
-            bx.plot(x, mean, styles[lr], marker=markers[lr], ms=3.5, color=colours[family], lw=1.2,
-                    label=f"{'β' if family == 'betavae' else 'γ'} sweep, lr {lr:g}")
-            bx.fill_between(x, lo, hi, color=colours[family], alpha=0.12, lw=0)
-    pca = summary.get("pca", {})
-    for d, v in pca.items():
-        ax.scatter([v["train_rmse"]], [v["test_rmse"]], marker="*", s=110, color="k", zorder=5)
-        ax.annotate(f"PCA {d}-D", (v["train_rmse"], v["test_rmse"]), textcoords="offset points", xytext=(6, -3),
-                    fontsize=8)
-    if "3" in pca:
-        for a in (ax, bx):
-            a.axhline(pca["3"]["test_rmse"], color="k", ls="--", lw=0.9, label="PCA 3-D test RMSE")
-    unit = ("normalised units, the authors' scaling" if summary.get("units") == "paper"
-            else "normalised units, the data set's own scaling")
-    ax.set_xscale("log")
-    ax.set_xlabel(f"train RMSE ({unit})")
-    ax.set_ylabel("test RMSE")
-    ax.set_title("Fig. 4: train vs test RMSE, 3-D latents (dots: models; lines: seed means)", fontsize=9)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="best")
-    ax.margins(x=0.08)
-    bx.set_xscale("log")
-    bx.set_xlabel("β (β-VAE) or γ (CurvVAE)")
-    bx.set_ylabel("test RMSE")
-    bx.set_title("test RMSE against the swept weight (line: seed mean; band: min..max over seeds)", fontsize=9)
-    bx.grid(alpha=0.3, which="both")
-    bx.legend(fontsize=7, loc="best")
-    vals = [r["test_rmse"] for r in rows if r["status"] == "ok" and r["family"] != "pca"]
-    if vals and "3" in pca:  # keep the interesting band readable; PCA 0-2 sit far above it
-        top = max(float(np.percentile(vals, 98)), pca["3"]["test_rmse"]) * 1.15
-        bx.set_ylim(min(min(vals), pca["3"]["test_rmse"]) * 0.9, top)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
 def tilt_coverage(models: dict[str, LatentModel], reach: dict[str, list], path: Path, limit: float | None = None,
                   extent: float = 5.0, grid: int = 81) -> Path:
     """Which start tilts a model covers: how far out of its distribution each tilt lies, and tilt maps.
@@ -230,7 +162,7 @@ def tilt_coverage(models: dict[str, LatentModel], reach: dict[str, list], path: 
     from curvvae.latent_search import OOD_MAHALANOBIS, stored_tilt_latents
 
     limit = OOD_MAHALANOBIS if limit is None else limit
-    plt = _pyplot()
+    plt = pyplot()
     first_name, first = next(iter(models.items()))
     L = first.latent_dim
     pairs = [(i, j) for i in range(L) for j in range(i + 1, L)][:3]

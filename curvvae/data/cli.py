@@ -21,6 +21,21 @@ from .synth import synthesize
 EXIT_DATA_ERROR = 2
 
 
+def output_file(path: Path | None) -> Path | None:
+    """An output file's path, checked before any work: its folder must exist and it must not be one.
+
+    The one such check of every `curvvae` command that writes a file (curvvae.cli imports it from here).
+    """
+    if path is None:
+        return None
+    if path.is_dir():
+        raise DataError(f"{path}: is a folder; give the file to write in it, e.g. {path / 'figure.png'}")
+    if not path.parent.is_dir():
+        raise DataError(f"{path}: the output folder {path.parent} does not exist; create it first "
+                        f"(mkdir -p {path.parent})")
+    return path
+
+
 def add_data_commands(subparsers) -> argparse.ArgumentParser:
     """Add `data synth` and `data clean` under a `data` command."""
     data = subparsers.add_parser("data", help="demonstration data: synthesise, clean")
@@ -61,8 +76,6 @@ def run_synth(args: argparse.Namespace) -> int:
 
 
 def run_clean(args: argparse.Namespace) -> int:
-    from curvvae.cli import output_file  # the one check of an output path (imported here: no cycle)
-
     t0 = time.perf_counter()
     try:
         output_file(args.output)
