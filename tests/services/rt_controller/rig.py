@@ -59,7 +59,8 @@ class Record:
 
 class LockstepRig:
     def __init__(self, settings: RtControllerSettings | None = None, q0_rad=HOME, kernel=None, **arm_options) -> None:
-        """`kernel`: the controller's tick (default the C one, as the service builds it; e.g. the numpy oracle)."""
+        """`kernel`: the controller's tick (default the C one, as the service builds it; oracle.LawKernel: the
+        law in numpy)."""
         self.settings = s = settings or RtControllerSettings(clock="lockstep")
         if kernel is None:
             self.loop, self.intake = build_loop(s)

@@ -1,6 +1,6 @@
 """The paper's reference: linear from the measured angles to each waypoint, arriving at its time-to-goal.
 
-Each test runs on the C tick and on its numpy oracle."""
+Each test runs on the C tick and on the numpy statement of the law (oracle.py)."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import pytest
 from services.rt_controller.interpolation import PreparedTrajectory, WaypointFollower
 from services.rt_controller.kernel import Kernel
 
-from .oracle import NumpyKernel
+from .oracle import LawKernel
 
 DT = 0.002
 
 
-@pytest.fixture(params=[Kernel, NumpyKernel], ids=["c", "oracle"])
+@pytest.fixture(params=[Kernel, LawKernel], ids=["c", "law"])
 def follower(request):
     return lambda: WaypointFollower(request.param())
 

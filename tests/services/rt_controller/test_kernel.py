@@ -1,13 +1,14 @@
 """The tick's C module (`_tick.c` via kernel.py): its memory layout as this side expects it, and its
-arithmetic against the numpy oracle (oracle.py).
+arithmetic against the numpy statement of the control law (oracle.py).
 
 - The layout check passes for the built module and catches two swapped fields of the same size, a
   type or a shape that differs, a missing field, a size that differs.
-- Each step on random states and trajectories leaves the same bytes in the state block as the
-  oracle's, and Pinocchio's configuration vector is Kinematics.configuration's.
+- Each step on random states and trajectories, from the same state, leaves the block where the law
+  says, within rounding (oracle.RTOL), and Pinocchio's configuration vector is Kinematics.configuration's.
+  A law that differs (a term, a gain, a sign) is caught.
 - Closed loop in lockstep: the same runs (tracking with waypoint crossings, a preemption, arrival, a path
-  tolerance abort, a state fault, holds) on the C tick and on the oracle give the same efforts, to the
-  last bit, and the same modes.
+  tolerance abort, a state fault, holds) on the C tick and on the law give the same modes, and efforts
+  that agree to rounding.
 - Without the module the controller refuses to start, naming it.
 """
 
@@ -28,7 +29,7 @@ from services.rt_controller.core import FAULT, HOLD, TRACKING
 from services.rt_controller.dynamics import ArmDynamics
 from services.rt_controller.kernel import LAYOUT, MODULE, NJ, Kernel, check_layout
 
-from .oracle import NumpyKernel
+from .oracle import LawKernel, agree
 from .rig import HOME, LockstepRig, sine_trajectory
 
 
@@ -81,15 +82,15 @@ def test_a_type_a_shape_a_field_or_a_size_that_differs_is_caught():
         check_layout(rows, size + 8)
 
 
-# -- the arithmetic against the oracle ------------------------------------------------------------------
+# -- the arithmetic against the law ---------------------------------------------------------------------
 
 
 def _raw(k: Kernel) -> np.ndarray:
     return np.frombuffer(k.state, dtype=np.uint8)
 
 
-def _pair(rng) -> tuple[Kernel, NumpyKernel]:
-    """A C kernel and the oracle with the same random configuration and state."""
+def _pair(rng) -> tuple[Kernel, LawKernel]:
+    """A C kernel and the law with the same random configuration and state."""
     c = Kernel()
     kin = Kinematics()
     layout = kin.configuration_layout()
@@ -106,17 +107,19 @@ def _pair(rng) -> tuple[Kernel, NumpyKernel]:
     for name in ("q", "dq", "integral", "handover", "dq_ff", "q_goal"):
         getattr(c, name)[:] = rng.normal(0, 0.5, NJ)
     c.arrived[0] = True
-    o = NumpyKernel()
+    o = LawKernel()
     _raw(o)[:] = _raw(c)
     return c, o
 
 
 def _same(c: Kernel, o: Kernel, what: str) -> None:
-    assert bytes(_raw(c)) == bytes(_raw(o)), f"after {what}: " + ", ".join(
-        n for n in LAYOUT.names if not np.array_equal(getattr(c, n), getattr(o, n), equal_nan=True))
+    """The law's step agrees with the C's; then the law goes on from the C's bytes, so each step is judged from
+    the same state (rounding differences do not add up over the steps)."""
+    agree(c, o, what)
+    _raw(o)[:] = _raw(c)
 
 
-def test_every_step_leaves_the_oracles_bytes():
+def test_every_step_leaves_the_block_where_the_law_says():
     rng = np.random.default_rng(7)
     dyn = ArmDynamics()
     for case in range(40):
@@ -127,7 +130,7 @@ def test_every_step_leaves_the_oracles_bytes():
         if case % 5 == 0:
             times[min(1, n - 1):] += 1e-10  # a goal at the very instant of a tick: the reference is the goal
         for k in (c, o):
-            k.bind(q_traj, times)
+            k.bind(q_rad=q_traj, time_to_goal_s=times)
         t = float(rng.uniform(0, 100))
         for k in (c, o):
             k.start(t)
@@ -145,7 +148,8 @@ def test_every_step_leaves_the_oracles_bytes():
             _same(c, o, f"configure at step {step}")
             dyn.compute(c.qp[:dyn.kinematics.model.nq])
             dt = float(rng.choice([0.0, 0.002, 0.008]))
-            assert c.effort(dt, dyn.gravity_nm, dyn.inertia) == o.effort(dt, dyn.gravity_nm, dyn.inertia)
+            g, M = dyn.gravity_nm, dyn.inertia
+            assert c.effort(dt_s=dt, g=g, M=M) == o.effort(dt_s=dt, g=g, M=M)
             _same(c, o, f"effort at step {step}")
             if step % 7 == 3:
                 for k in (c, o):
@@ -154,7 +158,7 @@ def test_every_step_leaves_the_oracles_bytes():
                 _same(c, o, "rebase")
 
 
-def test_the_checks_name_the_joint_the_oracle_names():
+def test_the_checks_name_the_joint_the_law_names():
     rng = np.random.default_rng(11)
     c, o = _pair(rng)
     cases = [(np.zeros(NJ), np.zeros(NJ))]
@@ -199,12 +203,23 @@ def test_bad_arguments_are_refused_naming_them():
     k = Kernel()
     with pytest.raises(ValueError, match="no trajectory bound"):
         k.start(0.0)
-    with pytest.raises(ValueError, match="q_rad"):
-        k.bind(np.zeros((3, 6)), np.ones(3))
+    with pytest.raises(ValueError, match=r"bind: q_rad must be a C-contiguous float64 array of shape \(any, 7\), "
+                                         r"got float64 of shape \(3, 6\)"):
+        k.bind(q_rad=np.zeros((3, 6)), time_to_goal_s=np.ones(3))
     with pytest.raises(ValueError, match="n >= 1 waypoints and n times"):
-        k.bind(np.zeros((3, 7)), np.ones(2))
-    with pytest.raises(ValueError, match="g must be 7 float64"):
-        k.effort(0.002, np.zeros(6), np.eye(7))
+        k.bind(q_rad=np.zeros((3, 7)), time_to_goal_s=np.ones(2))
+    with pytest.raises(ValueError, match=r"effort: g must be .* shape \(7,\), got float64 of shape \(6,\)"):
+        k.effort(dt_s=0.002, g=np.zeros(6), M=np.eye(7))
+    with pytest.raises(ValueError, match=r"effort: M must be .* shape \(7, 7\), got int64"):
+        k.effort(dt_s=0.002, g=np.zeros(7), M=np.eye(7, dtype=np.int64))
+    assert k.effort(dt_s=0.002, g=np.zeros(7), M=np.asfortranarray(np.eye(7))) in (True, False)  # either order
+    # every argument by name: a positional call, a missing or an unknown name is refused, showing the signature
+    with pytest.raises(TypeError, match=r"effort\(\) takes its arguments by name only: it is effort\(\*, dt_s, g, M\)"):
+        k.effort(0.002, np.zeros(7), np.eye(7))
+    with pytest.raises(TypeError, match="bind.. is missing the argument 'time_to_goal_s'"):
+        k.bind(q_rad=np.zeros((3, 7)))
+    with pytest.raises(TypeError, match="effort.. got an unexpected argument 'dt'"):
+        k.effort(dt=0.002, g=np.zeros(7), M=np.eye(7))
     k.n_cont[0] = 9
     with pytest.raises(ValueError, match="configuration layout"):
         k.configure()
@@ -216,7 +231,7 @@ def test_no_write_into_the_block_makes_the_tick_read_past_the_trajectory():
     q_traj, times = np.ones((3, NJ)), np.array([0.1, 0.2, 0.3])
     for index in (-(2**62), -1, 2, 2**62):
         for k in (c, o):
-            k.bind(q_traj, times)
+            k.bind(q_rad=q_traj, time_to_goal_s=times)
             k.start(0.0)
             k.index[0] = index
             k.t_goal[0] = 0.0  # due for the next waypoint
@@ -227,10 +242,10 @@ def test_no_write_into_the_block_makes_the_tick_read_past_the_trajectory():
 # -- closed loop ----------------------------------------------------------------------------------------
 
 
-def _scenario(oracle: bool):
+def _scenario(law: bool):
     """Tracking with waypoint crossings, a preemption, arrival, a disturbance beyond the path tolerance, a
     state fault and its recovery: (efforts, modes, ticks)."""
-    with LockstepRig(RtControllerSettings(clock="lockstep"), kernel=NumpyKernel() if oracle else None) as rig:
+    with LockstepRig(RtControllerSettings(clock="lockstep"), kernel=LawKernel() if law else None) as rig:
         rig.run(0.1)
         rig.send(sine_trajectory(amplitude_rad=0.2, duration_s=1.6, n=32, start=HOME))
         rig.run(0.8)
@@ -254,12 +269,15 @@ def _scenario(oracle: bool):
         return r["tau_nm"], list(r["mode"]), rig.core.ticks
 
 
-def test_the_c_tick_gives_the_oracles_efforts_and_modes():
-    tau_c, modes_c, ticks_c = _scenario(oracle=False)
-    tau_np, modes_np, ticks_np = _scenario(oracle=True)
-    assert modes_c == modes_np and ticks_c == ticks_np
+def test_the_c_tick_gives_the_laws_efforts_and_modes():
+    tau_c, modes_c, ticks_c = _scenario(law=False)
+    tau_law, modes_law, ticks_law = _scenario(law=True)
+    assert modes_c == modes_law and ticks_c == ticks_law
     assert {TRACKING, HOLD, FAULT} <= set(modes_c)
-    np.testing.assert_array_equal(tau_c, tau_np)
+    # each tick's rounding differences (oracle.RTOL) feed back through the simulated arm, whose closed loop is
+    # stable (poles at -25 rad/s): they stay at rounding level (5e-13 N·m on this run, efforts up to 20 N·m).
+    # 1e-9 N·m leaves a thousandfold margin and is still a millionth of what a wrong law changes.
+    np.testing.assert_allclose(tau_c, tau_law, rtol=0, atol=1e-9)
 
 
 def test_without_the_module_the_controller_refuses_to_start_naming_it(monkeypatch, capsys):

@@ -1,6 +1,6 @@
 """The effort law: per-joint PID (D on measurement, clamping anti-windup, bumpless), gravity, inertia, clipping.
 
-Each test runs on the C tick and on its numpy oracle."""
+Each test runs on the C tick and on the numpy statement of the law (oracle.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from services.rt_controller.dynamics import ArmDynamics
 from services.rt_controller.kernel import Kernel
 from services.rt_controller.pid import JointPid, PidGains
 
-from .oracle import NumpyKernel
+from .oracle import LawKernel
 
 Z = np.zeros(7)
 LIMIT = np.array(GEN3_LIMITS.effort_nm)
@@ -20,7 +20,7 @@ BIG = np.full(7, 1e9)
 _KERNEL = [Kernel]  # the kernel class of the running test
 
 
-@pytest.fixture(autouse=True, params=[Kernel, NumpyKernel], ids=["c", "oracle"])
+@pytest.fixture(autouse=True, params=[Kernel, LawKernel], ids=["c", "law"])
 def _kernel(request):
     _KERNEL[0] = request.param
     yield
@@ -37,7 +37,7 @@ def _update(pid, e=Z, dq_ref=Z, dq=Z, g=Z, inertia=None, dt=0.002):
     """One step with error `e` (as reference e, measured 0); `inertia` None: the identity."""
     k = pid._k
     k.q_ref[:], k.q[:], k.dq_ref[:], k.dq[:] = e, 0.0, dq_ref, dq
-    pid.update(dt, np.asarray(g, float), np.eye(7) if inertia is None else np.asarray(inertia, float))
+    pid.update(dt_s=dt, g=np.asarray(g, float), M=np.eye(7) if inertia is None else np.asarray(inertia, float))
     return k.tau.copy()
 
 

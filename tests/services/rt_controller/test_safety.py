@@ -10,7 +10,7 @@ from services.rt_controller.interpolation import PreparedTrajectory
 from services.rt_controller.kernel import Kernel
 from services.rt_controller.safety import StateCheck, check_start, check_trajectory
 
-from .oracle import NumpyKernel
+from .oracle import LawKernel
 
 HOME = np.array(HOME_Q_RAD)
 VMAX = GEN3_LIMITS.velocity_rad_s[0]
@@ -71,7 +71,7 @@ def test_the_speed_from_the_current_position_to_the_first_waypoint_is_checked():
     assert check_start(traj, HOME + np.array([0, 0, 0, 0, 0, 0, 0.15]), GEN3_LIMITS) is None
 
 
-@pytest.mark.parametrize("kernel", [Kernel, NumpyKernel], ids=["c", "oracle"])
+@pytest.mark.parametrize("kernel", [Kernel, LawKernel], ids=["c", "law"])
 def test_implausible_measured_states_are_named(kernel):
     k = kernel()
     check = StateCheck(GEN3_LIMITS, position_tolerance_rad=0.05, velocity_fault_rad_s=2.0, kernel=k)
