@@ -28,8 +28,7 @@
  * Deterministic mode (a sampler made with deterministic=1, and its trainer) computes the same bits in
  * every build, on any number of threads: see "deterministic mode" below.
  */
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
+#include "native.h"
 
 #include <math.h>
 #include <stddef.h>
@@ -1498,7 +1497,7 @@ PyMODINIT_FUNC CAT(PyInit_, FUSED_MODULE)(void)
         || PyModule_AddIntConstant(m, "MAX_THREADS", MAX_THREADS) < 0
         || PyModule_AddIntConstant(m, "DETERMINISTIC_PARTS", DET_PARTS) < 0
         || PyModule_AddIntConstant(m, "DETERMINISTIC_BUILD", DETERMINISTIC_BUILD) < 0
-        || PyModule_AddStringConstant(m, "VARIANT", FUSED_VARIANT) < 0) {
+        || PyModule_AddStringConstant(m, "VARIANT", FUSED_VARIANT) < 0 || native_add_source(m) < 0) {
         Py_DECREF(m);
         return NULL;
     }

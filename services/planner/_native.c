@@ -15,8 +15,8 @@
  * parameterisation over the stages' lines, the same multiplications, additions and comparisons in the same
  * order as the Python statement it replaced (no FMA contraction: -std=c11), so the same doubles come out.
  */
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
+#include "native.h"
+
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
@@ -133,38 +133,51 @@ static void solve6(double *A, const double *b, double *x) {
     }
 }
 
-static int check(Py_buffer *b, Py_ssize_t n, const char *what) {
-    if (b->len != n * (Py_ssize_t)sizeof(double)) {
-        PyErr_Format(PyExc_ValueError, "_native: %s has %zd bytes, expected %zd", what, b->len,
-                     n * (Py_ssize_t)sizeof(double));
-        return 0;
-    }
-    return 1;
-}
-
-/* solve_path(placement, tip, positions, rotations, q_start, lo_m, hi_m, mid, pull_gain, damping, max_iterations,
+/* solve_path(*, placement, tip, positions, rotations, q_start, lo, hi, mid, pull_gain, damping, max_iterations,
  *            max_step_rad, stop_position_m, stop_rotation_rad, give_up_position_m, give_up_rotation_rad,
- *            out_q, out_ep, out_er, out_it) -> None; give_up < 0: never */
-static PyObject *py_solve_path(PyObject *self, PyObject *args) {
-    Py_buffer b[13];
-    memset(b, 0, sizeof b);
+ *            out_q, out_position_error_m, out_rotation_error_rad, out_iterations) -> None
+ * n targets (positions (n, 3), rotations (n, 3, 3)); the out_ arrays are written, one row per target;
+ * give_up_* < 0: never */
+NATIVE_SIGNATURE(solve_path_sig, "solve_path", "placement", "tip", "positions", "rotations", "q_start", "lo", "hi",
+                 "mid", "pull_gain", "damping", "max_iterations", "max_step_rad", "stop_position_m",
+                 "stop_rotation_rad", "give_up_position_m", "give_up_rotation_rad", "out_q", "out_position_error_m",
+                 "out_rotation_error_rad", "out_iterations");
+
+static PyObject *py_solve_path(PyObject *self, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames) {
+    enum { PLACEMENT, TIP, POSITIONS, ROTATIONS, Q_START, LO, HI, MID, PULL_GAIN, DAMPING, MAX_ITERATIONS,
+           MAX_STEP, STOP_P, STOP_R, GIVE_P, GIVE_R, OUT_Q, OUT_EP, OUT_ER, OUT_IT, N_ARGS };
+    PyObject *a[N_ARGS];
+    if (!native_keywords(&solve_path_sig, args, nargs, kwnames, a)) return NULL;
+    const native_signature *sig = &solve_path_sig;
     double damping, max_step, stop_p, stop_r, give_p, give_r;
-    int max_it;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*didddddw*w*w*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &b[6],
-                          &b[7], &b[8], &damping, &max_it, &max_step, &stop_p, &stop_r, &give_p, &give_r, &b[9],
-                          &b[10], &b[11], &b[12]))
+    long long max_it;
+    if (!(native_double(sig, "damping", a[DAMPING], &damping) &&
+          native_long(sig, "max_iterations", a[MAX_ITERATIONS], 0, INT32_MAX, &max_it) &&
+          native_double(sig, "max_step_rad", a[MAX_STEP], &max_step) &&
+          native_double(sig, "stop_position_m", a[STOP_P], &stop_p) &&
+          native_double(sig, "stop_rotation_rad", a[STOP_R], &stop_r) &&
+          native_double(sig, "give_up_position_m", a[GIVE_P], &give_p) &&
+          native_double(sig, "give_up_rotation_rad", a[GIVE_R], &give_r)))
         return NULL;
+    Py_buffer b[13] = {{0}};
     PyObject *result = NULL;
-    Py_ssize_t n = b[2].len / (Py_ssize_t)(3 * sizeof(double));
-    if (!(check(&b[0], 12 * NJ, "placement") && check(&b[1], 12, "tip") && check(&b[2], 3 * n, "positions") &&
-          check(&b[3], 9 * n, "rotations") && check(&b[4], NJ, "q_start") && check(&b[5], NJ, "lo_m") &&
-          check(&b[6], NJ, "hi_m") && check(&b[7], NJ, "mid") && check(&b[8], NJ, "pull_gain") &&
-          check(&b[9], NJ * n, "out_q") && check(&b[10], n, "out_ep") && check(&b[11], n, "out_er")))
+    const int out = NATIVE_OUT;
+    if (!(native_array(sig, "placement", a[PLACEMENT], &b[0], NATIVE_F64, 0, 2, (Py_ssize_t[]){NJ, 12}) &&
+          native_array(sig, "tip", a[TIP], &b[1], NATIVE_F64, 0, 1, (Py_ssize_t[]){12}) &&
+          native_array(sig, "positions", a[POSITIONS], &b[2], NATIVE_F64, 0, 2, (Py_ssize_t[]){NATIVE_ANY, 3})))
         goto done;
-    if (b[12].len != n * (Py_ssize_t)sizeof(int64_t)) {
-        PyErr_SetString(PyExc_ValueError, "_native.solve_path: out_it must hold n int64");
+    Py_ssize_t n = b[2].shape[0];
+    if (!(native_array(sig, "rotations", a[ROTATIONS], &b[3], NATIVE_F64, 0, 3, (Py_ssize_t[]){n, 3, 3}) &&
+          native_array(sig, "q_start", a[Q_START], &b[4], NATIVE_F64, 0, 1, (Py_ssize_t[]){NJ}) &&
+          native_array(sig, "lo", a[LO], &b[5], NATIVE_F64, 0, 1, (Py_ssize_t[]){NJ}) &&
+          native_array(sig, "hi", a[HI], &b[6], NATIVE_F64, 0, 1, (Py_ssize_t[]){NJ}) &&
+          native_array(sig, "mid", a[MID], &b[7], NATIVE_F64, 0, 1, (Py_ssize_t[]){NJ}) &&
+          native_array(sig, "pull_gain", a[PULL_GAIN], &b[8], NATIVE_F64, 0, 1, (Py_ssize_t[]){NJ}) &&
+          native_array(sig, "out_q", a[OUT_Q], &b[9], NATIVE_F64, out, 2, (Py_ssize_t[]){n, NJ}) &&
+          native_array(sig, "out_position_error_m", a[OUT_EP], &b[10], NATIVE_F64, out, 1, (Py_ssize_t[]){n}) &&
+          native_array(sig, "out_rotation_error_rad", a[OUT_ER], &b[11], NATIVE_F64, out, 1, (Py_ssize_t[]){n}) &&
+          native_array(sig, "out_iterations", a[OUT_IT], &b[12], NATIVE_I64, out, 1, (Py_ssize_t[]){n})))
         goto done;
-    }
     {
         Chain ch = {b[0].buf, b[1].buf};
         const double *P = b[2].buf, *Rt = b[3].buf, *q0 = b[4].buf, *lo = b[5].buf, *hi = b[6].buf;
@@ -247,8 +260,7 @@ static PyObject *py_solve_path(PyObject *self, PyObject *args) {
     Py_INCREF(Py_None);
     result = Py_None;
 done:
-    for (int i = 0; i < 13; i++)
-        if (b[i].obj != NULL) PyBuffer_Release(&b[i]);
+    native_release(b, 13);
     return result;
 }
 
@@ -261,20 +273,33 @@ static double lowest(double best, double x_in, const double *a, const double *b,
     return best;
 }
 
-/* sweep(x_max, back_a, back_b, back_ends, fwd_a, fwd_b, fwd_ends, out_x) -> None; stage k's lines are
- * [ends[k-1], ends[k]) of its a and b (ends: G - 1 int64) */
-static PyObject *py_sweep(PyObject *self, PyObject *args) {
-    Py_buffer b[8];
-    memset(b, 0, sizeof b);
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*w*", &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &b[6], &b[7]))
-        return NULL;
+/* sweep(*, x_max, back_a, back_b, back_ends, forward_a, forward_b, forward_ends, out_x) -> None: n grid points
+ * (x_max (n,), n >= 2), n - 1 stages; stage k's lines are [ends[k-1], ends[k]) of its a and b (ends: (n - 1,)
+ * int64) */
+NATIVE_SIGNATURE(sweep_sig, "sweep", "x_max", "back_a", "back_b", "back_ends", "forward_a", "forward_b",
+                 "forward_ends", "out_x");
+
+static PyObject *py_sweep(PyObject *self, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames) {
+    PyObject *a[8];
+    if (!native_keywords(&sweep_sig, args, nargs, kwnames, a)) return NULL;
+    const native_signature *sig = &sweep_sig;
+    Py_buffer b[8] = {{0}};
     PyObject *result = NULL;
-    Py_ssize_t n = b[0].len / (Py_ssize_t)sizeof(double);
-    if (!(n >= 2 && check(&b[7], n, "out_x") && b[3].len == (n - 1) * (Py_ssize_t)sizeof(int64_t) &&
-          b[6].len == (n - 1) * (Py_ssize_t)sizeof(int64_t) && b[1].len == b[2].len && b[4].len == b[5].len)) {
-        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "_native.sweep: inconsistent stage buffers");
+    const Py_ssize_t any[] = {NATIVE_ANY};
+    if (!native_array(sig, "x_max", a[0], &b[0], NATIVE_F64, 0, 1, any)) goto done;
+    Py_ssize_t n = b[0].shape[0];
+    if (n < 2) {
+        PyErr_Format(PyExc_ValueError, "sweep: x_max must have n >= 2 grid points, got %zd", n);
         goto done;
     }
+    if (!(native_array(sig, "back_a", a[1], &b[1], NATIVE_F64, 0, 1, any) &&
+          native_array(sig, "back_b", a[2], &b[2], NATIVE_F64, 0, 1, (Py_ssize_t[]){b[1].shape[0]}) &&
+          native_array(sig, "back_ends", a[3], &b[3], NATIVE_I64, 0, 1, (Py_ssize_t[]){n - 1}) &&
+          native_array(sig, "forward_a", a[4], &b[4], NATIVE_F64, 0, 1, any) &&
+          native_array(sig, "forward_b", a[5], &b[5], NATIVE_F64, 0, 1, (Py_ssize_t[]){b[4].shape[0]}) &&
+          native_array(sig, "forward_ends", a[6], &b[6], NATIVE_I64, 0, 1, (Py_ssize_t[]){n - 1}) &&
+          native_array(sig, "out_x", a[7], &b[7], NATIVE_F64, NATIVE_OUT, 1, (Py_ssize_t[]){n})))
+        goto done;
     {
         const double *xm = b[0].buf, *ba = b[1].buf, *bb = b[2].buf, *fa = b[4].buf, *fb = b[5].buf;
         const int64_t *be = b[3].buf, *fe = b[6].buf;
@@ -282,7 +307,8 @@ static PyObject *py_sweep(PyObject *self, PyObject *args) {
         for (Py_ssize_t k = 0; k < n - 1; k++) {
             int64_t lo_b = k ? be[k - 1] : 0, lo_f = k ? fe[k - 1] : 0;
             if (lo_b > be[k] || be[k] > nb || lo_f > fe[k] || fe[k] > nf) {
-                PyErr_SetString(PyExc_ValueError, "_native.sweep: stage ends out of order or range");
+                PyErr_SetString(PyExc_ValueError,
+                                "sweep: stage ends out of order or past their lines (back_ends, forward_ends)");
                 goto done;
             }
         }
@@ -302,17 +328,27 @@ static PyObject *py_sweep(PyObject *self, PyObject *args) {
     Py_INCREF(Py_None);
     result = Py_None;
 done:
-    for (int i = 0; i < 8; i++)
-        if (b[i].obj != NULL) PyBuffer_Release(&b[i]);
+    native_release(b, 8);
     return result;
 }
 
 static PyMethodDef methods[] = {
-    {"solve_path", py_solve_path, METH_VARARGS, "Damped least squares IK along a path of tip poses (ik.py)."},
-    {"sweep", py_sweep, METH_VARARGS, "The time law's backward and forward sweeps (timing.py)."},
+    {"solve_path", (PyCFunction)(void (*)(void))py_solve_path, METH_FASTCALL | METH_KEYWORDS,
+     "solve_path(*, placement, tip, positions, rotations, q_start, lo, hi, mid, pull_gain, damping, max_iterations, "
+     "max_step_rad, stop_position_m, stop_rotation_rad, give_up_position_m, give_up_rotation_rad, out_q, "
+     "out_position_error_m, out_rotation_error_rad, out_iterations): damped least squares IK along a path of tip "
+     "poses (ik.py)."},
+    {"sweep", (PyCFunction)(void (*)(void))py_sweep, METH_FASTCALL | METH_KEYWORDS,
+     "sweep(*, x_max, back_a, back_b, back_ends, forward_a, forward_b, forward_ends, out_x): the time law's "
+     "backward and forward sweeps (timing.py)."},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_native", NULL, -1, methods};
 
-PyMODINIT_FUNC PyInit__native(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__native(void)
+{
+    PyObject *m = PyModule_Create(&module);
+    if (m != NULL && native_add_source(m) < 0) Py_CLEAR(m);
+    return m;
+}

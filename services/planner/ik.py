@@ -12,10 +12,11 @@ The residual of every waypoint is returned; judging it (≤ 1 mm, ≤ 1°) is
 the caller's job, so a failure can name its waypoint.
 
 The iteration runs in C (_native.c, one implementation: the chain's forward kinematics and tip Jacobian
-in base axes, as Pinocchio's LOCAL_WORLD_ALIGNED one, log3, a 6x6 Cholesky solve); its numpy statement
-with Pinocchio's kinematics is the test oracle (tests/services/planner/ik_oracle.py), and the two agree
-to rounding. A numpy iteration costs ~100-200 µs, the C one ~1 µs: a plan's hundreds of them were most
-of its time.
+in base axes, as Pinocchio's LOCAL_WORLD_ALIGNED one, log3, a 6x6 Cholesky solve), called with every
+argument by name; its numpy statement with Pinocchio's kinematics is the test oracle
+(tests/services/planner/ik_oracle.py), and the two agree to rounding. As numpy, an iteration costs about
+a hundred times the C one, and a plan's hundreds of them would be most of its time (setup.py: the
+planning figure that needs it).
 """
 
 from __future__ import annotations
@@ -67,10 +68,13 @@ def solve_path(kin: Kinematics, positions: np.ndarray, rotations: np.ndarray, q_
     q_start = np.ascontiguousarray(q_start, dtype=np.float64).reshape(N_JOINTS)
     out = IKResult(np.zeros((n, N_JOINTS)), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64))
     gp, gr = (-1.0, -1.0) if give_up is None else (float(give_up[0]), float(give_up[1]))
-    _native.solve_path(placement, tip, positions, rotations, q_start, lo_m, hi_m, mid, pull_gain,
-                   float(config.damping), int(config.max_iterations), float(config.max_step_rad),
-                   float(config.stop_position_m), float(config.stop_rotation_rad), gp, gr,
-                   out.q_rad, out.position_error_m, out.rotation_error_rad, out.iterations)
+    _native.solve_path(placement=placement, tip=tip, positions=positions, rotations=rotations, q_start=q_start,
+                       lo=lo_m, hi=hi_m, mid=mid, pull_gain=pull_gain, damping=float(config.damping),
+                       max_iterations=int(config.max_iterations), max_step_rad=float(config.max_step_rad),
+                       stop_position_m=float(config.stop_position_m),
+                       stop_rotation_rad=float(config.stop_rotation_rad), give_up_position_m=gp,
+                       give_up_rotation_rad=gr, out_q=out.q_rad, out_position_error_m=out.position_error_m,
+                       out_rotation_error_rad=out.rotation_error_rad, out_iterations=out.iterations)
     return out
 
 

@@ -241,8 +241,9 @@ def _sweep(st: _Stages, x_max: np.ndarray) -> np.ndarray:
     operations in the same order; its Python statement is the test oracle (test_timing.py).
     """
     x = np.empty(len(x_max))
-    _native.sweep(np.ascontiguousarray(x_max, dtype=np.float64), st.back.a, st.back.b, st.back.ends,
-                  st.forward.a, st.forward.b, st.forward.ends, x)
+    _native.sweep(x_max=np.ascontiguousarray(x_max, dtype=np.float64), back_a=st.back.a, back_b=st.back.b,
+                  back_ends=st.back.ends, forward_a=st.forward.a, forward_b=st.forward.b,
+                  forward_ends=st.forward.ends, out_x=x)
     return x
 
 

@@ -11,8 +11,8 @@
  *
  * Methods (each one step of Controller.tick; the transitions between them stay in Python):
  *
- *   bind(q_rad, time_to_goal_s) / bind(None, None)
- *                     the trajectory to follow ((n, 7) and (n,) C-contiguous float64), or none
+ *   bind(q_rad=, time_to_goal_s=)
+ *                     the trajectory to follow ((n, 7) and (n,) C-contiguous float64), or none (both None)
  *   start(t)          begin the bound trajectory at control time t: segment 0 from the measured angles
  *   sample(t)         the paper's reference at t (crossing a waypoint's time starts the next segment from
  *                     the measured angles, and re-bases the PID's hand-over), progress; True once arrived
@@ -20,15 +20,18 @@
  *   check_state()     -1, j (joint j's angle outside [lo, hi]) or 7 + j (|dq| above vfault, j the fastest)
  *   path_check()      -1, or j: |q_ref - q| is largest at joint j and above path_tol
  *   configure()       Pinocchio's configuration vector qp from q (cos/sin for continuous joints)
- *   effort(dt, g, M)  e = q_ref - q, the PID scaled by M(q) plus g(q) (g: 7 float64, M: 7x7 float64,
- *                     symmetric), anti-windup, clipping, saturation counts; True when every effort is finite
+ *   effort(dt_s=, g=, M=)
+ *                     e = q_ref - q, the PID scaled by M(q) plus g(q) (g: (7,) float64, M: (7, 7) float64,
+ *                     symmetric, either order), anti-windup, clipping, saturation counts; True when every
+ *                     effort is finite
  *
- * Operations are written in the order of the numpy oracle (tests/services/rt_controller/oracle.py)
- * with no contraction into FMAs (-ffp-contract=off), so the two agree to the last bit.
+ * The two methods of more than one argument take them by name only (curvvae/native.h: no call can swap
+ * them, and parsing allocates nothing).
+ *
+ * No contraction into FMAs (-ffp-contract=off): the rounding is the source's, whatever the compiler.
  * The tick's methods allocate nothing, take no locks, make no system calls, and keep the GIL.
  */
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
+#include "native.h"
 
 #include <math.h>
 #include <stddef.h>
@@ -339,48 +342,34 @@ static int float_arg(PyObject *o, double *out)
     return !(*out == -1.0 && PyErr_Occurred());
 }
 
-/* a C-contiguous float64 buffer of `ndim` dimensions, the last one `last` long (0: any) */
-static int float_buffer(PyObject *o, Py_buffer *b, int ndim, Py_ssize_t last, const char *what)
-{
-    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) return 0;
-    if (b->ndim != ndim || strcmp(b->format, "d") != 0 || (last && b->shape[ndim - 1] != last)) {
-        PyErr_Format(PyExc_ValueError, "%s: expected a C-contiguous float64 array of %d dimensions%s, got format "
-                     "%s with %d dimensions", what, ndim, last ? " ending in 7" : "", b->format, b->ndim);
-        PyBuffer_Release(b);
-        return 0;
-    }
-    return 1;
-}
+NATIVE_SIGNATURE(bind_sig, "bind", "q_rad", "time_to_goal_s");
 
-static PyObject *State_bind(State *s, PyObject *const *args, Py_ssize_t nargs)
+static PyObject *State_bind(State *s, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "bind(q_rad, time_to_goal_s) takes two arguments");
-        return NULL;
-    }
-    if (args[0] == Py_None && args[1] == Py_None) {
+    PyObject *a[2];
+    if (!native_keywords(&bind_sig, args, nargs, kwnames, a)) return NULL;
+    if (a[0] == Py_None && a[1] == Py_None) {
         unbind(s);
         Py_RETURN_NONE;
     }
-    Py_buffer qb, tb;
-    if (!float_buffer(args[0], &qb, 2, NJ, "q_rad")) return NULL;
-    if (!float_buffer(args[1], &tb, 1, 0, "time_to_goal_s")) {
-        PyBuffer_Release(&qb);
+    Py_buffer b[2] = {{0}};
+    if (!native_array(&bind_sig, "q_rad", a[0], &b[0], NATIVE_F64, 0, 2, (Py_ssize_t[]){NATIVE_ANY, NJ})
+        || !native_array(&bind_sig, "time_to_goal_s", a[1], &b[1], NATIVE_F64, 0, 1, (Py_ssize_t[]){NATIVE_ANY})) {
+        native_release(b, 2);
         return NULL;
     }
-    if (qb.shape[0] < 1 || tb.shape[0] != qb.shape[0]) {
-        PyErr_Format(PyExc_ValueError, "a trajectory needs n >= 1 waypoints and n times, got %zd and %zd",
-                     qb.shape[0], tb.shape[0]);
-        PyBuffer_Release(&qb);
-        PyBuffer_Release(&tb);
+    if (b[0].shape[0] < 1 || b[1].shape[0] != b[0].shape[0]) {
+        PyErr_Format(PyExc_ValueError, "bind: a trajectory needs n >= 1 waypoints and n times, got %zd and %zd",
+                     b[0].shape[0], b[1].shape[0]);
+        native_release(b, 2);
         return NULL;
     }
     unbind(s);
-    s->q_buf = qb;
-    s->t_buf = tb;
-    s->tr.q = qb.buf;
-    s->tr.t = tb.buf;
-    s->tr.n = qb.shape[0];
+    s->q_buf = b[0];
+    s->t_buf = b[1];
+    s->tr.q = b[0].buf;
+    s->tr.t = b[1].buf;
+    s->tr.n = b[0].shape[0];
     Py_RETURN_NONE;
 }
 
@@ -432,34 +421,28 @@ static PyObject *State_configure(State *s, PyObject *unused)
     Py_RETURN_NONE;
 }
 
-static PyObject *State_effort(State *s, PyObject *const *args, Py_ssize_t nargs)
+NATIVE_SIGNATURE(effort_sig, "effort", "dt_s", "g", "M");
+
+static PyObject *State_effort(State *s, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
+    PyObject *a[3];
     double dt;
-    if (nargs != 3) {
-        PyErr_SetString(PyExc_TypeError, "effort(dt, g, M) takes three arguments");
+    if (!native_keywords(&effort_sig, args, nargs, kwnames, a) || !native_double(&effort_sig, "dt_s", a[0], &dt))
+        return NULL;
+    Py_buffer b[2] = {{0}};
+    if (!native_array(&effort_sig, "g", a[1], &b[0], NATIVE_F64, 0, 1, (Py_ssize_t[]){NJ})
+        || !native_array(&effort_sig, "M", a[2], &b[1], NATIVE_F64, NATIVE_ANY_ORDER, 2, (Py_ssize_t[]){NJ, NJ})) {
+        native_release(b, 2);
         return NULL;
     }
-    if (!float_arg(args[0], &dt)) return NULL;
-    Py_buffer gb, mb;
-    if (PyObject_GetBuffer(args[1], &gb, PyBUF_ANY_CONTIGUOUS | PyBUF_FORMAT) != 0) return NULL;
-    if (PyObject_GetBuffer(args[2], &mb, PyBUF_ANY_CONTIGUOUS | PyBUF_FORMAT) != 0) {
-        PyBuffer_Release(&gb);
-        return NULL;
-    }
-    int ok = gb.len == NJ * 8 && mb.len == NJ * NJ * 8 && strcmp(gb.format, "d") == 0 && strcmp(mb.format, "d") == 0;
-    int finite = ok ? effort(&s->c, dt, gb.buf, mb.buf) : 0;
-    PyBuffer_Release(&gb);
-    PyBuffer_Release(&mb);
-    if (!ok) {
-        PyErr_SetString(PyExc_ValueError, "effort: g must be 7 float64 and M 7x7 float64, contiguous");
-        return NULL;
-    }
+    int finite = effort(&s->c, dt, b[0].buf, b[1].buf);
+    native_release(b, 2);
     return PyBool_FromLong(finite);
 }
 
 static PyMethodDef State_methods[] = {
-    {"bind", (PyCFunction)(void (*)(void))State_bind, METH_FASTCALL,
-     "bind(q_rad, time_to_goal_s): the trajectory to follow (held until the next bind); bind(None, None): none"},
+    {"bind", (PyCFunction)(void (*)(void))State_bind, METH_FASTCALL | METH_KEYWORDS,
+     "bind(*, q_rad, time_to_goal_s): the trajectory to follow (held until the next bind); both None: none"},
     {"start", (PyCFunction)State_start, METH_O, "start(t): begin the bound trajectory at t from the measured angles"},
     {"sample", (PyCFunction)State_sample, METH_O, "sample(t): the reference at t; True once arrived"},
     {"rebase", (PyCFunction)State_rebase, METH_NOARGS, "rebase(): the PID's hand-over absorbs the reference's jump"},
@@ -468,8 +451,8 @@ static PyMethodDef State_methods[] = {
     {"path_check", (PyCFunction)State_path_check, METH_NOARGS,
      "path_check(): -1, or the joint whose |q_ref - q| is largest and above path_tol"},
     {"configure", (PyCFunction)State_configure, METH_NOARGS, "configure(): Pinocchio's configuration vector qp from q"},
-    {"effort", (PyCFunction)(void (*)(void))State_effort, METH_FASTCALL,
-     "effort(dt, g, M): the PID effort into tau; True when it is finite"},
+    {"effort", (PyCFunction)(void (*)(void))State_effort, METH_FASTCALL | METH_KEYWORDS,
+     "effort(*, dt_s, g, M): the PID effort into tau; True when it is finite"},
     {NULL, NULL, 0, NULL},
 };
 
@@ -525,7 +508,7 @@ PyMODINIT_FUNC PyInit__tick(void)
     if (m == NULL) return NULL;
     Py_INCREF(&StateType);
     if (PyModule_AddObject(m, "State", (PyObject *)&StateType) < 0
-        || PyModule_AddIntConstant(m, "SIZE", (long)sizeof(ctl_t)) < 0) {
+        || PyModule_AddIntConstant(m, "SIZE", (long)sizeof(ctl_t)) < 0 || native_add_source(m) < 0) {
         Py_DECREF(&StateType);
         Py_DECREF(m);
         return NULL;

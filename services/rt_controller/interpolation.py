@@ -90,7 +90,7 @@ class WaypointFollower:
         self.trajectory: PreparedTrajectory | None = None
         self.jump = kernel.jump  # how far the reference jumped at the last re-basing (rad)
         self.sample = kernel.sample
-        kernel.bind(None, None)
+        kernel.bind(q_rad=None, time_to_goal_s=None)
         kernel.arrived[0] = True
 
     t0_s = property(lambda self: float(self._k.t0[0]), doc="control time at which the trajectory started")
@@ -106,13 +106,13 @@ class WaypointFollower:
         """Reference = `q_rad`, still, until the next `start`."""
         k = self._k
         self.trajectory = None
-        k.bind(None, None)
+        k.bind(q_rad=None, time_to_goal_s=None)
         k.arrived[0], k.rebased[0] = True, False
         np.copyto(k.q_goal, q_rad)
         k.slope.fill(0.0)
 
     def start(self, trajectory: PreparedTrajectory, t_s: float) -> None:
         """Begin `trajectory` at control time `t_s` from the measured angles (`kernel.q`)."""
-        self._k.bind(trajectory.q_rad, trajectory.time_to_goal_s)
+        self._k.bind(q_rad=trajectory.q_rad, time_to_goal_s=trajectory.time_to_goal_s)
         self.trajectory = trajectory
         self._k.start(t_s)

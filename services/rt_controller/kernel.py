@@ -8,18 +8,20 @@ owner, one layout. `LAYOUT` is what this side expects of that struct; `load()` c
 table (`_tick.layout()`: names, offsets, types, shapes, from offsetof/sizeof) against it field by field
 before anything touches the memory, and raises `NativeUnavailable` naming the first difference.
 
-The per-tick methods are the C ones themselves (bound methods of the State: no Python layer):
+The per-tick methods are the C ones themselves (bound methods of the State: no Python layer); the two
+of more than one argument take them by name only, so no call can swap them:
 
-    sample(t) -> arrived    the reference at t (and the PID's hand-over on a new segment), progress
-    start(t)                begin the bound trajectory at t from the measured angles
-    rebase()                the PID's hand-over absorbs `jump`
-    check_state() -> int    -1, j (angle out of bounds) or 7 + j (speed above the fault threshold)
-    path_check() -> int     -1, or the joint beyond the path tolerance
-    configure()             Pinocchio's configuration vector `qp` from `q`
-    effort(dt, g, M) -> ok  the PID effort into `tau`; False when it is not finite
+    bind(q_rad=, time_to_goal_s=)   the trajectory to follow, (n, 7) and (n,) float64; both None: none
+    sample(t) -> arrived            the reference at t (and the PID's hand-over on a new segment), progress
+    start(t)                        begin the bound trajectory at t from the measured angles
+    rebase()                        the PID's hand-over absorbs `jump`
+    check_state() -> int            -1, j (angle out of bounds) or 7 + j (speed above the fault threshold)
+    path_check() -> int             -1, or the joint beyond the path tolerance
+    configure()                     Pinocchio's configuration vector `qp` from `q`
+    effort(dt_s=, g=, M=) -> ok     the PID effort into `tau` (g (7,), M (7, 7)); False when it is not finite
 
-Calls keep the GIL (a few hundred ns each). Without the module the controller does not start:
-`load()` raises NativeUnavailable naming it. Never imports zenoh.
+Calls keep the GIL and allocate nothing. Without the module, or with one built from other sources, the
+controller does not start: `load()` raises NativeUnavailable naming it. Never imports zenoh.
 """
 
 from __future__ import annotations

@@ -12,10 +12,10 @@ returned as a warning line and the loop runs without it.
   main thread *before* the session, which Zenoh's threads then inherit.)
 - `apply(priority, cpus, mlock)`: the options asked for, in one call, with the
   warnings of those refused.
-- `KeepAwake(cpus)`: an idle-priority spinning thread per CPU (C, no GIL), so
-  the loop's CPU never halts between periods. On this project's virtual
-  machines a halted vCPU wakes late and cold: the user-space stand-in for the
-  kernel's `idle=poll`, for the `keep_cpu_awake` setting.
+- `KeepAwake(cpus)`: an idle-priority spinning child process per CPU, so the
+  loop's CPU never halts between periods. On a virtual machine a halted vCPU
+  wakes late and cold: the user-space stand-in for the kernel's `idle=poll`,
+  for the `keep_cpu_awake` setting.
 - `lock_memory()` is process-wide (mlockall(MCL_CURRENT | MCL_FUTURE)): no page
   fault in the loop.
 - `GcPause`: gc.freeze() what exists (it is never collected again, so a
@@ -35,9 +35,10 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import select
+import signal
 import sys
-
-from curvvae import native
+import time
 
 __all__ = ["apply", "KeepAwake", "keep_awake", "sched_fifo", "pin_cpus", "lock_memory", "set_switch_interval", "GcPause"]
 
@@ -89,33 +90,99 @@ def apply(priority: int = 0, cpus: tuple[int, ...] = (), mlock: bool = False) ->
     return [w for w in results if w]
 
 
+# A spinner: a child process, so its loop never holds the service's GIL. It starts at SCHED_OTHER (set
+# explicitly: a child inherits its parent's policy, and a SCHED_FIFO spinner would freeze the CPU), pins
+# itself, becomes SCHED_IDLE, and only then spins: any other thread, SCHED_OTHER included, preempts it at
+# once, so it only ever takes time nobody wants. It says "spinning" (or why not) on its stdout, a pipe to
+# the parent, and stops when killed or when its parent is gone (it then has another parent).
+_SPIN = """
+import os, sys
+cpu, parent = int(sys.argv[1]), int(sys.argv[2])
+try:
+    os.sched_setaffinity(0, {cpu})
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    if os.sched_getscheduler(0) != os.SCHED_IDLE:
+        raise OSError("the policy did not change")
+except (OSError, ValueError, OverflowError) as e:
+    print(getattr(e, "strerror", None) or e, flush=True)
+    sys.exit(1)
+print("spinning", flush=True)
+while os.getppid() == parent:
+    for _ in range(100_000):
+        pass
+"""
+_START_TIMEOUT_S = 5.0  # a Python start-up on a busy machine; the loop has not started yet
+
+
 class KeepAwake:
-    """`with KeepAwake(cpus) as awake:` one idle-priority (SCHED_IDLE) spinning thread per CPU in `cpus`,
-    so those CPUs never halt between a loop's periods (see _awake.c). `awake.warnings`: what could not
-    be done (a CPU that does not exist or refuses); the service runs without it. `KeepAwake(())`
-    does nothing. Asking for CPUs without the native module built raises NativeUnavailable."""
+    """`with KeepAwake(cpus) as awake:` one idle-priority (SCHED_IDLE) spinning process per CPU in `cpus`,
+    so those CPUs never halt between a loop's periods. `awake.warnings`: what could not be done (a CPU
+    that does not exist or refuses); the service runs without it. `awake.pids`: the spinners running.
+    `KeepAwake(())` does nothing."""
 
     def __init__(self, cpus: tuple[int, ...]) -> None:
         self.cpus = tuple(cpus)
         self.warnings: list[str] = []
-        self._handles: list[int] = []
+        self.pids: list[int] = []
 
     def __enter__(self) -> KeepAwake:
-        if not self.cpus:
-            return self
-        awake = native.require("services.runtime._awake", "keep_cpu_awake")
-        self._stop = awake.stop
+        starting = []
         for cpu in self.cpus:
             try:
-                self._handles.append(awake.start(cpu))
-            except (OSError, ValueError) as e:
-                self.warnings.append(f"keeping CPU {cpu} awake refused ({getattr(e, 'strerror', None) or e}): "
+                starting.append((cpu, *_spawn(cpu)))
+            except OSError as e:
+                self.warnings.append(f"keeping CPU {cpu} awake refused ({e.strerror or e}): it may idle")
+        deadline = time.monotonic() + _START_TIMEOUT_S
+        for cpu, pid, out in starting:
+            answer = _read_line(out, deadline)
+            os.close(out)
+            if answer == "spinning":
+                self.pids.append(pid)
+            else:
+                _stop(pid)
+                self.warnings.append(f"keeping CPU {cpu} awake refused ({answer or 'no answer from the spinner'}): "
                                      "it may idle")
         return self
 
     def __exit__(self, *exc) -> None:
-        while self._handles:
-            self._stop(self._handles.pop())
+        while self.pids:
+            _stop(self.pids.pop())
+
+
+def _spawn(cpu: int) -> tuple[int, int]:
+    """A spinner for `cpu`: its pid and the read end of its stdout."""
+    read, write = os.pipe()
+    try:
+        pid = os.posix_spawn(sys.executable, [sys.executable, "-I", "-S", "-c", _SPIN, str(cpu), str(os.getpid())],
+                             os.environ, file_actions=[(os.POSIX_SPAWN_DUP2, write, 1)],
+                             scheduler=(os.SCHED_OTHER, os.sched_param(0)), setsigmask=(),
+                             setsigdef=(signal.SIGINT, signal.SIGTERM))
+    except BaseException:
+        os.close(read)
+        raise
+    finally:
+        os.close(write)
+    return pid, read
+
+
+def _read_line(fd: int, deadline: float) -> str:
+    """The first line written to `fd` before `deadline` (without its newline), or what came before EOF."""
+    got = b""
+    while b"\n" not in got:
+        ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+        chunk = os.read(fd, 256) if ready else b""
+        if not chunk:
+            break
+        got += chunk
+    return got.split(b"\n", 1)[0].decode(errors="replace").strip()
+
+
+def _stop(pid: int) -> None:
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    os.waitpid(pid, 0)
 
 
 def keep_awake(enabled: bool, cpus: tuple[int, ...]) -> KeepAwake:

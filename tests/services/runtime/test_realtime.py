@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import gc
 import os
+import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 from services.runtime.realtime import (GcPause, KeepAwake, apply, keep_awake, lock_memory, pin_cpus, sched_fifo,
                                        set_switch_interval)
@@ -73,47 +75,61 @@ def test_the_gil_switch_interval_is_set_and_can_be_put_back():
     assert sys.getswitchinterval() == previous
 
 
-def _threads() -> set[int]:
-    return {int(t) for t in os.listdir("/proc/self/task")}
-
-
 SCHED_IDLE = getattr(os, "SCHED_IDLE", 5)
 
 
-def test_keep_awake_spins_one_idle_priority_thread_per_cpu_and_stops_them():
+def _cpu_seconds(pid: int) -> float:
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _gone(pid: int) -> bool:
+    """No such process, or only its exit status left (a parent that never reaps, as PID 1 in a container)."""
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except FileNotFoundError:
+        return True
+
+
+def test_keep_awake_spins_one_idle_priority_process_per_cpu_and_stops_them():
     cpus = tuple(sorted(os.sched_getaffinity(0)))[:2]
-    before = _threads()
 
     def start_and_look():
-        sched_fifo(10)  # the creator may be a realtime thread: the spinners must not inherit that
+        sched_fifo(10)  # the creator may be a realtime thread: the spinners must not spin at that policy
         with KeepAwake(cpus) as awake:
-            spinners = _threads() - before - {threading.get_native_id()}
-            time.sleep(0.2)
-            looks = {tid: (os.sched_getscheduler(tid), os.sched_getaffinity(tid)) for tid in spinners}
-            busy = sum(_cpu_seconds(tid) for tid in spinners)
+            pids = list(awake.pids)
+            time.sleep(0.3)
+            looks = {pid: (os.sched_getscheduler(pid), os.sched_getaffinity(pid)) for pid in pids}
+            busy = sum(_cpu_seconds(pid) for pid in pids)
         return awake.warnings, looks, busy
 
     warnings, looks, busy = _in_a_thread(start_and_look)
     assert warnings == []
-    # sets do not order (neither {0} < {1} nor {1} < {0}), so sorted() of them follows the thread ids:
-    # compare the pinned CPUs as sorted tuples
+    # sets do not order (neither {0} < {1} nor {1} < {0}), so compare the pinned CPUs as sorted tuples
     assert sorted(tuple(sorted(a)) for _, a in looks.values()) == [(c,) for c in cpus]
     assert all(policy == SCHED_IDLE for policy, _ in looks.values())
-    assert busy > 0.05  # they spin
-    assert not set(looks) & _threads()  # and are gone after the block
+    assert busy > 0.01  # they spin (at idle priority, on a machine that may be busy)
+    assert all(not os.path.exists(f"/proc/{pid}") for pid in looks)  # stopped and reaped after the block
 
 
-def _cpu_seconds(tid: int) -> float:
-    fields = open(f"/proc/self/task/{tid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+def test_a_spinner_stops_when_its_service_dies_without_stopping_it():
+    code = ("import os; from services.runtime.realtime import KeepAwake; "
+            "a = KeepAwake((0,)).__enter__(); print(a.pids[0], a.warnings, flush=True); os._exit(0)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         cwd=Path(__file__).resolve().parents[3])
+    pid = int(out.stdout.split()[0])
+    deadline = time.monotonic() + 10
+    while not _gone(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _gone(pid), out.stdout
 
 
 def test_keep_awake_does_nothing_unasked_and_warns_about_what_it_cannot_do():
     with KeepAwake(()) as awake:
-        assert awake.warnings == [] and awake._handles == []
+        assert awake.warnings == [] and awake.pids == []
     with KeepAwake((100000,)) as awake:
         assert len(awake.warnings) == 1 and "CPU 100000" in awake.warnings[0]
     with keep_awake(True, ()) as awake:
         assert "needs cpu_affinity" in awake.warnings[0]
     with keep_awake(False, (0,)) as awake:
-        assert awake.warnings == [] and awake._handles == []
+        assert awake.warnings == [] and awake.pids == []
