@@ -1,7 +1,7 @@
 """curvvae_proto: the wire contract every process speaks (see proto/README.md).
 
 Key expressions (keys.py), typed and versioned msgpack messages with strict
-decoding (codec.py, messages.py), the fork/latent and fork/baseline text parsers (latent.py, baseline.py).
+decoding (codec/, messages.py), the fork/latent and fork/baseline text parsers (latent.py, baseline.py).
 Pure: this package never imports zenoh or touches the network.
 """
 

@@ -21,7 +21,6 @@ from typing import Any
 from curvvae.robot.gen3 import JointLimits
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import JointTrajectory
-from services.runtime.events import reject_reason
 
 from .interpolation import PreparedTrajectory
 from .safety import check_trajectory
@@ -70,7 +69,7 @@ class TrajectoryIntake:
         try:
             msg = JointTrajectory.decode(payload)
         except ProtoError as e:
-            reason = reject_reason(e)
+            reason = e.reason
             return Refusal("bad_trajectory", reason, f"undecodable trajectory ({len(payload)} bytes) ignored: {e}",
                            {"reason": reason, "bytes": len(payload)})
         traj = PreparedTrajectory(msg.trajectory_id, msg.q_rad, msg.time_to_goal_s)

@@ -44,7 +44,6 @@ import numpy as np
 
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import RobotEffort, RobotState
-from services.runtime.events import reject_reason
 
 from .core import FAULT, REPORTED, Controller
 from .inputs import Mailbox
@@ -159,7 +158,7 @@ class ControlLoop:
         try:
             state = RobotState.decode(payload)
         except ProtoError as e:  # garbage changes nothing: counted, reported outside the tick
-            reason = reject_reason(e)
+            reason = e.reason
             self.bad_states[reason] = self.bad_states.get(reason, 0) + 1
             self.bad_state_errors[reason] = str(e)
             return _NONE

@@ -17,7 +17,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.messages import Event
 
@@ -97,22 +96,6 @@ class EventLog:
             except Exception:  # the session may already be closed
                 pass
             self._publisher = None
-
-
-def reject_reason(error: ProtoError) -> str:
-    """'not_msgpack', 'schema_version', 'fields', 'non_finite', 'shape' or 'invalid', from the codec's message."""
-    text = str(error)
-    if "not a valid msgpack payload" in text or "expected a msgpack map" in text or "expected bytes" in text:
-        return "not_msgpack"
-    if ".schema_version:" in text:
-        return "schema_version"
-    if "unknown field" in text or "missing field" in text:
-        return "fields"
-    if "finite" in text:
-        return "non_finite"
-    if "shape" in text or "length" in text or "dimension" in text or "bytes for shape" in text:
-        return "shape"
-    return "invalid"
 
 
 class RejectLimiter:

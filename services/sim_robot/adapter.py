@@ -30,7 +30,7 @@ import zenoh
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.keys import KEYS, Keys
 from curvvae_proto.messages import FoodPlaceRequest, RobotEffort, RobotState, Snapshot, SnapshotRequest
-from services.runtime.events import RejectLimiter, reject_reason
+from services.runtime.events import RejectLimiter
 from services.runtime.session import query_payload, reply_error, undeclare_all
 
 from .arm import SimArm
@@ -95,7 +95,7 @@ class SimRobotAdapter:
         self.metrics.efforts.inc()
 
     def _refused(self, key: str, error: ProtoError, what: str) -> None:
-        reason = reject_reason(error)
+        reason = error.reason
         counter = self._bad.get((key, reason))
         if counter is None:
             counter = self._bad[key, reason] = self.metrics.bad_messages.labels(key, reason)

@@ -1,21 +1,24 @@
 """Property: decode of anything returns a valid message or raises ProtoError, nothing else.
 
-Three sources of input for every message class: arbitrary bytes, arbitrary
-msgpack-encoded structures, and real messages with one field replaced, added
-or dropped (which reach the per-field checks).  Warnings count as failures.
+Four sources of input for every message class: arbitrary bytes, arbitrary
+msgpack-encoded structures, real messages with one field replaced, added
+or dropped (which reach the per-field checks), and real messages with a typed
+array's dtype, shape or data changed.  Warnings count as failures.  A refusal
+names its message and carries one of the codec's reasons; what decodes is what
+construction builds from the same values.
 """
 
 import os
 import warnings
 
 import msgpack
-import msgspec
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from curvvae_proto import MESSAGES, Message, ProtoError, parse_latent_command
+from curvvae_proto.codec import Reason
 from curvvae_proto.examples import message_examples
 
 CLASSES = list(MESSAGES.values())
@@ -40,13 +43,23 @@ def decode_all(data: bytes) -> None:
     with warnings.catch_warnings(), np.errstate(all="raise"):
         warnings.simplefilter("error")
         for cls in CLASSES:
-            try:
-                msg = cls.decode(data)
-            except ProtoError:
-                continue
-            # anything that decodes is a valid message that survives its own round trip
-            assert isinstance(msg, Message)
-            assert type(msg).decode(msg.encode()) == msg
+            decided(cls, data)
+
+
+def decided(cls, data: bytes):
+    """decode's outcome: the message, or the refusal's text; either checked for what every outcome owes."""
+    try:
+        msg = cls.decode(data)
+    except ProtoError as e:
+        assert e.reason in Reason.ALL, e
+        assert str(e).startswith((f"{cls.__name__}.", f"{cls.__name__}:")), e
+        return f"ProtoError({e.reason}): {e}"
+    # anything that decodes is a valid message that survives its own round trip, and construction
+    # from its values (the same checks) builds the same message
+    assert isinstance(msg, Message)
+    assert type(msg).decode(msg.encode()) == msg
+    assert cls(**vars(msg)) == msg
+    return msg
 
 
 @SETTINGS
@@ -74,20 +87,6 @@ def test_decode_of_mutated_messages(name, data):
     decode_all(msgpack.packb(wire, use_bin_type=True))
 
 
-class _NoStrictSchema:
-    """Stands in for a message's strict decoder: refuses everything, so decode takes its full path."""
-
-    def decode(self, data):
-        raise msgspec.ValidationError("the strict schema is switched off")
-
-
-def _decided(cls, data: bytes):
-    try:
-        return cls.decode(data)
-    except ProtoError as e:
-        return f"ProtoError: {e}"
-
-
 def _mutated_typed_array(data, arr: dict) -> dict:
     """A message's typed array with its dtype, shape or data changed a little (or not at all)."""
     arr = dict(arr)
@@ -110,9 +109,7 @@ def _mutated_typed_array(data, arr: dict) -> dict:
 
 @SETTINGS
 @given(st.sampled_from(sorted(EXAMPLES)), st.data())
-def test_the_strict_fast_path_decides_every_payload_as_the_full_path_does(name, data):
-    # decode's fast path (the strict schema, then only what it left) is an optimisation: the same message
-    # or the same error, word for word, as the schema decoder and every kind's full check
+def test_decode_of_messages_with_changed_typed_arrays(name, data):
     cls = type(EXAMPLES[name])
     wire = msgpack.unpackb(EXAMPLES[name].encode(), raw=False)
     for _ in range(data.draw(st.integers(1, 2))):
@@ -124,14 +121,9 @@ def test_the_strict_fast_path_decides_every_payload_as_the_full_path_does(name, 
             wire[key] = _mutated_typed_array(data, wire[key])
         else:
             wire[data.draw(st.sampled_from(sorted(wire)))] = data.draw(structures)
-    payload = msgpack.packb(wire, use_bin_type=True)
-    fast = _decided(cls, payload)
-    strict, cls._STRICT_DECODER = cls._STRICT_DECODER, _NoStrictSchema()
-    try:
-        full = _decided(cls, payload)
-    finally:
-        cls._STRICT_DECODER = strict
-    assert fast == full if isinstance(fast, Message) else fast == full, (fast, full)
+    with warnings.catch_warnings(), np.errstate(all="raise"):
+        warnings.simplefilter("error")
+        decided(cls, msgpack.packb(wire, use_bin_type=True))
 
 
 @SETTINGS

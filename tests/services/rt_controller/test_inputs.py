@@ -41,7 +41,7 @@ def test_the_mailbox_keeps_only_the_latest():
     (b"", "not_msgpack"),
     (_raw_trajectory(np.full((2, 7), np.nan), [0.1, 0.2]), "non_finite"),
     (_raw_trajectory(np.zeros((2, 6)), [0.1, 0.2]), "shape"),
-    (_raw_trajectory(np.zeros((2, 7)), [0.2, 0.1]), "invalid"),  # times not increasing
+    (_raw_trajectory(np.zeros((2, 7)), [0.2, 0.1]), "value"),  # times not increasing
 ])
 def test_undecodable_trajectories_are_refused_with_a_reason_and_never_reach_the_loop(payload, reason):
     box = Mailbox()

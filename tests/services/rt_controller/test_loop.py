@@ -33,7 +33,7 @@ GARBAGE = {
     "not_msgpack": b"\xc1\xff garbage",
     "non_finite": _raw_state(q_rad=[float("nan")] + list(HOME[1:])),
     "shape": _raw_state(q_rad=list(HOME[:6])),
-    "fields": _raw_state(extra=1),
+    "unknown_field": _raw_state(extra=1),
     "schema_version": msgpack.packb({"schema_version": 99}),
     "empty": b"",
 }
@@ -54,7 +54,7 @@ def test_garbage_on_robot_state_changes_nothing_and_is_counted_by_reason():
         assert fed.step(t, payload) == quiet.step(t, None)  # bit for bit the same effort
         t, seq = t + 0.002, seq + 1
         assert fed.step(t, _state(seq, t)) == quiet.step(t, _state(seq, t))
-    assert fed.bad_states == {"not_msgpack": 4, "non_finite": 2, "shape": 2, "fields": 2, "schema_version": 2}
+    assert fed.bad_states == {"not_msgpack": 4, "non_finite": 2, "shape": 2, "unknown_field": 2, "schema_version": 2}
     assert "RobotState.q_rad" in fed.bad_state_errors["non_finite"]
     assert fed.states == quiet.states == 13 and fed.core.mode == quiet.core.mode == IDLE
 

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import logging
 
-import msgpack
 import pytest
 
 from curvvae_proto.keys import KEYS
-from curvvae_proto.codec import ProtoError
-from curvvae_proto.messages import Event, RobotState
+from curvvae_proto.messages import Event
 
-from services.runtime.events import EventLog, RejectLimiter, reject_reason
+from services.runtime.events import EventLog, RejectLimiter
 from services.runtime.session import open_session
 
 from .helpers import free_port, isolated_zenoh, wait_until
@@ -84,14 +82,3 @@ def test_reject_events_are_at_most_one_per_interval_per_code_and_carry_the_count
     assert limiter.due() == {}
     now[0] = 2.5
     assert limiter.offer("bad_robot_state", 3) == 3
-
-
-def test_reject_reasons_are_short_labels_from_the_codecs_message():
-    def reason(payload):
-        with pytest.raises(ProtoError) as e:
-            RobotState.decode(payload)
-        return reject_reason(e.value)
-    assert reason(b"\xc1") == "not_msgpack"
-    assert reason(msgpack.packb([1, 2])) == "not_msgpack"
-    assert reason(msgpack.packb({"schema_version": 2})) == "schema_version"
-    assert reason(msgpack.packb({"schema_version": 1, "nonsense": 1})) == "fields"

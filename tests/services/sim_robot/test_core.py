@@ -24,7 +24,6 @@ from services.sim_robot.inbox import EffortInbox
 from services.sim_robot.loops import FreeRunner, LockstepRunner
 from services.sim_robot.recording import Recorder, load_recording
 from services.sim_robot.snapshot import SnapshotRenderer
-from services.runtime.events import reject_reason
 from tests.services.runtime.helpers import wait_until
 
 HOME = np.array(HOME_Q_RAD)
@@ -288,14 +287,14 @@ def test_inbox_keeps_the_latest_in_free_mode_and_every_effort_in_order_in_lockst
     (b"", "not_msgpack"),
     (b"\xa5hello", "not_msgpack"),  # a msgpack string, not a map
     (RobotEffort(tau_nm=[0.0] * 7, stamp_s=0.0, seq=0).encode()[:-2], "not_msgpack"),
-    (RobotEffort(tau_nm=[0.0] * 7, stamp_s=0.0, seq=0).encode().replace(b"\xa3seq", b"\xa3sex"), "fields"),
+    (RobotEffort(tau_nm=[0.0] * 7, stamp_s=0.0, seq=0).encode().replace(b"\xa3seq", b"\xa3sex"), "unknown_field"),
     (RobotEffort(tau_nm=[0.0] * 7, stamp_s=0.0, seq=0).encode().replace(b"\xaeschema_version\x01",
                                                                          b"\xaeschema_version\x07"), "schema_version"),
 ])
 def test_refused_messages_get_a_bounded_reason(payload, reason):
     with pytest.raises(ProtoError) as e:
         RobotEffort.decode(payload)
-    assert reject_reason(e.value) == reason
+    assert e.value.reason == reason
 
 
 def test_refused_nan_effort_is_labelled_non_finite():
@@ -303,7 +302,7 @@ def test_refused_nan_effort_is_labelled_non_finite():
     payload = msgpack.packb({"schema_version": 1, "tau_nm": [float("nan")] * 7, "stamp_s": 0.0, "seq": 0})
     with pytest.raises(ProtoError) as e:
         RobotEffort.decode(payload)
-    assert reject_reason(e.value) == "non_finite"
+    assert e.value.reason == "non_finite"
 
 
 # --------------------------------------------------------------------------------------------- loops

@@ -143,14 +143,14 @@ def test_lockstep_sim_steps_once_per_effort_refuses_garbage_serves_snapshots_and
         assert listener.states[-1].seq == 100 and listener.states[-1] == state  # unchanged, same seq and stamp
         m = sim.metrics()
         key = KEYS.robot_effort
-        for reason in ("not_msgpack", "fields", "non_finite"):
+        for reason in ("not_msgpack", "unknown_field", "non_finite"):
             assert m[("curvvae_sim_robot_bad_messages_total", (("key", key), ("reason", reason)))] == 100
         assert m[("curvvae_sim_robot_efforts_received_total", ())] == 100
         assert m[("curvvae_sim_robot_steps_total", ())] == 200
         assert m[("curvvae_sim_robot_states_published_total", ())] == 101
         rejects = [e for e in listener.events if e.code == "bad_message"]
         assert 3 <= len(rejects) <= 6  # one per reason per second, not 300
-        assert {e.details["reason"] for e in rejects} == {"not_msgpack", "fields", "non_finite"}
+        assert {e.details["reason"] for e in rejects} == {"not_msgpack", "unknown_field", "non_finite"}
         assert any("RobotEffort.tau_nm: expected a finite number" in e.message for e in rejects)
 
         # the next good effort continues where it stopped
