@@ -1,7 +1,7 @@
 """The messages of the wire contract: one declaration per field (name, unit, kind, default).
 
 Each class is a frozen dataclass; constructing one validates it, ``encode()``
-writes msgpack and ``decode(bytes)`` reads and validates it (codec.py).
+writes msgpack and ``decode(bytes)`` reads and validates it (the codec package).
 Float arrays are read-only float64 ndarrays on the Python side; use
 ``dataclasses.replace`` to derive a changed message.
 
@@ -33,7 +33,8 @@ __all__ = [
     "PLATE_PRESETS", "PLATE_CUSTOM", "FoodPlaceRequest", "FoodState",
     "TRIAL_STEPS", "TRIAL_ANSWERS", "TRIAL_ANSWER_SOURCES", "TrialPrompt", "TrialAnswer",
     "MAX_LATENTS", "WAYPOINTS_RANGE", "N_WAYPOINTS", "DURATION_S_DEFAULT", "SEARCH_TILT_TOL_DEG",
-    "SEARCH_AZIMUTH_TOL_DEG", "SEARCH_LEVEL_TOL_DEG", "SEARCH_BOUND",
+    "SEARCH_AZIMUTH_TOL_DEG", "SEARCH_LEVEL_TOL_DEG", "SEARCH_BOUND", "SNAPSHOT_MIN_PX", "SNAPSHOT_DEFAULT_PX",
+    "SNAPSHOT_MAX_PX", "FOOD_JITTER_MAX_M",
 ]
 
 N_JOINTS = 7  # Kinova Gen3, 7 DoF
@@ -62,6 +63,9 @@ N_WAYPOINTS = 64  # what a trajectory request without n_waypoints gets, and the 
 DURATION_S_DEFAULT = 6.4  # the same, for the duration of a decoded motion (s)
 # a latent search's tolerances (degrees) and box |z_i| <= bound, when the request gives none
 SEARCH_TILT_TOL_DEG, SEARCH_AZIMUTH_TOL_DEG, SEARCH_LEVEL_TOL_DEG, SEARCH_BOUND = 1.0, 5.0, 2.0, 3.0
+# a snapshot's size (px): the least a request may ask for, the size it gets by default, the most (width, height)
+SNAPSHOT_MIN_PX, SNAPSHOT_DEFAULT_PX, SNAPSHOT_MAX_PX = 16, (320, 240), (1920, 1080)
+FOOD_JITTER_MAX_M = 0.05  # the farthest a place request may ask the slice to land from the mark
 
 
 @message
@@ -287,8 +291,8 @@ class SnapshotRequest(Message):
     """client -> sim robot (``robot/snapshot``): the image size wanted. A query without payload takes the
     sim's configured size."""
 
-    width_px: int = wire(Int(16, 1920), 320)
-    height_px: int = wire(Int(16, 1080), 240)
+    width_px: int = wire(Int(SNAPSHOT_MIN_PX, SNAPSHOT_MAX_PX[0]), SNAPSHOT_DEFAULT_PX[0])
+    height_px: int = wire(Int(SNAPSHOT_MIN_PX, SNAPSHOT_MAX_PX[1]), SNAPSHOT_DEFAULT_PX[1])
 
 
 @message
@@ -296,8 +300,8 @@ class Snapshot(Message):
     """sim robot -> client (``robot/snapshot``): a PNG of the scene, rendered headless."""
 
     png: bytes = wire(Bytes(SNAPSHOT_MAX_BYTES, min_len=33))  # signature + IHDR at least
-    width_px: int = wire(Int(1, 1920))
-    height_px: int = wire(Int(1, 1080))
+    width_px: int = wire(Int(1, SNAPSHOT_MAX_PX[0]))
+    height_px: int = wire(Int(1, SNAPSHOT_MAX_PX[1]))
     stamp_s: float = wire(STAMP_S)  # the sim's state clock (see RobotState from that sim)
     state_seq: int = wire(SEQ)  # seq of the last RobotState published before the image was taken
 
@@ -472,7 +476,7 @@ class FoodPlaceRequest(Message):
 
     plate: str = wire(Str(choices=("",) + PLATE_PRESETS), "")  # "" = the sim's configured preset
     friction: float | None = wire(Float(0.0, 2.0, lo_open=True, optional=True), None)  # slice on plate
-    jitter_m: float | None = wire(Float(0.0, 0.05, optional=True), None)  # None = the sim's default radius
+    jitter_m: float | None = wire(Float(0.0, FOOD_JITTER_MAX_M, optional=True), None)  # None: the sim's default
     seed: int = wire(Int(0, 2**32 - 1), 0)  # the same seed, the same offset
     request_id: str = wire(ID, "")
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Literal
 
 from curvvae.robot.gen3 import GEN3_LIMITS, HOME_Q_RAD, JOINT_NAMES
+from curvvae_proto.messages import FOOD_JITTER_MAX_M, SNAPSHOT_DEFAULT_PX, SNAPSHOT_MAX_PX, SNAPSHOT_MIN_PX
 from services.runtime.config import RT_PRIORITY_MAX, ServiceSettings, setting
 from services.runtime.robot import RobotSettings
 
@@ -99,7 +100,7 @@ class FoodSettings:
                                  "tine at which they cut through the flesh sideways (N/m)", min=0.0, max=100000.0)
     jitter_m: float = setting(0.005, help="a place request without jitter_m puts the slice this far from the "
                               "marked location at most (uniform over the disc, m); the slice placed at start-up "
-                              "sits on the mark", min=0.0, max=0.05)
+                              "sits on the mark", min=0.0, max=FOOD_JITTER_MAX_M)
     push_report_m: float = setting(0.002, help="a push that moves the slice farther than this across the plate "
                                    "without puncturing it is reported (event food_pushed)", min=0.0, max=1.0)
 
@@ -112,8 +113,11 @@ class FoodSettings:
 class CameraSettings:
     """The snapshot camera: an orbit around a target point, rendered headless (pybullet's tiny renderer)."""
 
-    width_px: int = setting(320, help="snapshot width when a query asks for no size", min=16, max=1920)
-    height_px: int = setting(240, help="snapshot height when a query asks for no size", min=16, max=1080)
+    # the wire's default size and bounds: a query without payload and one with an empty one get the same image
+    width_px: int = setting(SNAPSHOT_DEFAULT_PX[0], help="snapshot width when a query asks for no size",
+                            min=SNAPSHOT_MIN_PX, max=SNAPSHOT_MAX_PX[0])
+    height_px: int = setting(SNAPSHOT_DEFAULT_PX[1], help="snapshot height when a query asks for no size",
+                             min=SNAPSHOT_MIN_PX, max=SNAPSHOT_MAX_PX[1])
     target_m: tuple[float, ...] = setting((0.3, 0.0, 0.2), help="point the camera looks at (m)", check=_n(3))
     distance_m: float = setting(1.5, help="camera distance from the target (m)", min=0.1, max=20.0)
     yaw_deg: float = setting(50.0, help="camera yaw about the vertical (deg)", min=-360.0, max=360.0)

@@ -28,7 +28,8 @@ from curvvae.cli import add_library_commands
 from services.planner.config import PlannerSettings
 from services.recorder.cli import add_recordings_commands
 from services.runtime.client import PORT_OFFSET, add_client_arguments, client_settings, describe, unanswered
-from services.runtime.config import ConfigError
+from services.runtime.config import ConfigError, ServiceSettings
+from services.sim_robot.config import SimRobotSettings
 from services.trials.cli import add_trials_command
 
 EXIT_USAGE = 2
@@ -42,8 +43,8 @@ def add_system_commands(sub) -> None:
                     help="metrics on base+1..base+5 (model server, sim, controller, planner, console); 0 = any free "
                          "port")
     up.add_argument("--log-dir", type=Path, default=Path("runs/up"), help="one log file per service")
-    up.add_argument("--sim-mode", choices=("free", "lockstep"), default="free")
-    up.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    up.add_argument("--sim-mode", choices=("free", "lockstep"), default=SimRobotSettings.mode)  # the services' own
+    up.add_argument("--log-level", default=ServiceSettings.log_level, choices=("debug", "info", "warning", "error"))
     up.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for every service")
     up.add_argument("--no-console", dest="console", action="store_false",
                     help="without the latent console (the web page on 127.0.0.1:8470 + the port offset)")
@@ -71,7 +72,8 @@ def add_system_commands(sub) -> None:
     demo = sub.add_parser("demo", help="start the system, execute a model's stored tilt latents (the CurvVAE's: "
                                        "30/45/60 degrees), measure, plot, stop")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="table, plots, snapshots and logs")
-    demo.add_argument("--model", default="curvvae", help="served model whose stored tilt latents to execute")
+    demo.add_argument("--model", default=PlannerSettings.model,
+                      help="served model whose stored tilt latents to execute")
     demo.add_argument("--models-dir", type=Path, default=None, help="artifact folder (default: the shipped models)")
     demo.add_argument("--tilts", type=float, nargs="+", default=None,
                       help="start tilts (deg) among the model's stored ones (default: all of them)")
