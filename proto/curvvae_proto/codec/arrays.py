@@ -184,6 +184,27 @@ class Floats(Kind):
         raise _Invalid(Reason.MISSING_FIELD, f"missing field(s) {', '.join(map(repr, missing))}")
 
     def _bind_shape(self, shape: tuple[int, ...], dims: _Dims) -> None:
+        # the common case inline (each symbol bound already to this size, or bindable): no calls
+        bound, limits = dims.bound, dims.limits
+        if len(shape) == self._ndim:
+            for symbol, n in zip(self.shape, shape):
+                if type(symbol) is str:
+                    have = bound.get(symbol)
+                    if have == n:
+                        continue
+                    if have is None:
+                        lo, hi = limits[symbol]
+                        if lo <= n <= hi:
+                            bound[symbol] = n
+                            continue
+                elif symbol == n:
+                    continue
+                break
+            else:
+                return
+        self._explain_shape_binding(shape, dims)
+
+    def _explain_shape_binding(self, shape: tuple[int, ...], dims: _Dims) -> None:
         if len(shape) != self._ndim:
             raise _Invalid(Reason.SHAPE, f"expected shape ({', '.join(map(str, self.shape))}), got {shape}")
         what = "length" if self._ndim == 1 else "dimension"
