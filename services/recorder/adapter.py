@@ -40,6 +40,7 @@ class RecorderAdapter:
         self._stop = threading.Event()
         self.recorder: Recorder = recorder_factory(self._event, self._hold_ended)
         self._counted = dict(self.recorder.stats)
+        self._behind_logged = 0.0
         keys_to = [k for k in self._keys()]
         self._subs = [session.declare_subscriber(k, self._on_sample) for k in keys_to]
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
@@ -116,7 +117,12 @@ class RecorderAdapter:
             if s[name] > c[name]:
                 metric.inc(s[name] - c[name])
         self._counted = dict(s)
-        self.metrics.backlog.set(self._q.qsize())
+        backlog = self._q.qsize()
+        self.metrics.backlog.set(backlog)
+        now = time.monotonic()
+        if backlog > 2000 and now - self._behind_logged > 10.0:  # the CPU it needs goes elsewhere
+            self._behind_logged = now
+            log.warning("writer behind by %d samples (%.1f s of the streams)", backlog, backlog / 1050)
 
     # --- the end of a hold: what only a query can tell ------------------------------------------------
 

@@ -532,7 +532,11 @@ class Recorder:
             ex.file.write(DERIVED_CHANNELS["scene"], self.scene.path("executed_tip_path", ex.tip_path, now,
                                                                       (1.0, 0.4, 0.1, 1.0)), now, now)
         self._close_file(ex.file, {EXECUTION_METADATA: ex.summary()})
-        log.info("recorded %s: %s (%s)", ex.file.path.name, ex.outcome or "unfinished", ex.reason)
+        # who ran the command (the trials runner, the demo) learns which file holds it, on any host
+        self._event("info", "recording_written", f"recorded {ex.command_id or ex.trajectory_id or 'a command'} "
+                    f"({ex.outcome or 'unfinished'}) in {ex.file.path}",
+                    {"file": str(ex.file.path), "command_id": ex.command_id, "trajectory_id": ex.trajectory_id,
+                     "outcome": ex.outcome or "unfinished"})
 
     # --- time --------------------------------------------------------------------------------------------
 

@@ -48,6 +48,8 @@ def test_one_execution_one_file_with_the_hold_and_the_rest_rolling(tmp_path):
     rec.add_queried(ex, "model/info", info.encode())
     rec.finish(ex)
     assert rec.execution is None
+    written = [e for e in events if e[1] == "recording_written"]
+    assert len(written) == 1 and written[0][3]["command_id"] == "c1" and written[0][3]["outcome"] == "done"
     rec.close()
     files = sorted(tmp_path.glob("*.mcap"))
     assert [("rolling" in p.name) for p in files].count(False) == 1

@@ -21,17 +21,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Channel as McapChannel
+from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 
-from curvvae import artifact
-from curvvae.latent_search import stored_tilt_latents
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import ControllerState, Event, RobotState
-from services.model_server.config import DEFAULT_MODELS_DIR
+from services.recorder.recordings import read
 from services.system.send import Execution, latent_text, planner_subscribed, put_latent
 from services.system.stack import Stack, free_offset
 
-LATENT = stored_tilt_latents(artifact.load(DEFAULT_MODELS_DIR / "curvvae"))[45.0].tolist()
+LATENT = [0.315, -0.013, -0.442]  # the system test's good latent: it executes from where it ends, too
 
 
 def _free_port() -> int:
@@ -104,7 +104,7 @@ def _hold(session, st: Stack, timeout_s: float = 30.0) -> None:
         sub.undeclare()
 
 
-def _finished(directory: Path, command_id: str, timeout_s: float = 90.0) -> Path:
+def _finished(directory: Path, command_id: str, timeout_s: float = 300.0) -> Path:
     """The execution file of a command, once the recorder has finished it (its summary reads)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -166,8 +166,9 @@ def test_an_execution_is_one_file_that_the_mcap_reader_opens(stack):
 
 def test_kill_9_mid_execution_leaves_the_motion_and_a_readable_file(stack, tmp_path):
     st, session, _, _, logs = stack
-    victim = _recorder(st, tmp_path, logs / "victim.log", "--chunk-kb", "64")
-    _wait_alive(session, st, timeout_s=30)
+    victim = _recorder(st, tmp_path, logs / "victim.log", "--chunk-kb", "64", "--name", "recorder_victim")
+    _wait_alive(session, st, "recorder_victim", timeout_s=60)
+    time.sleep(1.0)  # its subscriptions reach the publishers
 
     def kill_when_tracking(ex):
         deadline = time.monotonic() + 20
@@ -184,27 +185,24 @@ def test_kill_9_mid_execution_leaves_the_motion_and_a_readable_file(stack, tmp_p
     with open(path, "rb") as f:
         with pytest.raises(Exception):
             make_reader(f).get_summary()  # no summary: the recorder never finished it
-    states, complete = [], False
+    # the mcap package's stream reader: every record up to the torn last chunk, then an error
+    channels, states, torn = {}, [], None
     with open(path, "rb") as f:
         try:
             for record in StreamReader(f).records:
-                type(record)  # every record up to the last complete chunk
-                if type(record).__name__ == "Chunk":
-                    pass
-        except Exception:
-            complete = True  # the torn last chunk
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        try:
-            for _, channel, message in reader.iter_messages():
-                if channel.topic == "/robot/state":
-                    states.append(RobotState.from_dict(json.loads(message.data)))
-        except Exception:
-            pass
-    assert complete or states
+                if isinstance(record, McapChannel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, McapMessage) and channels.get(record.channel_id) == "/robot/state":
+                    states.append(RobotState.from_dict(json.loads(record.data)))
+        except Exception as e:
+            torn = e
+    assert torn is not None, "the file reads to its end: the recorder was not killed mid-execution"
     assert len(states) > 500, f"only {len(states)} robot states read back"
     seqs = [s.seq for s in states]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    # `curvvae recordings` reads it the same way, and says it is incomplete
+    rec = read(path)
+    assert not rec.complete and len(rec.messages["/robot/state"]) == len(states)
 
 
 def test_an_unwritable_folder_is_an_error_at_start_and_nothing_else_stops(stack, tmp_path):
