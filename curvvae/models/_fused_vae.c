@@ -986,6 +986,24 @@ static int get_view(PyObject *obj, Py_buffer *v, char kind, Py_ssize_t count, in
     return 0;
 }
 
+/* an int argument (curvvae/native.h's native_long, within int's range) */
+static int int_arg(const native_signature *sig, const char *name, PyObject *o, int *out)
+{
+    long long v;
+    if (!native_long(sig, name, o, INT32_MIN, INT32_MAX, &v)) return 0;
+    *out = (int)v;
+    return 1;
+}
+
+/* a float argument rounded to float32, as the kernels take it */
+static int float_arg(const native_signature *sig, const char *name, PyObject *o, float *out)
+{
+    double v;
+    if (!native_double(sig, name, o, &v)) return 0;
+    *out = (float)v;
+    return 1;
+}
+
 static void release_views(Py_buffer *views, int n)
 {
     for (int i = 0; i < n; ++i) PyBuffer_Release(&views[i]);
@@ -1019,17 +1037,29 @@ static Sampler *get_sampler(PyObject *cap)
     return box->s;
 }
 
-/* sampler_new(table, times, T, dim, n_t, batch, latent_dim, curv_samples, xin, xb, tb, eps, points, steps, seed,
- *             deterministic=False): deterministic mode for the sampler and any trainer that draws through it */
-static PyObject *py_sampler_new(PyObject *self, PyObject *args)
+/* sampler_new(*, table, times, T, dim, n_t, batch, latent_dim, curv_samples, xin, xb, tb, eps, points, steps, seed,
+ *             deterministic): deterministic mode for the sampler and any trainer that draws through it */
+NATIVE_SIGNATURE(sampler_new_sig, "sampler_new", "table", "times", "T", "dim", "n_t", "batch", "latent_dim",
+                 "curv_samples", "xin", "xb", "tb", "eps", "points", "steps", "seed", "deterministic");
+
+static PyObject *py_sampler_new(PyObject *self, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    PyObject *obj[SV_N];
-    int T, dim, n_t, batch, n_lat, m, exact = 0;
+    const native_signature *sig = &sampler_new_sig;
+    PyObject *a[16], *obj[SV_N];
+    int T, dim, n_t, batch, n_lat, m, exact;
     unsigned long long seed;
-    if (!PyArg_ParseTuple(args, "OOiiiiiiOOOOOOK|p:sampler_new", &obj[SV_TABLE], &obj[SV_TIMES], &T, &dim, &n_t,
-                          &batch, &n_lat, &m, &obj[SV_XIN], &obj[SV_XB], &obj[SV_TB], &obj[SV_EPS],
-                          &obj[SV_POINTS], &obj[SV_STEPS], &seed, &exact))
+    if (!native_keywords(&sampler_new_sig, args, nargs, kwnames, a) || !int_arg(sig, "T", a[2], &T)
+        || !int_arg(sig, "dim", a[3], &dim) || !int_arg(sig, "n_t", a[4], &n_t) || !int_arg(sig, "batch", a[5], &batch)
+        || !int_arg(sig, "latent_dim", a[6], &n_lat) || !int_arg(sig, "curv_samples", a[7], &m))
         return NULL;
+    if (!PyLong_Check(a[14])) {
+        PyErr_Format(PyExc_TypeError, "sampler_new: seed must be an int, got %s", Py_TYPE(a[14])->tp_name);
+        return NULL;
+    }
+    seed = PyLong_AsUnsignedLongLongMask(a[14]); /* its low 64 bits */
+    if ((exact = PyObject_IsTrue(a[15])) < 0) return NULL;
+    obj[SV_TABLE] = a[0]; obj[SV_TIMES] = a[1];
+    for (int i = SV_XIN; i < SV_N; ++i) obj[i] = a[8 + i - SV_XIN];
     if (exact && !DETERMINISTIC_BUILD) {
         PyErr_SetString(PyExc_ValueError, "sampler: deterministic mode needs the kernels built by GCC (this build "
                         "cannot turn off multiply-add contraction per function)");
@@ -1082,12 +1112,20 @@ static PyObject *degenerate(void)
     return NULL;
 }
 
-/* sampler_curvature(sampler, z (batch, latent) float32, step, jitter_lo, jitter_hi, cov_jitter) */
-static PyObject *py_sampler_curvature(PyObject *self, PyObject *args)
+/* sampler_curvature(*, sampler, z_noisy (batch, latent) float32, step, jitter_lo, jitter_hi, cov_jitter) */
+NATIVE_SIGNATURE(sampler_curvature_sig, "sampler_curvature", "sampler", "z_noisy", "step", "jitter_lo", "jitter_hi",
+                 "cov_jitter");
+
+static PyObject *py_sampler_curvature(PyObject *self, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    PyObject *cap, *zobj;
+    const native_signature *sig = &sampler_curvature_sig;
+    PyObject *a[6];
+    if (!native_keywords(&sampler_curvature_sig, args, nargs, kwnames, a)) return NULL;
+    PyObject *cap = a[0], *zobj = a[1];
     double step, lo, hi, cov_jitter;
-    if (!PyArg_ParseTuple(args, "OOdddd:sampler_curvature", &cap, &zobj, &step, &lo, &hi, &cov_jitter)) return NULL;
+    if (!native_double(sig, "step", a[2], &step) || !native_double(sig, "jitter_lo", a[3], &lo)
+        || !native_double(sig, "jitter_hi", a[4], &hi) || !native_double(sig, "cov_jitter", a[5], &cov_jitter))
+        return NULL;
     Sampler *s = get_sampler(cap);
     if (!s) return NULL;
     Py_buffer z;
@@ -1139,19 +1177,27 @@ static Trainer *get_trainer(PyObject *cap)
     return box->tr;
 }
 
-/* trainer_new(sampler, (n_ein, n_lat, n_t, hidden, out_dim, threads),
- *             (beta, gamma, div_eps, lr, adam_b1, adam_b2, adam_eps), w, m1, m2, acc, scratch, z)
+/* trainer_new(*, sampler, inputs, latent_dim, time_dim, hidden, outputs, threads, beta, gamma, div_eps, lr, adam_b1,
+ *             adam_b2, adam_eps, weights, m1, m2, accumulators, scratch, z)
  * w, m1, m2: (n_params,); acc: (threads, n_params), in deterministic mode (the sampler's) (DETERMINISTIC_PARTS,
  * n_params); scratch: (threads, 4, hidden); z: (batch, latent). */
-static PyObject *py_trainer_new(PyObject *self, PyObject *args)
+NATIVE_SIGNATURE(trainer_new_sig, "trainer_new", "sampler", "inputs", "latent_dim", "time_dim", "hidden", "outputs",
+                 "threads", "beta", "gamma", "div_eps", "lr", "adam_b1", "adam_b2", "adam_eps", "weights", "m1", "m2",
+                 "accumulators", "scratch", "z");
+
+static PyObject *py_trainer_new(PyObject *self, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    PyObject *scap, *obj[TV_N];
+    const native_signature *sig = &trainer_new_sig;
+    PyObject *a[20], *scap, *obj[TV_N];
     int dims[6];
     float hyper[7];
-    if (!PyArg_ParseTuple(args, "O(iiiiii)(fffffff)OOOOOO:trainer_new", &scap, &dims[0], &dims[1], &dims[2], &dims[3],
-                          &dims[4], &dims[5], &hyper[0], &hyper[1], &hyper[2], &hyper[3], &hyper[4], &hyper[5],
-                          &hyper[6], &obj[TV_W], &obj[TV_M1], &obj[TV_M2], &obj[TV_ACC], &obj[TV_SCRATCH], &obj[TV_Z]))
-        return NULL;
+    if (!native_keywords(&trainer_new_sig, args, nargs, kwnames, a)) return NULL;
+    scap = a[0];
+    for (int i = 0; i < 6; ++i)
+        if (!int_arg(sig, sig->names[1 + i], a[1 + i], &dims[i])) return NULL;
+    for (int i = 0; i < 7; ++i)
+        if (!float_arg(sig, sig->names[7 + i], a[7 + i], &hyper[i])) return NULL;
+    for (int i = 0; i < TV_N; ++i) obj[i] = a[14 + i];
     Sampler *s = get_sampler(scap);
     if (!s) return NULL;
     const int n_ein = dims[0], n_lat = dims[1], n_t = dims[2], hidden = dims[3], out_dim = dims[4], threads = dims[5];
@@ -1168,7 +1214,7 @@ static PyObject *py_trainer_new(PyObject *self, PyObject *args)
     const Py_ssize_t parts = s->exact ? DET_PARTS : threads;
     const Py_ssize_t counts[TV_N] = {n_params, n_params, n_params, parts * n_params, threads * 4L * hidden,
                                      (Py_ssize_t)s->batch * n_lat};
-    static const char *names[TV_N] = {"weights", "adam m1", "adam m2", "accumulators", "scratch", "z"};
+    static const char *names[TV_N] = {"weights", "m1", "m2", "accumulators", "scratch", "z"};
     TrainerBox *box = PyMem_Calloc(1, sizeof *box);
     if (!box) return PyErr_NoMemory();
     int got = 0;
@@ -1197,11 +1243,14 @@ static double *get_out(PyObject *obj, Py_buffer *v, Py_ssize_t n)
     return get_view(obj, v, 'd', n, 1, "out") < 0 ? NULL : v->buf;
 }
 
-/* trainer_recon(trainer, out (2,) float64): the current batch's mean squared error and mean KL */
-static PyObject *py_trainer_recon(PyObject *self, PyObject *args)
+/* trainer_recon(*, trainer, out (2,) float64): the current batch's mean squared error and mean KL */
+NATIVE_SIGNATURE(trainer_recon_sig, "trainer_recon", "trainer", "out");
+
+static PyObject *py_trainer_recon(PyObject *self, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    PyObject *cap, *oobj;
-    if (!PyArg_ParseTuple(args, "OO:trainer_recon", &cap, &oobj)) return NULL;
+    PyObject *a[2];
+    if (!native_keywords(&trainer_recon_sig, args, nargs, kwnames, a)) return NULL;
+    PyObject *cap = a[0], *oobj = a[1];
     Trainer *tr = get_trainer(cap);
     Py_buffer o;
     double *out = tr ? get_out(oobj, &o, 2) : NULL;
@@ -1217,11 +1266,14 @@ static PyObject *py_trainer_curvature(PyObject *self, PyObject *cap)
     return tr ? PyFloat_FromDouble(trainer_curvature(tr)) : NULL;
 }
 
-/* trainer_gradients(trainer, out (n_params,) float32): the accumulated gradients, which are reset */
-static PyObject *py_trainer_gradients(PyObject *self, PyObject *args)
+/* trainer_gradients(*, trainer, out (n_params,) float32): the accumulated gradients, which are reset */
+NATIVE_SIGNATURE(trainer_gradients_sig, "trainer_gradients", "trainer", "out");
+
+static PyObject *py_trainer_gradients(PyObject *self, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    PyObject *cap, *oobj;
-    if (!PyArg_ParseTuple(args, "OO:trainer_gradients", &cap, &oobj)) return NULL;
+    PyObject *a[2];
+    if (!native_keywords(&trainer_gradients_sig, args, nargs, kwnames, a)) return NULL;
+    PyObject *cap = a[0], *oobj = a[1];
     Trainer *tr = get_trainer(cap);
     if (!tr) return NULL;
     Py_buffer o;
@@ -1231,11 +1283,14 @@ static PyObject *py_trainer_gradients(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
-/* trainer_step(trainer, curv_sampling (4,) float64: step, jitter lo, hi, cov_jitter; out (3,) float64) */
-static PyObject *py_trainer_step(PyObject *self, PyObject *args)
+/* trainer_step(*, trainer, curv_sampling (4,) float64: step, jitter lo, hi, cov_jitter; out (3,) float64) */
+NATIVE_SIGNATURE(trainer_step_sig, "trainer_step", "trainer", "curv_sampling", "out");
+
+static PyObject *py_trainer_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    PyObject *cap, *cobj, *oobj;
-    if (!PyArg_ParseTuple(args, "OOO:trainer_step", &cap, &cobj, &oobj)) return NULL;
+    PyObject *a[3];
+    if (!native_keywords(&trainer_step_sig, args, nargs, kwnames, a)) return NULL;
+    PyObject *cap = a[0], *cobj = a[1], *oobj = a[2];
     Trainer *tr = get_trainer(cap);
     if (!tr) return NULL;
     Py_buffer c, o;
@@ -1267,13 +1322,18 @@ static void decoder_capsule_destructor(PyObject *cap)
     if (box) { release_views(box->views, DV_N); PyMem_Free(box->scratch); PyMem_Free(box); }
 }
 
-/* decoder_new(latent_dim, hidden, out_dim, wz_t (L, H), wt (H,), b1 (H,), w2 (D, H), b2 (D,)) */
-static PyObject *py_decoder_new(PyObject *self, PyObject *args)
+/* decoder_new(*, latent_dim, hidden, out_dim, wz_t (L, H), wt (H,), b1 (H,), w2 (D, H), b2 (D,)) */
+NATIVE_SIGNATURE(decoder_new_sig, "decoder_new", "latent_dim", "hidden", "out_dim", "wz_t", "wt", "b1", "w2", "b2");
+
+static PyObject *py_decoder_new(PyObject *self, PyObject *const *args, Py_ssize_t nargs, PyObject *kwnames)
 {
+    const native_signature *sig = &decoder_new_sig;
     int L, H, D;
-    PyObject *obj[DV_N];
-    if (!PyArg_ParseTuple(args, "iiiOOOOO:decoder_new", &L, &H, &D, &obj[0], &obj[1], &obj[2], &obj[3], &obj[4]))
+    PyObject *a[8], *obj[DV_N];
+    if (!native_keywords(&decoder_new_sig, args, nargs, kwnames, a) || !int_arg(sig, "latent_dim", a[0], &L)
+        || !int_arg(sig, "hidden", a[1], &H) || !int_arg(sig, "out_dim", a[2], &D))
         return NULL;
+    for (int i = 0; i < DV_N; ++i) obj[i] = a[3 + i];
     if (L < 1 || H < VW || H % VW || D < 1 || D > MAX_D) {
         PyErr_Format(PyExc_ValueError, "decoder: latent %d, hidden %d, outputs %d: the hidden width must be a "
                      "positive multiple of %d and the outputs at most %d", L, H, D, VW, MAX_D);
@@ -1294,15 +1354,15 @@ static PyObject *py_decoder_new(PyObject *self, PyObject *args)
     return cap;
 }
 
-/* decode(decoder, z (K, L) float64, t (n,) float32, out (K, n, D) float64, metric (2 D + 5) float64 | None)
+/* decode(*, decoder, z (K, L) float64, t (n,) float32, out (K, n, D) float64, metric (2 D + 5) float64 | None)
  *   -> True when every number written to out is finite (False: the weights or latents made a NaN or inf).
  * The latents are rounded to float32 as they are read, as the kernels compute. */
-static PyObject *py_decode(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+NATIVE_SIGNATURE(decode_sig, "decode", "decoder", "z", "t", "out", "metric");
+
+static PyObject *py_decode(PyObject *self, PyObject *const *kw_args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    if (nargs != 5) {
-        PyErr_Format(PyExc_TypeError, "decode takes 5 arguments (%zd given)", nargs);
-        return NULL;
-    }
+    PyObject *args[5]; /* in the signature's order */
+    if (!native_keywords(&decode_sig, kw_args, nargs, kwnames, args)) return NULL;
     DecoderBox *box = PyCapsule_GetPointer(args[0], DECODER_CAPSULE);
     if (!box) return NULL;
     const int L = box->n_lat, D = box->out_dim;
@@ -1341,15 +1401,15 @@ static PyObject *py_decode(PyObject *self, PyObject *const *args, Py_ssize_t nar
     return PyBool_FromLong(!bad);
 }
 
-/* to_metric(x, metric): undo the normalisation of every pose of x in place (to_metric_row on each row of
+/* to_metric(*, x, metric): undo the normalisation of every pose of x in place (to_metric_row on each row of
  * D numbers: float64, C-contiguous, writable; metric as GridDecoder.metric_params packs it, 2 D + 5 numbers).
  * The one de-normalisation of the project: LatentModel.to_metric and the decoder's own pass both run it. */
-static PyObject *py_to_metric(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+NATIVE_SIGNATURE(to_metric_sig, "to_metric", "x", "metric");
+
+static PyObject *py_to_metric(PyObject *self, PyObject *const *kw_args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    if (nargs != 2) {
-        PyErr_Format(PyExc_TypeError, "to_metric takes 2 arguments (%zd given)", nargs);
-        return NULL;
-    }
+    PyObject *args[2]; /* in the signature's order */
+    if (!native_keywords(&to_metric_sig, kw_args, nargs, kwnames, args)) return NULL;
     Py_buffer x, m;
     if (get_view(args[1], &m, 'd', -1, 0, "metric") < 0) return NULL;
     const Py_ssize_t nm = m.len / 8;
@@ -1381,20 +1441,21 @@ static PyObject *py_to_metric(PyObject *self, PyObject *const *args, Py_ssize_t 
 
 /* ---- where latents lie: the model server's out-of-distribution screen --------------------------- */
 
-/* screen(z (K, L) float64, stats (L + L L + 2 L) float64: mean, precision (row-major), min, max; limit;
+/* screen(*, z (K, L) float64, stats (L + L L + 2 L) float64: mean, precision (row-major), min, max; limit;
  *        dist (K) float64 out, flags (K) uint8 out) -> the number of latents with a flag.
  *   dist[k]  = sqrt(max(d' P d, 0)), d = z[k] - mean: the Mahalanobis distance
  *   flags[k] = SCREEN_FAR (dist > limit) | SCREEN_OUTSIDE (some z[k, l] < min[l] or > max[l]) */
 enum { SCREEN_FAR = 1, SCREEN_OUTSIDE = 2 };
 
-static PyObject *py_screen(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+NATIVE_SIGNATURE(screen_sig, "screen", "z", "stats", "limit", "dist", "flags");
+
+static PyObject *py_screen(PyObject *self, PyObject *const *kw_args, Py_ssize_t nargs, PyObject *kwnames)
 {
-    if (nargs != 5) {
-        PyErr_Format(PyExc_TypeError, "screen takes 5 arguments (%zd given)", nargs);
+    PyObject *args[5]; /* in the signature's order */
+    double limit;
+    if (!native_keywords(&screen_sig, kw_args, nargs, kwnames, args)
+        || !native_double(&screen_sig, "limit", args[2], &limit))
         return NULL;
-    }
-    const double limit = PyFloat_AsDouble(args[2]);
-    if (limit == -1.0 && PyErr_Occurred()) return NULL;
     Py_buffer st, z, dist, flags;
     if (get_view(args[1], &st, 'd', -1, 0, "stats") < 0) return NULL;
     const Py_ssize_t ns = st.len / 8;
@@ -1468,21 +1529,21 @@ static PyObject *py_cpu_runs(PyObject *self, PyObject *arg)
 }
 
 static PyMethodDef methods[] = {
-    {"sampler_new", py_sampler_new, METH_VARARGS, "A seeded batch sampler writing into the given float32 arrays."},
+    {"sampler_new", (PyCFunction)(void (*)(void))py_sampler_new, METH_FASTCALL | METH_KEYWORDS, "A seeded batch sampler writing into the given float32 arrays."},
     {"sampler_batch", py_sampler_batch, METH_O, "Draw a batch of pairs and the reparameterisation noise."},
-    {"sampler_curvature", py_sampler_curvature, METH_VARARGS, "Draw the curvature points and steps."},
+    {"sampler_curvature", (PyCFunction)(void (*)(void))py_sampler_curvature, METH_FASTCALL | METH_KEYWORDS, "Draw the curvature points and steps."},
     {"sampler_close", py_sampler_close, METH_O, "Free the sampler now."},
-    {"trainer_new", py_trainer_new, METH_VARARGS, "A fused trainer over the given weights, Adam state and sampler."},
+    {"trainer_new", (PyCFunction)(void (*)(void))py_trainer_new, METH_FASTCALL | METH_KEYWORDS, "A fused trainer over the given weights, Adam state and sampler."},
     {"trainer_threads", py_trainer_threads, METH_O, "Threads the trainer runs on."},
-    {"trainer_recon", py_trainer_recon, METH_VARARGS, "Reconstruction and KL terms of the current batch."},
+    {"trainer_recon", (PyCFunction)(void (*)(void))py_trainer_recon, METH_FASTCALL | METH_KEYWORDS, "Reconstruction and KL terms of the current batch."},
     {"trainer_curvature", py_trainer_curvature, METH_O, "gamma * curvature at the current points."},
-    {"trainer_gradients", py_trainer_gradients, METH_VARARGS, "The accumulated gradients (reset)."},
-    {"trainer_step", py_trainer_step, METH_VARARGS, "One whole training step."},
+    {"trainer_gradients", (PyCFunction)(void (*)(void))py_trainer_gradients, METH_FASTCALL | METH_KEYWORDS, "The accumulated gradients (reset)."},
+    {"trainer_step", (PyCFunction)(void (*)(void))py_trainer_step, METH_FASTCALL | METH_KEYWORDS, "One whole training step."},
     {"trainer_close", py_trainer_close, METH_O, "Stop the trainer's threads and free it now."},
-    {"decoder_new", py_decoder_new, METH_VARARGS, "A trajectory decoder over the given weights."},
-    {"decode", (PyCFunction)(void (*)(void))py_decode, METH_FASTCALL, "Every latent at every time."},
-    {"to_metric", (PyCFunction)(void (*)(void))py_to_metric, METH_FASTCALL, "Undo the normalisation of poses, in place."},
-    {"screen", (PyCFunction)(void (*)(void))py_screen, METH_FASTCALL, "Mahalanobis distances and range flags of latents."},
+    {"decoder_new", (PyCFunction)(void (*)(void))py_decoder_new, METH_FASTCALL | METH_KEYWORDS, "A trajectory decoder over the given weights."},
+    {"decode", (PyCFunction)(void (*)(void))py_decode, METH_FASTCALL | METH_KEYWORDS, "Every latent at every time."},
+    {"to_metric", (PyCFunction)(void (*)(void))py_to_metric, METH_FASTCALL | METH_KEYWORDS, "Undo the normalisation of poses, in place."},
+    {"screen", (PyCFunction)(void (*)(void))py_screen, METH_FASTCALL | METH_KEYWORDS, "Mahalanobis distances and range flags of latents."},
     {"cpu_runs", py_cpu_runs, METH_O, "Whether this CPU runs code built for an x86-64 level."},
     {NULL, NULL, 0, NULL},
 };

@@ -102,8 +102,9 @@ class CSampler(SampleBuffers):
         self.deterministic = bool(deterministic)
         super().__init__(data, times, batch, latent_dim, curv_samples)
         self.handle = self.lib.sampler_new(
-            self.table, self.times, self.T, self.dim, self.n_t, batch, latent_dim, curv_samples, self.xin,
-            self.xb, self.tb, self.eps, self.points, self.steps, seed & (2**64 - 1), self.deterministic)
+            table=self.table, times=self.times, T=self.T, dim=self.dim, n_t=self.n_t, batch=batch,
+            latent_dim=latent_dim, curv_samples=curv_samples, xin=self.xin, xb=self.xb, tb=self.tb, eps=self.eps,
+            points=self.points, steps=self.steps, seed=seed & (2**64 - 1), deterministic=self.deterministic)
 
     def sample_batch(self) -> None:
         self.lib.sampler_batch(self.handle)
@@ -112,7 +113,8 @@ class CSampler(SampleBuffers):
                          cov_jitter: float) -> None:
         """FloatingPointError when the embeddings' fitted covariance is not positive definite."""
         z = np.ascontiguousarray(z_noisy, dtype=np.float32)
-        self.lib.sampler_curvature(self.handle, z, step, jitter[0], jitter[1], cov_jitter)
+        self.lib.sampler_curvature(sampler=self.handle, z_noisy=z, step=step, jitter_lo=jitter[0], jitter_hi=jitter[1],
+                                   cov_jitter=cov_jitter)
 
     def close(self) -> None:
         """Free the generator's state now (otherwise when the sampler is garbage-collected)."""
@@ -162,7 +164,8 @@ class GridDecoder:
         self._b2 = np.ascontiguousarray(last.bias.detach().numpy(), dtype=np.float32)
         self._dims = (L, c.hidden[0], c.data_dim)
         self._weights = (self._wz_t, self._wt, self._b1, self._w2, self._b2)
-        self._handle = self._lib.decoder_new(*self._dims, *self._weights)
+        self._handle = self._lib.decoder_new(latent_dim=L, hidden=c.hidden[0], out_dim=c.data_dim, wz_t=self._wz_t,
+                                             wt=self._wt, b1=self._b1, w2=self._w2, b2=self._b2)
         self._decode = self._lib.decode
 
     def __call__(self, z: np.ndarray, t: np.ndarray, metric: np.ndarray | None = None) -> np.ndarray:
@@ -175,7 +178,7 @@ class GridDecoder:
         """`__call__` for arrays already in the kernel's types: z C-contiguous float64 (K, L), t32 C-contiguous
         float32 (n,). Also says whether every output is finite (checked in the same C call)."""
         out = np.empty((len(z), len(t32), self._dims[2]), np.float64)  # de-normalised in double
-        return out, self._decode(self._handle, z, t32, out, metric)
+        return out, self._decode(decoder=self._handle, z=z, t=t32, out=out, metric=metric)
 
     @staticmethod
     def metric_params(scale: np.ndarray, mean: np.ndarray, quat: slice | None, reference: np.ndarray | None):
@@ -190,7 +193,7 @@ def to_metric(x_norm: np.ndarray, metric: np.ndarray) -> np.ndarray:
     renormalised and put in its reference's hemisphere (`metric` as GridDecoder.metric_params packs
     them). The one implementation of the de-normalisation: GridDecoder runs it in its own pass."""
     x = np.array(x_norm, dtype=np.float64, order="C")  # always a copy: the caller's array is left alone
-    kernels().to_metric(x, metric)
+    kernels().to_metric(x=x, metric=metric)
     return x
 
 
@@ -210,7 +213,7 @@ def latent_screen(z: np.ndarray, stats: np.ndarray, limit: float) -> tuple[np.nd
     latents have a flag."""
     z = np.ascontiguousarray(z, dtype=np.float64)
     dist, flags = np.empty(len(z)), np.empty(len(z), np.uint8)
-    flagged = kernels().screen(z, stats, float(limit), dist, flags)
+    flagged = kernels().screen(z=z, stats=stats, limit=float(limit), dist=dist, flags=flags)
     return dist, flags, flagged
 
 
@@ -253,10 +256,12 @@ class FusedTrainer:
         self._out = np.zeros(3, np.float64)
         self._curv_sampling = np.array([c.curv_step, *c.curv_step_jitter, c.cov_jitter], np.float64)
         self.import_weights()
-        dims = (enc0.in_features, c.latent_dim, c.time_dim, c.hidden[0], dec1.out_features, T)
-        hyper = (c.beta, c.gamma, c.curv_div_eps, lr, *self.ADAM_BETAS, self.ADAM_EPS)
-        self.handle = lib.trainer_new(sampler.handle, dims, hyper, self.w, self._m1, self._m2, self._acc,
-                                      self._scratch, self.z)
+        self.handle = lib.trainer_new(
+            sampler=sampler.handle, inputs=enc0.in_features, latent_dim=c.latent_dim, time_dim=c.time_dim,
+            hidden=c.hidden[0], outputs=dec1.out_features, threads=T, beta=c.beta, gamma=c.gamma,
+            div_eps=c.curv_div_eps, lr=lr, adam_b1=self.ADAM_BETAS[0], adam_b2=self.ADAM_BETAS[1],
+            adam_eps=self.ADAM_EPS, weights=self.w, m1=self._m1, m2=self._m2, accumulators=self._acc,
+            scratch=self._scratch, z=self.z)
         self.threads = lib.trainer_threads(self.handle)
 
     def _views(self, flat: np.ndarray) -> list[np.ndarray]:
@@ -280,14 +285,14 @@ class FusedTrainer:
         Returns (reconstruction, KL, curvature penalty), batch means, unweighted. FloatingPointError
         when the batch's noisy embeddings have a degenerate covariance.
         """
-        self._lib.trainer_step(self.handle, self._curv_sampling, self._out)
+        self._lib.trainer_step(trainer=self.handle, curv_sampling=self._curv_sampling, out=self._out)
         return float(self._out[0]), float(self._out[1]), float(self._out[2])
 
     # --- the step's parts, for tests and inspection (no optimizer step) --------------------------
     def recon(self) -> tuple[float, float, np.ndarray]:
         """Mean squared error and mean KL of the sampler's current batch; the noisy embeddings."""
         out = np.zeros(2, np.float64)
-        self._lib.trainer_recon(self.handle, out)
+        self._lib.trainer_recon(trainer=self.handle, out=out)
         return float(out[0]), float(out[1]), self.z
 
     def curvature(self) -> float:
@@ -297,7 +302,7 @@ class FusedTrainer:
     def gradients(self) -> list[torch.Tensor]:
         """Gradients accumulated since the last step, in torch's layout; resets them."""
         flat = np.zeros_like(self.w)
-        self._lib.trainer_gradients(self.handle, flat)
+        self._lib.trainer_gradients(trainer=self.handle, out=flat)
         return [torch.from_numpy(v.T.copy() if i in self._transposed else v.copy())
                 for i, v in enumerate(self._views(flat))]
 

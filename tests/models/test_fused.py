@@ -304,21 +304,31 @@ def test_an_unknown_or_unrunnable_build_is_refused():
 def test_the_kernels_refuse_arrays_of_the_wrong_type_or_size_naming_them():
     lib = fused.kernels()
     s = fused.CSampler(np.zeros((40, 7)), None, 16, 3, 10, 0)
+    curv = dict(step=1e-3, jitter_lo=1.0, jitter_hi=2.0, cov_jitter=1e-8)
     with pytest.raises(TypeError, match="z_noisy must be float32, got buffer format 'd'"):
-        lib.sampler_curvature(s.handle, np.zeros((16, 3)), 1e-3, 1.0, 2.0, 1e-8)
+        lib.sampler_curvature(sampler=s.handle, z_noisy=np.zeros((16, 3)), **curv)
     with pytest.raises(ValueError, match="z_noisy has 15 numbers, expected 48"):
-        lib.sampler_curvature(s.handle, np.zeros((5, 3), np.float32), 1e-3, 1.0, 2.0, 1e-8)
+        lib.sampler_curvature(sampler=s.handle, z_noisy=np.zeros((5, 3), np.float32), **curv)
     with pytest.raises(TypeError, match="z_noisy must be a C-contiguous float32 array"):
-        lib.sampler_curvature(s.handle, np.zeros((3, 16), np.float32).T, 1e-3, 1.0, 2.0, 1e-8)
+        lib.sampler_curvature(sampler=s.handle, z_noisy=np.zeros((3, 16), np.float32).T, **curv)
+    # every argument by name: a positional call is refused, showing the signature
+    with pytest.raises(TypeError, match=r"sampler_curvature\(\) takes its arguments by name only: it is "
+                                        r"sampler_curvature\(\*, sampler, z_noisy, step"):
+        lib.sampler_curvature(s.handle, np.zeros((16, 3), np.float32), 1e-3, 1.0, 2.0, 1e-8)
+    new = dict(table=s.table, times=s.times, T=1, dim=7, n_t=0, batch=16, latent_dim=3, curv_samples=10, xin=s.xin,
+               xb=s.xb, tb=s.tb, eps=s.eps, points=s.points, steps=s.steps, seed=0, deterministic=False)
     with pytest.raises(TypeError, match="xin must be a writable"):
         ro = s.xin.copy()
         ro.flags.writeable = False
-        lib.sampler_new(s.table, s.times, 1, 7, 0, 16, 3, 10, ro, s.xb, s.tb, s.eps, s.points, s.steps, 0)
+        lib.sampler_new(**{**new, "xin": ro})
     with pytest.raises(ValueError, match="table: 20 numbers are not whole rows of 7"):
-        lib.sampler_new(np.zeros(20, np.float32), s.times, 1, 7, 0, 16, 3, 10, s.xin, s.xb, s.tb, s.eps,
-                        s.points, s.steps, 0)
+        lib.sampler_new(**{**new, "table": np.zeros(20, np.float32)})
     with pytest.raises(ValueError, match="sampler: unsupported sizes .* batch 1"):
-        lib.sampler_new(s.table, s.times, 1, 7, 0, 1, 3, 10, s.xin, s.xb, s.tb, s.eps, s.points, s.steps, 0)
+        lib.sampler_new(**{**new, "batch": 1})
+    with pytest.raises(TypeError, match="sampler_new: batch must be an int, got float"):
+        lib.sampler_new(**{**new, "batch": 16.0})
+    with pytest.raises(TypeError, match="sampler_new.. is missing the argument 'deterministic'"):
+        lib.sampler_new(**{k: v for k, v in new.items() if k != "deterministic"})
     with pytest.raises(ValueError, match="do not fit together"):  # a trajectory model on pose data
         torch.manual_seed(0)
         fused.FusedTrainer(VAE(VAEConfig(data_dim=7, latent_dim=3, hidden=(16,), time_input=True)), s, lr=1e-3)

@@ -36,7 +36,7 @@ def test_to_metric_is_the_numpy_statement_to_rounding(level, quat):
     x[0, 0, 3:7] = -mean[3:7] * scale[3:7]  # a zero quaternion once de-normalised: left as it is
     metric = GridDecoder.metric_params(scale, mean, quat, ref)
     got = np.array(x)
-    fused.kernels(level).to_metric(got, metric)
+    fused.kernels(level).to_metric(x=got, metric=metric)
     want = numpy_to_metric(x, scale, mean, quat, ref)
     np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13)
     if quat is not None:  # every quaternion in ref's hemisphere, and the flip happened somewhere
@@ -56,14 +56,14 @@ def test_to_metric_refuses_what_it_cannot_read():
     lib = fused.kernels()
     metric = GridDecoder.metric_params(np.ones(7), np.zeros(7), slice(3, 7), np.array([1.0, 0, 0, 0]))
     with pytest.raises(ValueError, match="not whole poses of 7"):
-        lib.to_metric(np.zeros(10), metric)
+        lib.to_metric(x=np.zeros(10), metric=metric)
     with pytest.raises(ValueError, match="2 D \\+ 5"):
-        lib.to_metric(np.zeros(7), np.zeros(6))
+        lib.to_metric(x=np.zeros(7), metric=np.zeros(6))
     with pytest.raises(ValueError, match="quaternion index"):
-        lib.to_metric(np.zeros(7), GridDecoder.metric_params(np.ones(7), np.zeros(7), slice(5, 9), np.ones(4)))
+        lib.to_metric(x=np.zeros(7), metric=GridDecoder.metric_params(np.ones(7), np.zeros(7), slice(5, 9), np.ones(4)))
     with pytest.raises(TypeError, match="float64"):
-        lib.to_metric(np.zeros(7, np.float32), metric)
+        lib.to_metric(x=np.zeros(7, np.float32), metric=metric)
     with pytest.raises(TypeError, match="writable"):
         ro = np.zeros(7)
         ro.flags.writeable = False
-        lib.to_metric(ro, metric)
+        lib.to_metric(x=ro, metric=metric)
