@@ -18,7 +18,8 @@ KEY_FIELDS = ("family", "latent_dim", "beta", "gamma", "lr", "seed", "batches")
 
 # The paper's Fig. 4 values, in the normalised units of the authors' real data: PCA's train and
 # test RMSE per latent dimension (0-3) and the test RMSE of the best beta-VAE and the best CurvVAE.
-# Every summary carries them; docs/reproduction.md sets them beside this project's results.
+# Every summary carries them; docs/paper.md lists them (Experiment 1), docs/reproduction.md sets them
+# beside this project's results.
 PAPER_RESULTS = {"pca_test": {0: 0.228, 1: 0.142, 2: 0.103, 3: 0.0726},
                  "pca_train": {0: 0.218, 1: 0.139, 2: 0.102, 3: 0.0727},
                  "best_betavae_test": 0.074, "best_curvvae_test": 0.067}
