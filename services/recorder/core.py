@@ -162,6 +162,7 @@ class Execution:
     trajectory: JointTrajectory | None = None
     trajectory_wall_ns: int = 0
     states: list = dataclasses.field(default_factory=list)  # (receive wall ns, tip position, tip quaternion)
+    pending: dict = dataclasses.field(default_factory=dict)  # trajectories seen before the planner's event
     payload: tuple[bytes, str] | None = None  # the command's bytes and Zenoh encoding, as they came
 
     def summary(self) -> dict[str, str]:
@@ -433,12 +434,20 @@ class Recorder:
             elif ex.trajectory_id or cid != ex.command_id:
                 return
             ex.trajectory_id, ex.report = tid, dict(d)
+            if tid in ex.pending:
+                self._on_trajectory(*ex.pending.pop(tid))
+            ex.pending.clear()
         elif cid == ex.command_id and not ex.trajectory_id and ev["level"] != "info" and ex.ended_mono_s is None:
             self._end(ex, "refused", f"{ev['code']}: {ev['message']}", mono_s)
 
     def _on_trajectory(self, msg: JointTrajectory, wall_ns: int) -> None:
         ex = self.execution
-        if ex is None or msg.trajectory_id != ex.trajectory_id:
+        if ex is None:
+            return
+        if not ex.trajectory_id:  # the planner sends the trajectory before its event says whose it is
+            ex.pending[msg.trajectory_id] = (msg, wall_ns)
+            return
+        if msg.trajectory_id != ex.trajectory_id:
             return
         from curvvae.robot.kinematics import Kinematics
 

@@ -51,7 +51,7 @@ def trajectory(tid: str, t: float, n: int = 5) -> JointTrajectory:
 
 
 def execution(feed, clock: Clock, command_id: str = "c1", states: int = 600, gap_at: int | None = None,
-              refuse: bool = False):
+              refuse: bool = False, trajectory_first: bool = False):
     """Feed one execution: a command, the planner's event, the trajectory, 500 Hz states and efforts while it
     tracks, the controller's status at 50 Hz, the hold; returns (sent messages by key)."""
     sent: dict[str, list] = {}
@@ -67,10 +67,13 @@ def execution(feed, clock: Clock, command_id: str = "c1", states: int = 600, gap
     if refuse:
         put("events/planner", event(0, clock.mono, "planner", "busy", "warning", command_id=command_id))
         return sent
+    if trajectory_first:  # the planner publishes the trajectory, then its event
+        put("controller/trajectory", trajectory(command_id, clock.mono))
     put("events/planner", event(0, clock.mono, "planner", "trajectory_sent", trajectory_id=command_id,
                                 command_id=command_id, strategy="learned", model="curvvae", latent=[0.1, -0.2, 0.3],
                                 waypoints=5, n_approach=2, duration_s=2.5))
-    put("controller/trajectory", trajectory(command_id, clock.mono))
+    if not trajectory_first:
+        put("controller/trajectory", trajectory(command_id, clock.mono))
     for i in range(states):
         if gap_at is None or i != gap_at:
             put("robot/state", state(i, clock.mono))

@@ -29,13 +29,14 @@ def _read(path: Path):
     return summary, msgs, meta
 
 
-def test_one_execution_one_file_with_the_hold_and_the_rest_rolling(tmp_path):
+@pytest.mark.parametrize("trajectory_first", [False, True])
+def test_one_execution_one_file_with_the_hold_and_the_rest_rolling(tmp_path, trajectory_first):
     clock, events, ended = Clock(), [], []
     rec = _recorder(tmp_path, clock, events, ended)
     # a state before the command goes to the rolling file
     from .helpers import state
     rec.handle("robot/state", state(0, clock.mono).encode(), None, clock.wall_ns(), clock.mono_s())
-    sent = execution(rec.handle, clock, "c1", states=600)
+    sent = execution(rec.handle, clock, "c1", states=600, trajectory_first=trajectory_first)
     assert rec.execution is not None and rec.execution.outcome == "done"
     clock.advance(0.5)
     rec.tick(clock.mono)
@@ -69,6 +70,9 @@ def test_one_execution_one_file_with_the_hold_and_the_rest_rolling(tmp_path):
     assert m["family"] == "curvvae" and m["artifact_version"] == "0.1.0"
     assert json.loads(m["command"])["latent"] == [0.1, -0.2, 0.3]
     assert float(m["tracking_rms_rad"]) == pytest.approx(1e-3)
+    figures = json.loads(m["figures"])
+    assert set(figures) == {"planned_s", "rms_mm", "max_mm", "rms_deg", "max_deg", "final_mm", "final_deg"}
+    assert figures["planned_s"] == pytest.approx(2.5)
     streams = {k: json.loads(v) for k, v in meta["streams"].items()}
     assert streams["/robot/state"]["seq_gaps"] == 0 and streams["/robot/state"]["messages"] == 600
     # the rolling file has the state from before the command
