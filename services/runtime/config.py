@@ -33,10 +33,10 @@ __all__ = ["CONFIG_ENV", "EMBEDDED_PORTS", "ENV_PREFIX", "RT_PRIORITY_MAX", "Con
            "settings_as_dict"]
 
 #: Well-known loopback ports of the embedded mesh, one per service (in `SERVICES` order: router
-#: 7447, model_server 7451, planner 7452, rt_controller 7453, sim_robot 7454, console 7455).
+#: 7447, model_server 7451, planner 7452, rt_controller 7453, sim_robot 7454, console 7455, recorder 7456).
 #: 7447 is Zenoh's own router port, so a router started on the host is joined by the local peers.
 EMBEDDED_PORTS: Mapping[str, int] = types.MappingProxyType(
-    dict(zip(SERVICES, (7447, 7451, 7452, 7453, 7454, 7455), strict=True)))
+    dict(zip(SERVICES, (7447, 7451, 7452, 7453, 7454, 7455, 7456), strict=True)))
 #: The highest SCHED_FIFO priority (99 on Linux), the bound of every service's realtime priorities.
 RT_PRIORITY_MAX = os.sched_get_priority_max(os.SCHED_FIFO)
 

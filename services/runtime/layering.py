@@ -41,7 +41,7 @@ ENV_PREFIX = "CURVVAE_"
 #: Environment variable naming the TOML file (the `--config` flag wins over it).
 CONFIG_ENV = "CURVVAE_CONFIG"
 #: The services, each one section of a settings file (and one port of the embedded mesh).
-SERVICES = ("router", "model_server", "planner", "rt_controller", "sim_robot", "console")
+SERVICES = ("router", "model_server", "planner", "rt_controller", "sim_robot", "console", "recorder")
 
 T = TypeVar("T")
 
