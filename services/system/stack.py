@@ -14,6 +14,8 @@ a test or the demo never meets a stack that is already running.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import functools
 import os
 import signal
 import socket
@@ -61,7 +63,10 @@ def free_offset(candidates: Sequence[int] = range(100, 20000, 97)) -> int:
 
 
 def _port_free(port: int) -> bool:
+    """No socket listens on `port`. SO_REUSEADDR as the services' listeners bind: the connections a stopped
+    stack leaves in TIME_WAIT do not keep its successor off the port, a listener does."""
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
             return True
@@ -130,6 +135,19 @@ REALTIME_ARGS = {"sim_robot": ["--rt-priority", "81", "--io-rt-priority", "70", 
 # (docs/benchmarks.md, "Realtime settings on one machine"). 50 ms still faults within 25 ticks when the
 # sim dies, equal to the sim's own brake timeout; the deployment units keep the 10 ms default.
 ONE_MACHINE_ARGS = {"rt_controller": ["--stale-timeout-s", "0.05"]}
+
+
+_LIBC = ctypes.CDLL(None, use_errno=True)
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with(parent_pid: int) -> None:
+    """In a service's child process, before its exec: SIGTERM when the process that started it dies, even by
+    kill -9, so that a stack never outlives its owner (holding its ports, driving the sim). Linux's parent-death
+    signal follows the thread that forked; `Stack.start` runs in its owner's main thread."""
+    _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() != parent_pid:  # the owner died before the prctl took effect
+        os._exit(1)
 
 
 class Stack:
@@ -209,7 +227,8 @@ class Stack:
             log = open(self.log_path(name), "w")
             self._logs[name] = log
             self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                                start_new_session=True)  # Ctrl-C reaches only `up`, which stops us
+                                                start_new_session=True,  # Ctrl-C reaches only `up`, which stops us
+                                                preexec_fn=functools.partial(_die_with, os.getpid()))
 
     def wait_ready(self, session, timeout_s: float = 60.0) -> None:
         """Block until every service's liveliness token is up; StackError if one dies or time runs out."""

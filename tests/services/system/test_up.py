@@ -107,3 +107,34 @@ def test_ctrl_c_stops_every_service_cleanly(up):
     time.sleep(0.5)
     stopped = [ln for ln in lines if ln.startswith("stopped:")]
     assert stopped and all("(0)" in part for part in stopped[0].split(":", 1)[1].split(",")), "".join(lines)
+
+
+def test_a_killed_up_takes_its_services_with_it(tmp_path):
+    """kill -9 of `up` (no chance to stop anything): every service gets SIGTERM from the kernel (their
+    parent-death signal) and exits, so nothing keeps driving the sim or holding the offset's ports."""
+    from services.system.stack import Stack
+
+    offset = free_offset()
+    proc = subprocess.Popen([*CLI, "up", "--port-offset", str(offset), "--metrics-base-port", "0", "--log-dir",
+                             str(tmp_path), "--no-console", "--timeout", "120"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=REPO)
+    try:
+        out = ""
+        for line in iter(proc.stdout.readline, ""):
+            out += line
+            if line.startswith("try:"):
+                break
+        assert "try:" in out, out
+        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+        assert len(children) == 4, out
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+    deadline = time.monotonic() + 30
+    alive = children
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.2)
+        alive = [pid for pid in children if subprocess.run(["ps", "-o", "stat=", "-p", pid], capture_output=True,
+                                                           text=True).stdout.strip() not in ("", "Z")]
+    assert not alive, f"services still running 30 s after their `up` was killed: {alive}"
+    Stack(port_offset=offset, metrics_base_port=0, log_dir=tmp_path).check_ports()  # the offset is free again
