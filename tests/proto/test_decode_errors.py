@@ -141,3 +141,20 @@ def test_value_and_rule_reasons():
     with pytest.raises(ProtoError) as e:
         type(ex["latent_command"])(latent=[0.0], fastest=True, duration_s=2.0)
     assert e.value.reason == Reason.RULE
+
+
+@pytest.mark.parametrize("k", [1, 1681])  # a small payload and one above the size read by msgpack-python directly
+def test_a_duplicate_key_is_refused_whichever_reader_reads_it(k):
+    import numpy as np
+
+    cls = MESSAGES["TrajectoryReply"]
+    msg = cls(model="m", t_s=[0.0, 1.0], poses=np.zeros((k, 2, 3)), pose_names=("x_m", "y_m", "z_m"),
+              flags=[[] for _ in range(k)], latent_mahalanobis=np.ones(k))
+    data = msg.encode()
+    assert cls.decode(data) == msg
+    assert data[0] == 0x88  # a fixmap of 8 pairs: one more, the same key again
+    twice = bytes([0x89]) + data[1:] + msgpack.packb("request_id") + msgpack.packb("other")
+    with pytest.raises(ProtoError) as e:
+        cls.decode(twice)
+    assert (str(e.value), e.value.reason) == ("TrajectoryReply: duplicate map key str 'request_id'",
+                                              Reason.DUPLICATE_KEY)
