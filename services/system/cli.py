@@ -36,18 +36,23 @@ EXIT_USAGE = 2
 
 
 def add_system_commands(sub) -> None:
-    up = sub.add_parser("up", help="start model server, sim robot, rt controller, planner and the latent console on "
-                                   "this machine")
+    up = sub.add_parser("up", help="start model server, sim robot, rt controller, planner, the latent console and the "
+                                   "recorder on this machine")
     add_client_arguments(up, only=PORT_OFFSET)
     up.add_argument("--metrics-base-port", type=int, default=9460,
-                    help="metrics on base+1..base+5 (model server, sim, controller, planner, console); 0 = any free "
-                         "port")
+                    help="metrics on base+1..base+6 (model server, sim, controller, planner, console, recorder); 0 = "
+                         "any free port")
     up.add_argument("--log-dir", type=Path, default=Path("runs/up"), help="one log file per service")
     up.add_argument("--sim-mode", choices=("free", "lockstep"), default=SimRobotSettings.mode)  # the services' own
     up.add_argument("--log-level", default=ServiceSettings.log_level, choices=("debug", "info", "warning", "error"))
     up.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for every service")
     up.add_argument("--no-console", dest="console", action="store_false",
                     help="without the latent console (the web page on 127.0.0.1:8470 + the port offset)")
+    up.add_argument("--recordings", type=Path, default=Path("runs/recordings"),
+                    help="the recorder's folder: one MCAP file per execution (curvvae recordings list)")
+    up.add_argument("--no-recorder", dest="recorder", action="store_false", help="without the recorder")
+    up.add_argument("--live-port", type=int, default=0, help="the recorder serves its channels live to the "
+                    "Foxglove app (WebSocket, loopback) on this port (0: off)")
     up.set_defaults(func=run_up)
 
     send = sub.add_parser("send", help="put a latent on fork/latent (or a baseline on fork/baseline) exactly as "
@@ -128,7 +133,9 @@ def run_up(args) -> int:
     except ConfigError as e:
         return _error(e)
     stack = Stack(port_offset=offset, metrics_base_port=args.metrics_base_port, log_dir=args.log_dir,
-                  log_level=args.log_level, args={"sim_robot": ["--mode", args.sim_mode]}, console=args.console)
+                  log_level=args.log_level, args={"sim_robot": ["--mode", args.sim_mode],
+                                                  "recorder": ["--live-port", str(args.live_port)]},
+                  console=args.console, recorder=args.recorder, recordings_dir=args.recordings)
     stopping = []
     old = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
@@ -144,10 +151,16 @@ def run_up(args) -> int:
             print(f"  {name:<14} zenoh {stack.endpoint(name):<20} metrics {metrics}")
         if args.console:
             print(f"console  {console_url(http_port=stack.console_port)}   (the latent console: open it in a browser)")
+        if args.recorder:
+            live = f"; live in Foxglove at ws://127.0.0.1:{args.live_port}" if args.live_port else ""
+            print(f"recordings  {stack.recordings_dir}   (curvvae recordings list --directory {stack.recordings_dir}"
+                  f"{live})")
         flag = f" --port-offset {offset}" if offset else ""
         print(f"try: curvvae send 0 -1.2 0.1 --wait{flag}   or   z_put -e {stack.endpoint('planner')} -k "
               "fork/latent -p '[0,-1.2,0.1]'   (Ctrl-C stops everything)", flush=True)
         while not stopping:
+            for name in stack.dead_optional():
+                print(f"warning: {stack.death_report(name)}\nthe other services go on", file=sys.stderr)
             died = stack.dead()
             if died:
                 print(f"error: {stack.death_report(died)}", file=sys.stderr)

@@ -5,7 +5,9 @@ processes (`python -m services.<name>.main`), each a Zenoh peer on the
 embedded loopback mesh (no router), with its stderr in a log file. It waits
 until every liveliness token `curvvae/alive/<service>` is up, and stops
 everything - planner first, the model server last - on `stop()`, or when
-one service dies (`watch()` says which and why).
+one service dies (`watch()` says which and why). The recorder (services/recorder) starts after them and
+writes one MCAP file per execution; its end (a folder it cannot write, say) stops nothing else:
+`dead_optional()` says that it ended.
 
 `port_offset` moves every mesh port (and the metrics ports) so a second stack,
 a test or the demo never meets a stack that is already running.
@@ -31,7 +33,9 @@ from services.runtime.session import open_session
 
 SERVICES = ("model_server", "sim_robot", "rt_controller", "planner")  # start order; stopped in reverse
 CONSOLE = "console"  # the latent console (web page), started after the four when a stack asks for it
-METRICS_BASE_PORT = 9460  # + 1..4 in SERVICES order, + 5 the console: what deploy/prometheus scrapes on one host
+RECORDER = "recorder"  # the MCAP recorder, started last; its end stops nothing else (OPTIONAL)
+OPTIONAL = (RECORDER,)
+METRICS_BASE_PORT = 9460  # + 1..4 in SERVICES order, + 5 the console, + 6 the recorder: what deploy/prometheus scrapes
 
 
 class StackError(RuntimeError):
@@ -40,7 +44,8 @@ class StackError(RuntimeError):
 
 def metrics_ports(base: int, services: Sequence[str] = SERVICES) -> dict[str, int]:
     """Metrics port per service for a base port (0: each picks a free one)."""
-    return {name: (base + i + 1 if base else 0) for i, name in enumerate((*SERVICES, CONSOLE)) if name in services}
+    return {name: (base + i + 1 if base else 0) for i, name in enumerate((*SERVICES, CONSOLE, RECORDER))
+            if name in services}
 
 
 def console_url(port_offset: int = 0, http_port: int | None = None) -> str:
@@ -55,7 +60,7 @@ def free_offset(candidates: Sequence[int] = range(100, 20000, 97)) -> int:
     from services.console.config import HTTP_PORT
 
     for off in candidates:
-        ports = ([p + off for p in EMBEDDED_PORTS.values()] + [METRICS_BASE_PORT + off + i for i in range(6)]
+        ports = ([p + off for p in EMBEDDED_PORTS.values()] + [METRICS_BASE_PORT + off + i for i in range(7)]
                  + [HTTP_PORT + off])
         if all(_port_free(p) for p in ports):
             return off
@@ -154,11 +159,13 @@ class Stack:
     def __init__(self, *, port_offset: int = 0, metrics_base_port: int = METRICS_BASE_PORT,
                  args: Mapping[str, Sequence[str]] | None = None, log_dir: str | os.PathLike = ".",
                  log_level: str = "info", keys: Keys = KEYS, env: Mapping[str, str] | None = None,
-                 realtime: bool = True, console: bool = False, console_port: int | None = None):
+                 realtime: bool = True, console: bool = False, console_port: int | None = None,
+                 recorder: bool = True, recordings_dir: str | os.PathLike | None = None):
         """`console`: start the latent console too, on `console_port` (default its own port + the offset;
-        0 = a free one, which its log names)."""
+        0 = a free one, which its log names). `recorder`: the recorder too, writing into `recordings_dir`
+        (default `log_dir`/recordings)."""
         self.port_offset, self.keys = port_offset, keys
-        self.services = (*SERVICES, CONSOLE) if console else SERVICES
+        self.services = (*SERVICES, *((CONSOLE,) if console else ()), *((RECORDER,) if recorder else ()))
         self.metrics = metrics_ports(metrics_base_port + port_offset if metrics_base_port else 0, self.services)
         rt = REALTIME_ARGS if realtime and realtime_permitted() else {}
         self.args = {name: [*rt.get(name, ()), *ONE_MACHINE_ARGS.get(name, ()), *(args or {}).get(name, ())]
@@ -169,10 +176,14 @@ class Stack:
             self.console_port = HTTP_PORT + port_offset if console_port is None else console_port
             self.args[CONSOLE] = ["--http-port", str(self.console_port), *self.args[CONSOLE]]
         self.log_dir = Path(log_dir)
+        if recorder:
+            self.recordings_dir = Path(recordings_dir) if recordings_dir is not None else self.log_dir / "recordings"
+            self.args[RECORDER] = ["--directory", str(self.recordings_dir), *self.args[RECORDER]]
         self.log_level = log_level
         self.env = dict(os.environ if env is None else env)
         self.procs: dict[str, subprocess.Popen] = {}
         self._logs: dict[str, object] = {}
+        self._reported: set[str] = set()
 
     def endpoint(self, name: str) -> str:
         """The Zenoh endpoint service `name` listens on (what `z_put -e` or `--connect` names)."""
@@ -238,6 +249,7 @@ class Stack:
             died = self.dead()
             if died:
                 raise StackError(self.death_report(died))
+            missing -= set(self.dead_optional(report=False))  # a recorder that cannot start stops nothing
             for reply in session.liveliness().get(self.keys.alive_all, timeout=0.5):
                 if reply.ok is not None:
                     with contextlib.suppress(Exception):
@@ -249,11 +261,19 @@ class Stack:
                 time.sleep(0.1)
 
     def dead(self) -> str | None:
-        """The first service whose process has exited, if any."""
+        """The first service whose process has exited, if any (an OPTIONAL one's end is `dead_optional`'s)."""
         for name, p in self.procs.items():
-            if p.poll() is not None:
+            if p.poll() is not None and name not in OPTIONAL:
                 return name
         return None
+
+    def dead_optional(self, report: bool = True) -> list[str]:
+        """The OPTIONAL services that have exited (with `report`: each only the first time it is asked)."""
+        out = [n for n, p in self.procs.items() if n in OPTIONAL and p.poll() is not None
+               and n not in self._reported]
+        if report:
+            self._reported.update(out)
+        return out
 
     def death_report(self, name: str) -> str:
         code = self.procs[name].returncode
