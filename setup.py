@@ -21,8 +21,8 @@ The bindings are the CPython C API through one header, curvvae/native.h, rather 
 generator. Every function of two or more arguments takes them by name only (METH_FASTCALL |
 METH_KEYWORDS: a positional call is a TypeError that shows the signature), so two arrays of the same
 size cannot be passed in each other's place; every array argument is checked for its element type,
-its shape, its order and that it is writable where written, and an error names the function and the
-argument. The vectorcall hands the names over as the caller's constant tuple, so a call allocates
+its length or shape, its order and that it is writable where written, and an error names the function
+and the argument. The vectorcall hands the names over as the caller's constant tuple, so a call allocates
 nothing (the realtime tick calls through it) and costs tens of nanoseconds more than a positional
 one. cffi in API mode calls positionally and wraps each array in Python first; Cython's memoryviews
 check the type and the number of dimensions but not the lengths, and their errors do not name the
