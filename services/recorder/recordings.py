@@ -524,3 +524,36 @@ def _wait_holding(session, keys, timeout_s: float) -> None:
                             "controller): nothing was sent")
     finally:
         sub.undeclare()
+
+
+class Written:
+    """The recorder's `recording_written` events, by command id: which file holds an execution (any host)."""
+
+    def __init__(self, session, keys, service: str = "recorder") -> None:
+        self._cv = threading.Condition()
+        self.files: dict[str, str] = {}
+        self._sub = session.declare_subscriber(keys.events(service), self._on_event)
+
+    def _on_event(self, sample) -> None:
+        from curvvae_proto.messages import Event
+
+        try:
+            ev = Event.decode(sample.payload.to_bytes())
+        except Exception:
+            return
+        if ev.code == "recording_written" and ev.details.get("command_id"):
+            with self._cv:
+                self.files[str(ev.details["command_id"])] = str(ev.details.get("file", ""))
+                self._cv.notify_all()
+
+    def wait(self, command_id: str, timeout_s: float) -> str:
+        """The file of `command_id` once the recorder has finished it; "" if none within `timeout_s`."""
+        with self._cv:
+            self._cv.wait_for(lambda: command_id in self.files, timeout=timeout_s)
+            return self.files.get(command_id, "")
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass

@@ -7,7 +7,8 @@ needed), reads the latents for start tilts stored with the served model
 fork/latent exactly as z_put would, follows the execution, and measures the
 fork tip against the plan at every learned waypoint's time. Then it prints a
 table, saves plots and sim snapshots as PNG in the output folder, shuts the
-system down, and exits non-zero if an execution failed.
+system down, and exits non-zero if an execution failed. The stack's recorder
+leaves one MCAP file per execution in `recordings/` of the output folder.
 
 "Planned" is the forward kinematics of the joint waypoints the planner sent
 (so the figures measure execution, not the IK's sub-millimetre residual);
@@ -47,6 +48,7 @@ class Run:
     max_deg: float = float("nan")
     final_mm: float = float("nan")
     final_deg: float = float("nan")
+    recording: str = ""  # the recorder's MCAP file of this execution
 
     def meets_goals(self) -> bool:
         return self.ok and all(getattr(self, k) <= v for k, v in GOALS.items())
@@ -265,6 +267,7 @@ def run_demo(args) -> int:
     from curvvae.latent_search import stored_tilt_latents
     from curvvae.robot.kinematics import Kinematics
     from services.model_server.config import DEFAULT_MODELS_DIR
+    from services.recorder.recordings import Written
     from services.runtime.session import StartupError
 
     from .stack import Stack, StackError, free_offset
@@ -294,7 +297,7 @@ def run_demo(args) -> int:
     offset = free_offset()
     stack = Stack(port_offset=offset, metrics_base_port=0, log_dir=out / "logs", log_level="info",
                   args={"model_server": ["--models-dir", str(models_dir)],
-                        "planner": ["--model", args.model]})
+                        "planner": ["--model", args.model]}, recordings_dir=out / "recordings")
     runs: list[Run] = []
     images: list[Path] = []
     kin = Kinematics()
@@ -304,6 +307,7 @@ def run_demo(args) -> int:
         with stack.session("demo") as session:
             stack.wait_ready(session, args.timeout)
             rec = Recorder(session, stack.keys)
+            written = Written(session, stack.keys)
             try:
                 time.sleep(0.5)  # first robot states reach the planner
                 snap = _snapshot(session, stack.keys, out / "snapshot_start.png")
@@ -313,7 +317,10 @@ def run_demo(args) -> int:
                     run = Run(float(tilt), table[float(tilt)].tolist())
                     runs.append(run)
                     images += _execute(session, stack.keys, rec, kin, out, run, args.timeout)
+                for run in runs:  # the recorder finishes a file once the hold after the motion has ended
+                    run.recording = written.wait(f"demo-tilt{int(round(run.tilt_deg))}", 60.0)
             finally:
+                written.close()
                 rec.close()
     except (StackError, StartupError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -327,6 +334,9 @@ def run_demo(args) -> int:
                "ok": all(r.ok for r in runs)}
     (out / "demo.json").write_text(json.dumps(summary, indent=2, default=float))
     print(f"plots and snapshots in {out}: {', '.join(p.name for p in images)}")
+    recorded = [Path(r.recording).name for r in runs if r.recording]
+    print(f"recordings (one MCAP file per execution; curvvae recordings show FILE) in {out / 'recordings'}: "
+          f"{', '.join(recorded) or 'none'}")
     if args.json:
         print(json.dumps(summary, default=float))
     return 0 if summary["ok"] else 1
