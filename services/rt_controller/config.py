@@ -83,7 +83,7 @@ class RtControllerSettings(ServiceSettings):
     rt_priority: int = setting(0, help="SCHED_FIFO priority of the loop thread (1..99; 0 = normal scheduling)",
                                min=0, max=RT_PRIORITY_MAX)
     cpu_affinity: tuple[int, ...] = setting((), help="CPUs the loop thread may run on (empty = any)", check=_cpus)
-    keep_cpu_awake: bool = setting(False, help="spin an idle-priority (SCHED_IDLE) thread on each CPU of cpu_affinity, so those CPUs never halt between periods: on a virtual machine a halted vCPU wakes late and runs cold (the user-space stand-in for the kernel's idle=poll). Uses the rest of those CPUs at idle priority; needs cpu_affinity")
+    keep_cpu_awake: bool = setting(False, help="spin an idle-priority (SCHED_IDLE) process on each CPU of cpu_affinity, so those CPUs never halt between periods: on a virtual machine a halted vCPU wakes late and runs cold (the user-space stand-in for the kernel's idle=poll). Uses the rest of those CPUs at idle priority; needs cpu_affinity")
     mlockall: bool = setting(False, help="lock the process's memory (mlockall) so the loop never page-faults")
     gil_switch_interval_us: float = setting(100.0, help="CPython GIL switch interval while the loop runs (µs; "
                                             "CPython's default is 5000)", min=10.0, max=100000.0)

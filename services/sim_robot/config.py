@@ -151,7 +151,7 @@ class SimRobotSettings(ServiceSettings):
                                "scheduling); refused without CAP_SYS_NICE / an rtprio limit, with a warning",
                                min=0, max=RT_PRIORITY_MAX)
     cpu_affinity: tuple[int, ...] = setting((), help="CPUs the physics loop may run on (empty = any)")
-    keep_cpu_awake: bool = setting(False, help="spin an idle-priority (SCHED_IDLE) thread on each CPU of cpu_affinity, so those CPUs never halt between periods: on a virtual machine a halted vCPU wakes late and runs cold (the user-space stand-in for the kernel's idle=poll). Uses the rest of those CPUs at idle priority; needs cpu_affinity")
+    keep_cpu_awake: bool = setting(False, help="spin an idle-priority (SCHED_IDLE) process on each CPU of cpu_affinity, so those CPUs never halt between periods: on a virtual machine a halted vCPU wakes late and runs cold (the user-space stand-in for the kernel's idle=poll). Uses the rest of those CPUs at idle priority; needs cpu_affinity")
     spin_us: int = setting(150, help="free mode: busy-wait this long before each step's deadline instead of "
                            "sleeping (sleep wake-up jitter is ~50-100 µs)", min=0, max=5000)
     initial_q_rad: tuple[float, ...] = setting(HOME_Q_RAD, help="joint angles at start (rad, joint_1..joint_7)",
