@@ -225,7 +225,8 @@ def _private_stack(args):
 
     offset = free_offset()
     stack = Stack(port_offset=offset, metrics_base_port=0, log_dir=args.out / "logs", log_level="info",
-                  args={"model_server": ["--models-dir", str(args.models_dir or DEFAULT_MODELS_DIR)]})
+                  args={"model_server": ["--models-dir", str(args.models_dir or DEFAULT_MODELS_DIR)]},
+                  recordings_dir=args.out / "recordings")  # each trial's record names its file there
     print(f"starting a private stack (port offset {offset}; logs in {args.out / 'logs'})", flush=True)
     stack.start()
     return stack

@@ -14,7 +14,7 @@ For each trial the plan still needs, in plan order:
    judge: the sim's food state (is the slice still on the fork?), or the operator's answer;
 6. append the record (strategy, model and its served weights sha256, latent or baseline parameters,
    trajectory id, plate, the slice's pose placed and after, outcome, reason, the sim's food events,
-   timings) with fsync, and go on.
+   timings, and the recorder's MCAP file of the execution where the stack records) with fsync, and go on.
 
 A controller fault is recorded, not judged (it says nothing about the strategy), counted, and the trial
 is tried again up to `retries` more times; before the next trial the runner waits for the controller to
@@ -57,6 +57,7 @@ class RunConfig:
     hold_s: float = HOLD_S
     ready_timeout_s: float = 120.0  # for the controller to hold again (after a fault: its recovery)
     query_timeout_s: float = 10.0
+    recording_timeout_s: float = 20.0  # for the recorder's file of an execution (it ends with the hold)
     limit: int | None = None  # stop after this many attempts (None: the whole plan)
 
 
@@ -106,6 +107,25 @@ class Link:
     def events_since(self, t: float, service: str | None = None) -> list[tuple[float, Event]]:
         with self._lock:
             return [(s, e) for s, e in self._events if s >= t and (service is None or e.service == service)]
+
+    def recording(self, command_id: str, since: float, timeout_s: float) -> str:
+        """The recorder's file of `command_id` (its recording_written event after `since`), "" when no recorder
+        names one within `timeout_s`."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for _, e in self.events_since(since, "recorder"):
+                if e.code == "recording_written" and e.details.get("command_id") == command_id:
+                    return str(e.details.get("file", ""))
+            if time.monotonic() > deadline:
+                return ""
+            time.sleep(0.1)
+
+    def recorder_alive(self, timeout_s: float = 2.0) -> bool:
+        """Whether a recorder holds its liveliness token on this stack."""
+        for reply in self.session.liveliness().get(self.keys.alive("recorder"), timeout=timeout_s):
+            if reply.ok is not None:
+                return True
+        return False
 
     def controller(self) -> ControllerState | None:
         with self._lock:
@@ -200,6 +220,7 @@ class Runner:
         self.plan, self.run_folder, self.link, self.config = plan, run, link, config
         self.food, self.operator, self.say, self.stop = food, operator, say, stop
         self.served: dict[str, str] = {}
+        self.recording = False  # whether a recorder runs on the stack (checked at the start of a run)
 
     def run(self) -> dict:
         """Every pending trial (or `limit` of them); a summary of what this call did."""
@@ -207,6 +228,7 @@ class Runner:
         todo = pending([t.id for t in self.plan.trials], records, self.config.retries)
         by_id = {t.id: t for t in self.plan.trials}
         self.served = check_models(self.plan, self.link, self.config.query_timeout_s)
+        self.recording = self.link.recorder_alive()
         done = faults = 0
         started = time.monotonic()
         self.say(f"{len(self.plan.trials) - len(todo)} of {len(self.plan.trials)} trials done; {len(todo)} to run")
@@ -261,6 +283,9 @@ class Runner:
         if verdict is None:
             verdict = self._execute(trial, strategy, cid, rec, timings, t0)
         rec["food_events"] = self._food_events(t0)
+        # the execution's MCAP file, where the stack records (services/recorder): it ends with the hold
+        rec["recording"] = (self.link.recording(cid, t0, cfg.recording_timeout_s)
+                            if self.recording and rec["trajectory_id"] else "")
         rec["outcome"], rec["reason"], rec["detail"] = verdict.outcome, verdict.reason, verdict.detail
         timings["total_s"] = time.monotonic() - t0
         rec["timings"] = {k: round(v, 3) for k, v in timings.items()}
