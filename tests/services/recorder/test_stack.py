@@ -60,21 +60,17 @@ def _wait_alive(session, st: Stack, name: str = "recorder", timeout_s: float = 3
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     logs = tmp_path_factory.mktemp("logs")
-    st = Stack(port_offset=free_offset(), metrics_base_port=0, log_dir=logs)
-    st.start()
     rec_dir = tmp_path_factory.mktemp("recordings")
-    rec = None
+    st = Stack(port_offset=free_offset(), metrics_base_port=0, log_dir=logs, recordings_dir=rec_dir,
+               args={"recorder": ["--hold-s", "1"]})  # the stack's own recorder, as `curvvae up` starts it
+    st.start()
     try:
         with st.session("test_recorder") as session:
             st.wait_ready(session, 300)  # a loaded machine starts torch slowly
-            rec = _recorder(st, rec_dir, logs / "recorder.log")
-            _wait_alive(session, st)
-            yield st, session, rec_dir, rec, logs
+            assert "recorder" in st.services and not st.dead_optional()
+            yield st, session, rec_dir, st.procs["recorder"], logs
     finally:
-        if rec is not None and rec.poll() is None:
-            rec.send_signal(signal.SIGTERM)
-            rec.wait(120)  # it writes what it has queued first
-        codes = st.stop()
+        codes = st.stop(timeout_s=60.0)  # the recorder writes what it has queued first
         assert all(c == 0 for c in codes.values()), codes
 
 
@@ -209,11 +205,12 @@ def test_an_unwritable_folder_is_an_error_at_start_and_nothing_else_stops(stack,
     st, session, _, _, logs = stack
     (tmp_path / "file").write_text("")
     proc = subprocess.run([sys.executable, "-m", "services.recorder.main", "--zenoh-embedded-port-offset",
-                           str(st.port_offset), "--metrics-port", "0", "--directory", str(tmp_path / "file" / "rec")],
+                           str(st.port_offset), "--metrics-port", "0", "--name", "recorder_bad",
+                           "--directory", str(tmp_path / "file" / "rec")],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1
     assert "curvvae-recorder: start-up failed: recorder.directory" in proc.stderr and "is not writable" in proc.stderr
-    assert st.dead() is None
+    assert st.dead() is None and not st.dead_optional()
     out = _execute(st, session, "rec-after-failure")
     assert out.ok, out.message
 
