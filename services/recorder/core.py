@@ -155,7 +155,6 @@ class Execution:
     tracking_sq: float = 0.0
     tracking_max_rad: float = 0.0
     tracking_n: int = 0
-    finishing: bool = False  # the adapter's queries are under way
     extra: dict[str, str] = dataclasses.field(default_factory=dict)
     tip_path: list = dataclasses.field(default_factory=list)
     planned_tip: Any = None  # (positions (N, 3), quaternions (N, 4)) of the trajectory's waypoints
@@ -244,6 +243,7 @@ class Recorder:
         self.scene = scene or ArmScene()
         self.directory = Path(config.directory)
         self.execution: Execution | None = None
+        self.finishing: list[Execution] = []  # hold over, the adapter's queries under way (then `finish`)
         self.rolling: _File | None = None
         self._rolling_since = 0.0
         self._last_frames = -1.0
@@ -299,7 +299,12 @@ class Recorder:
         self.enforce_budget()
 
     def open_files(self) -> list[Path]:
-        return [f.path for f in (self.rolling, self.execution.file if self.execution else None) if f is not None]
+        files = (self.rolling, self.execution.file if self.execution else None, *self._files(self.finishing))
+        return [f.path for f in files if f is not None]
+
+    @staticmethod
+    def _files(executions: list[Execution]) -> list[_File]:
+        return [ex.file for ex in executions]
 
     def enforce_budget(self) -> None:
         """Delete the oldest closed recordings while the folder holds more than the disk budget."""
@@ -401,6 +406,8 @@ class Recorder:
         meaning = command.to_dict()
         record = {"payload_text": text, "payload_base64": b64, "encoding": encoding or "", "command": meaning}
         kind = "baseline" if isinstance(command, BaselineCommand) else "latent"
+        if self.execution is not None and self.execution.ended_mono_s is not None:
+            self._end_hold()  # the motion had ended: a new command ends its hold, and starts its own file
         if self.execution is None:
             self._open_execution(kind, meaning, command.command_id, wall_ns, mono_s)
             self.execution.payload = (bytes(payload), encoding or "")
@@ -504,8 +511,9 @@ class Recorder:
     # --- what the adapter adds -----------------------------------------------------------------------
 
     def add_queried(self, ex: Execution, what: str, payload: bytes) -> None:
-        """A reply the adapter got for this execution ("model/info", "model/trajectory", "planner/plan")."""
-        if self.execution is not ex:
+        """A reply the adapter got for an execution whose hold ended ("model/info", "model/trajectory",
+        "planner/plan"); it goes into that execution's file."""
+        if ex not in self.finishing:
             return
         ch = QUERIED_CHANNELS[what]
         try:
@@ -514,7 +522,11 @@ class Recorder:
             ex.extra[f"{what.replace('/', '_')}_error"] = str(e)
             return
         now = self._wall_ns()
-        self._emit(ch, _JSON.encode(msg.to_dict()), now, now)
+        data = _JSON.encode(msg.to_dict())
+        if ch.topic not in self.config.exclude:
+            ex.file.write(ch, data, now, now)
+            if self._live is not None:
+                self._live.log(ch, data, now)
         if what == "model/info":
             info = msg.info
             ex.extra.update({"model": msg.model, "family": str(info.get("family", "")),
@@ -523,19 +535,33 @@ class Recorder:
                              "model_source": str(info.get("source", ""))})
 
     def note(self, ex: Execution, key: str, value: str) -> None:
-        if self.execution is ex:
+        if ex in self.finishing:
             ex.extra[key] = value
 
     def finish(self, ex: Execution) -> None:
-        """The adapter is done with the hold's queries: close the execution file."""
-        if self.execution is ex:
-            self._close_execution()
+        """The adapter is done with the hold's queries: close the execution's file."""
+        if ex in self.finishing:
+            self.finishing.remove(ex)
+            self._close(ex)
 
-    def _close_execution(self) -> None:
-        ex = self.execution
+    def _end_hold(self) -> None:
+        """The open execution's hold is over (its time, or a new command): the stream goes elsewhere from now;
+        the adapter's queries (where it asks any) go into its file, then `finish` closes it."""
+        ex, self.execution = self.execution, None
         if ex is None:
             return
-        self.execution = None
+        if self._on_hold_end is not None and ex.outcome in ("done", "stopped", "fault"):
+            self.finishing.append(ex)
+            self._on_hold_end(ex)
+        else:
+            self._close(ex)
+
+    def _close_execution(self) -> None:
+        ex, self.execution = self.execution, None
+        if ex is not None:
+            self._close(ex)
+
+    def _close(self, ex: Execution) -> None:
         if ex.tip_path:
             now = self._wall_ns()
             ex.file.write(DERIVED_CHANNELS["scene"], self.scene.path("executed_tip_path", ex.tip_path, now,
@@ -555,7 +581,7 @@ class Recorder:
         execution whose trajectory is still in its queue."""
         now = self._stream_mono_s if mono_s is None else mono_s
         ex = self.execution
-        if ex is not None and not ex.finishing:
+        if ex is not None:
             if ex.ended_mono_s is None and not ex.trajectory_id and now - ex.opened_mono_s > self.config.plan_timeout_s:
                 self._end(ex, "no_trajectory", f"no trajectory within {self.config.plan_timeout_s:g} s of the "
                           "command", now)
@@ -564,12 +590,8 @@ class Recorder:
             if ex.ended_mono_s is not None:
                 wait = self.config.hold_s if ex.outcome in ("done", "stopped", "fault") else 0.0
                 if now - ex.ended_mono_s >= wait:
-                    ex.finishing = True
-                    if self._on_hold_end is not None and ex.outcome in ("done", "stopped", "fault"):
-                        self._on_hold_end(ex)  # the adapter's queries; it calls finish(ex)
-                    else:
-                        self._close_execution()
-        for f in (self.rolling, self.execution.file if self.execution is not None else None):
+                    self._end_hold()
+        for f in (self.rolling, self.execution.file if self.execution is not None else None, *self._files(self.finishing)):
             if f is not None:
                 f.flush()
         if now - self._budget_checked >= 5.0:  # the files being written grow too
@@ -587,6 +609,8 @@ class Recorder:
             if not ex.outcome:
                 ex.outcome, ex.reason = "recorder_stopped", "the recorder stopped during the execution"
             self._close_execution()
+        for ex in list(self.finishing):
+            self.finish(ex)
         if self.rolling is not None:
             f, self.rolling = self.rolling, None
             self._close_file(f, {})

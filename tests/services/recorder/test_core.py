@@ -140,3 +140,23 @@ def test_an_unwritable_folder_is_a_clear_error(tmp_path):
     (tmp_path / "file").write_text("")
     with pytest.raises(RecorderError, match=r"recorder.directory '.*file/recordings' is not writable: .*--directory"):
         Recorder(RecorderConfig(directory=tmp_path / "file" / "recordings"))
+
+
+def test_a_command_during_the_hold_ends_it_and_starts_its_own_file(tmp_path):
+    clock, events, ended = Clock(), [], []
+    rec = _recorder(tmp_path, clock, events, ended)
+    execution(rec.handle, clock, "first", states=300)
+    clock.advance(0.3)  # within the hold
+    execution(rec.handle, clock, "second", states=300)
+    assert [e.command_id for e in ended] == ["first"]  # its hold ended with the second command
+    info = ModelInfo(model="curvvae", info={"family": "curvvae", "weights_sha256": "cd" * 32})
+    rec.add_queried(ended[0], "model/info", info.encode())  # the reply comes while the second one runs
+    rec.finish(ended[0])
+    rec.close()
+    for cid in ("first", "second"):
+        path, = tmp_path.glob(f"*_{cid}.mcap")
+        _, msgs, meta = _read(path)
+        topics = [t for t, _ in msgs]
+        assert topics.count("/fork/latent") == 1 and topics.count("/controller/trajectory") == 1, cid
+        assert meta[EXECUTION_METADATA]["command_id"] == cid and meta[EXECUTION_METADATA]["outcome"] == "done"
+        assert (topics.count("/model/info") == 1) == (cid == "first")

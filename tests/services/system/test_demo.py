@@ -18,8 +18,10 @@ import json
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from services.system.demo import GOALS
 
@@ -47,6 +49,18 @@ def test_curvvae_demo_executes_the_models_stored_strategies_within_the_figures(t
     for p in summary["images"]:
         assert open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     assert (out / "demo.json").exists()
+    # the stack's recorder: one MCAP file per execution, each named by its run, opened with the mcap reader
+    files = sorted((out / "recordings").glob("*_demo-tilt*.mcap"))
+    assert [Path(r["recording"]) for r in runs] == files, (files, [r["recording"] for r in runs])
+    for r, path in zip(runs, files):
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+            meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        assert counts["/fork/latent"] == 1 and counts["/controller/trajectory"] == 1 and counts["/robot/state"] > 1000
+        assert meta["execution"]["outcome"] == "done" and meta["execution"]["command_id"].endswith(
+            f"tilt{int(r['tilt_deg'])}")
 
 
 ATTEMPTS = 3
