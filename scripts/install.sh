@@ -74,7 +74,7 @@ if [ -n "$ROOT" ]; then
     SYSTEMCTL=0
 fi
 D_PREFIX=$ROOT$PREFIX D_SYSCONF=$ROOT$SYSCONFDIR D_UNITDIR=$ROOT$UNITDIR
-SERVICES=(router model_server sim_robot rt_controller planner console)   # settings sections
+SERVICES=(router model_server sim_robot rt_controller planner console recorder)   # settings sections
 unit_of() { echo "curvvae-${1//_/-}"; }                           # model_server -> curvvae-model-server
 role_of() { if [ "$1" = console ]; then echo operator; else echo "$1"; fi; }  # its Zenoh identity
 note() { echo "install.sh: $*"; }
@@ -118,7 +118,7 @@ site_file() {  # site_file DEST SRC_USRPWD SRC_MTLS
 
 # --- 1. the environment -------------------------------------------------------------------
 SCRIPTS=(curvvae curvvae-router curvvae-model-server curvvae-sim-robot curvvae-rt-controller curvvae-planner
-         curvvae-console)
+         curvvae-console curvvae-recorder)
 mkdir -p "$D_PREFIX/bin"
 if [ -n "$VENV_FROM" ]; then
     VENV_FROM=$(cd "$VENV_FROM" && pwd)

@@ -41,3 +41,7 @@ scrape_configs:
     static_configs:
       - targets: ["127.0.0.1:9465"]
         labels: {service: console, host: rt-pc}
+  - job_name: curvvae-recorder
+    static_configs:
+      - targets: ["127.0.0.1:9466"]
+        labels: {service: recorder, host: rt-pc}

@@ -15,7 +15,7 @@
 set -euo pipefail
 umask 077
 SYSCONFDIR=${1:-/etc/curvvae}
-ROLES=(model_server planner rt_controller sim_robot operator observer)  # = services/router/acl.py roles()
+ROLES=(model_server planner rt_controller sim_robot operator observer recorder)  # = services/router/acl.py roles()
 dir="$SYSCONFDIR/zenoh/credentials"
 (umask 022; mkdir -p "$SYSCONFDIR/zenoh")  # the router reads its access control in there
 mkdir -p "$dir"

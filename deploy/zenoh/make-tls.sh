@@ -27,7 +27,7 @@ while [ $# -gt 0 ]; do
     esac
     shift
 done
-ROLES=(model_server planner rt_controller sim_robot operator observer)  # = services/router/acl.py roles()
+ROLES=(model_server planner rt_controller sim_robot operator observer recorder)  # = services/router/acl.py roles()
 command -v openssl > /dev/null || { echo "make-tls.sh: openssl is needed" >&2; exit 2; }
 dir="$SYSCONFDIR/zenoh/tls"
 (umask 022; mkdir -p "$dir")

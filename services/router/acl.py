@@ -115,6 +115,10 @@ def roles(keys: Keys = KEYS) -> tuple[Role, ...]:
         Role("observer", "read-only: dashboards, a second screen, a read-only latent console, students; can never "
              "move the arm",
              subscribes=(*watched, keys.trials_prompt), queries=looked_up, watches=True, alive_as=("console",)),
+        Role("recorder", "read-only: every stream, command and event into MCAP files; asks the model server and "
+             "the planner's dry run once an execution's hold ends; can never move the arm",
+             publishes=(keys.events("recorder"),), subscribes=(*watched, keys.trials_prompt, keys.trials_answer),
+             queries=(keys.model_info_all, keys.model_trajectory_all, keys.planner_plan), alive=True),
     )
 
 

@@ -1,4 +1,4 @@
-"""Fixtures of the deployment tests: one installed tree and, on demand, its six units running.
+"""Fixtures of the deployment tests: one installed tree and, on demand, its units running.
 
 The running deployment is shared by the tests that only observe it or send it harmless
 traffic (start-up costs ~10 s on two cores); the test that stops it runs last

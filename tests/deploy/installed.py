@@ -29,8 +29,8 @@ from tests.services.runtime.helpers import REPO, free_port
 
 from .unitrun import RunningUnit, load_unit
 
-SERVICES = ("router", "model_server", "sim_robot", "rt_controller", "planner", "console")
-ROLES = ("model_server", "planner", "rt_controller", "sim_robot", "operator", "observer")
+SERVICES = ("router", "model_server", "sim_robot", "rt_controller", "planner", "console", "recorder")
+ROLES = ("model_server", "planner", "rt_controller", "sim_robot", "operator", "observer", "recorder")
 INSTALL = REPO / "scripts" / "install.sh"
 
 
