@@ -145,3 +145,18 @@ def test_bad_input_is_a_timing_error_naming_it():
         time_path(HOME, q, V_MAX, A_MAX, CONFIG, RequestedTiming(0, np.array([0.1, -0.1])))
     with pytest.raises(TimingError, match="do not move"):
         time_path(HOME, np.repeat(HOME[None], 3, axis=0), V_MAX, A_MAX, CONFIG)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), n=st.integers(2, 60), rough=st.booleans(),
+       request=st.one_of(st.none(), st.floats(0.05, 20.0)))
+def test_the_law_never_goes_back_and_runs_the_whole_path_rest_to_rest(seed, n, rough, request):
+    q = rough_path(seed, n) if rough else smooth_path(seed, n)
+    requested = None if request is None or n < 3 else RequestedTiming(1, np.full(n - 2, request / (n - 2)))
+    timing = time_path(HOME, q, V_MAX, A_MAX, CONFIG, requested)
+    law, length = timing.trajectory.law, timing.trajectory.path.length
+    tau = np.linspace(0.0, law.duration_s, 4001)
+    s, sd = law.derivatives(tau)[:2]
+    assert np.all(sd >= -1e-12) and np.all(np.diff(s) >= -1e-12 * length)  # monotone in time
+    assert abs(s[0]) <= 1e-12 * length and abs(s[-1] - length) <= 1e-9 * length
+    assert abs(sd[0]) <= 1e-12 and abs(sd[-1]) <= 1e-12  # from rest, to rest
