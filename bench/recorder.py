@@ -2,8 +2,8 @@
 
     python bench/recorder.py [--minutes 10] [--every-s 20] [--replays 10] [--out runs/bench-recorder]
 
-Starts a private stack (model server, sim robot, rt controller, planner; free ports) and a recorder
-beside it. For the first half of the minutes the recorder runs; for the second half it is stopped; in both
+Starts a private stack as `curvvae up` does (model server, sim robot, rt controller, planner and the
+recorder; free ports). For the first half of the minutes the recorder runs; for the second half it is stopped; in both
 an execution (the CurvVAE's stored tilt latents in turn) starts every `--every-s` seconds, so the
 controller's figures of the two halves come from the same run. Then up to `--replays` of the recorded
 executions are replayed (`curvvae replay`) and compared with their recordings.
@@ -24,8 +24,6 @@ import argparse
 import json
 import os
 import signal
-import socket
-import subprocess
 import sys
 import time
 import urllib.request
@@ -44,12 +42,6 @@ from services.system.stack import METRICS_BASE_PORT, Stack, free_offset
 
 REPO = Path(__file__).resolve().parents[1]
 PERIOD_S = 0.002
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _cpu_s(pid: int) -> float:
@@ -141,7 +133,7 @@ def main() -> int:
     table = stored_tilt_latents(artifact.load(DEFAULT_MODELS_DIR / "curvvae"))
     latents = [table[t].tolist() for t in sorted(table)]
     offset = free_offset()
-    st = Stack(port_offset=offset, metrics_base_port=METRICS_BASE_PORT, log_dir=out / "logs", recorder=False)
+    st = Stack(port_offset=offset, metrics_base_port=METRICS_BASE_PORT, log_dir=out / "logs", recordings_dir=rec_dir)
     half_s = args.minutes * 30.0
     result: dict = {"bench": "recorder", "minutes": args.minutes, "every_s": args.every_s}
     st.start()
@@ -149,11 +141,7 @@ def main() -> int:
         with st.session("bench") as session:
             st.wait_ready(session, 120)
             metrics = f"http://127.0.0.1:{st.metrics['rt_controller']}/metrics"
-            rec = subprocess.Popen([sys.executable, "-m", "services.recorder.main", "--zenoh-embedded-port-offset",
-                                    str(offset), "--metrics-port", "0", "--directory", str(rec_dir),
-                                    "--zenoh-listen", f"tcp/127.0.0.1:{_free_port()}"],
-                                   stdout=open(out / "logs" / "bench_recorder.log", "w"), stderr=subprocess.STDOUT)
-            time.sleep(3.0)  # its subscriptions reach the publishers
+            rec = st.procs["recorder"]  # the stack's own, as `curvvae up` starts it
             print(f"recorder on for {half_s:.0f} s", flush=True)
             h0, w0, c0 = _histogram(metrics), time.monotonic(), _cpu_s(rec.pid)
             on = _executions(session, st, latents, half_s, args.every_s, "on")
