@@ -15,7 +15,8 @@ Last line, JSON:
 - periods_over_4ms_on / _off: the controller's loop periods longer than 4 ms in each half, and
   period_deviation_p99_us_on / _off: the 99th percentile of |period - 2 ms| (from its histogram);
 - bytes_per_s: bytes of the execution files per second of execution (compression on);
-- replay_waypoints_identical, replay_plan_max_diff, replay_tip_rms_diff_mm: the worst of the replays.
+- replay_waypoints_identical, replay_plan_max_diff (the learned fork-tip targets, m), replay_tip_rms_diff_mm:
+  the worst of the replays; replay_plan_timing_max_diff_s: the learned part's timing, reported.
 """
 
 from __future__ import annotations
@@ -175,6 +176,8 @@ def main() -> int:
             result["replay_waypoints_identical"] = bool(ok) and all(x["waypoints_identical"] for x in ok)
             result["replay_plan_max_diff"] = max((x["plan_max_diff"] for x in ok if x["plan_max_diff"] is not None),
                                                  default=None)
+            result["replay_plan_timing_max_diff_s"] = max((x["plan_timing_max_diff_s"] for x in ok
+                                                           if x["plan_timing_max_diff_s"] is not None), default=None)
             result["replay_tip_rms_diff_mm"] = max((x["tip_rms_diff_mm"] for x in ok
                                                     if x["tip_rms_diff_mm"] is not None), default=None)
     finally:

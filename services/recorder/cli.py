@@ -110,9 +110,10 @@ def run_replay(args) -> int:
         w = result["waypoints_identical"]
         print(f"replayed {args.file.name} as {result['trajectory_id']}: {result['message']}")
         print(f"  learned waypoints  {'identical (bit for bit)' if w else 'none (a baseline)' if w is None else 'DIFFERENT'}")
-        d = result["plan_max_diff"]
-        print(f"  plan (learned part: tip targets, timing)  max difference "
-              f"{'n/a' if d is None else f'{d:.3g}'} (<= {result['plan_tolerance']:g})")
+        d, dt = result["plan_max_diff"], result["plan_timing_max_diff_s"]
+        print(f"  plan               learned fork-tip targets: max difference {'n/a' if d is None else f'{d:.3g}'} m "
+              f"(<= {result['plan_tolerance']:g}); its timing: {'n/a' if dt is None else f'{dt:.3g}'} s (from "
+              "the arm's pose, reported)")
         t = result["tip_rms_diff_mm"]
         print(f"  executed tip path  RMS difference {'n/a' if t is None else f'{t:.3f}'} mm "
               f"(<= {result['tolerance_mm']:g} mm)")

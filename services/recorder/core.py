@@ -241,6 +241,9 @@ class Recorder:
         self._live = live
         self._wall_ns, self._mono_s = wall_ns, mono_s
         self.scene = scene or ArmScene()
+        from curvvae.robot.kinematics import Kinematics
+
+        self._kin = Kinematics()  # loaded now, not in the first execution (Pinocchio takes a second)
         self.directory = Path(config.directory)
         self.execution: Execution | None = None
         self.finishing: list[Execution] = []  # hold over, the adapter's queries under way (then `finish`)
@@ -456,10 +459,7 @@ class Recorder:
             return
         if msg.trajectory_id != ex.trajectory_id:
             return
-        from curvvae.robot.kinematics import Kinematics
-
-        kin = getattr(self, "_kin", None) or Kinematics()
-        self._kin = kin
+        kin = self._kin
         ex.trajectory, ex.trajectory_wall_ns = msg, wall_ns
         ex.planned_tip = planned_tips(msg.q_rad, kin)
         tips = ex.planned_tip[0]

@@ -8,9 +8,10 @@ with the recorded one:
 
 - the model server's learned waypoints, asked the same way the recorder asked: equal bit for bit (the same
   weights, by their sha256, are required before anything is sent);
-- the plan, as the planner's dry run gives it once the hold ends: the learned part's fork-tip targets and
-  its timing (from the learned start) to 1e-9. The joint angles and the approach are not compared to
-  that: they are solved from wherever the arm is when the command arrives, which is never the same twice;
+- the plan, as the planner's dry run gives it once the hold ends: the learned part's fork-tip targets to
+  1e-9 m. Its timing (from the learned start) is reported, not held to that: the time law follows the
+  joint-space path, and the joint angles (like the approach) are solved from wherever the arm is when the
+  command arrives, which is never the same twice to the last bit;
 - the executed fork-tip path over the learned part, timed from its start: RMS distance within a stated
   tolerance (0.5 mm by default).
 """
@@ -337,15 +338,15 @@ def tip_rms_diff_mm(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.nd
     return float(np.sqrt(np.mean(np.sum((pa[keep] - pb_at) ** 2, axis=1))) * 1e3)
 
 
-def plan_diff(a: PlanReply, b: PlanReply) -> float:
-    """Largest difference of the learned part: fork-tip targets (m) and times from its start (s)."""
+def plan_diff(a: PlanReply, b: PlanReply) -> tuple[float, float]:
+    """The learned part's largest differences: its fork-tip targets (m), and its times from its start (s)."""
     na, nb = a.n_approach, b.n_approach
     ta, tb = a.tip_position_m[na:], b.tip_position_m[nb:]
     if ta.shape != tb.shape:
-        return float("inf")
+        return float("inf"), float("inf")
     ga = a.time_to_goal_s[na:] - a.time_to_goal_s[na]
     gb = b.time_to_goal_s[nb:] - b.time_to_goal_s[nb]
-    return float(max(np.abs(ta - tb).max(), np.abs(ga - gb).max()))
+    return float(np.abs(ta - tb).max()), float(np.abs(ga - gb).max())
 
 
 def compare(recorded: Recording, reply: TrajectoryReply | None, plan: PlanReply | None,
@@ -360,7 +361,8 @@ def compare(recorded: Recording, reply: TrajectoryReply | None, plan: PlanReply 
     else:
         out["waypoints_identical"] = None  # a baseline has none (or the recording lacks them)
     old_plan = recorded.first("/planner/plan")
-    out["plan_max_diff"] = plan_diff(PlanReply.from_dict(old_plan), plan) if plan is not None and old_plan else None
+    tips, times = plan_diff(PlanReply.from_dict(old_plan), plan) if plan is not None and old_plan else (None, None)
+    out["plan_max_diff"], out["plan_timing_max_diff_s"] = tips, times
     got = recorded.trajectory()
     if got is not None:
         t, _, p, _ = recorded.states()
