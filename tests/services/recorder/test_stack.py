@@ -27,7 +27,7 @@ from mcap.stream_reader import StreamReader
 
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import ControllerState, Event, RobotState
-from services.recorder.recordings import read
+from services.recorder.recordings import TIP_TOLERANCE_MM, ReplayRefused, read, replay
 from services.system.send import Execution, latent_text, planner_subscribed, put_latent
 from services.system.stack import Stack, free_offset
 
@@ -245,3 +245,48 @@ def test_the_disk_budget_rotates_the_oldest_files_with_an_event(stack, tmp_path)
     assert ev.level == "warning" and "disk budget" in ev.message
     assert ev.details["removed"][0] == old[0].name
     assert not old[0].exists() and not old[1].exists()
+
+
+def _rewritten(src: Path, dst: Path, info_change) -> Path:
+    """A copy of a recording whose /model/info is changed by `info_change` (with the mcap package)."""
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        w = Writer(out)
+        w.start(profile=reader.get_header().profile)
+        schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        channel_ids = {cid: w.register_channel(c.topic, c.message_encoding, schema_ids[c.schema_id])
+                       for cid, c in summary.channels.items()}
+        for _, ch, m in reader.iter_messages():
+            data = m.data
+            if ch.topic == "/model/info":
+                d = json.loads(data)
+                info_change(d)
+                data = json.dumps(d).encode()
+            w.add_message(channel_ids[ch.id], m.log_time, data, m.publish_time)
+        for md in reader.iter_metadata():
+            w.add_metadata(md.name, dict(md.metadata))
+        w.finish()
+    return dst
+
+
+def test_replay_sends_the_command_again_and_compares_or_refuses(stack, tmp_path):
+    st, session, rec_dir, _, _ = stack
+    path = _finished(rec_dir, "rec-one")
+    result = replay(path, session, st.keys, 90.0, TIP_TOLERANCE_MM)
+    assert result["waypoints_identical"] is True, result
+    assert result["plan_max_diff"] <= 1e-9, result
+    # the goal (0.5 mm) is the benchmark's, on a quiet machine; a loaded one stalls the loops
+    assert result["tip_rms_diff_mm"] < 2.0, result
+    # a model that is no longer served, or served with other weights: refused before anything is sent
+    gone = _rewritten(path, tmp_path / "gone.mcap", lambda d: d.update(model="no-such-model"))
+    with pytest.raises(ReplayRefused, match="'no-such-model' of gone.mcap is no longer served"):
+        replay(gone, session, st.keys, 90.0, TIP_TOLERANCE_MM)
+    other = _rewritten(path, tmp_path / "other.mcap", lambda d: d["info"].update(weights_sha256="0" * 64))
+    proc = subprocess.run([sys.executable, "-m", "services.system.cli", "replay", str(other), "--port-offset",
+                           str(st.port_offset), "--json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "refused: model 'curvvae' is served with other weights" in proc.stderr and "Nothing was sent" in proc.stderr
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["ok"] is False
