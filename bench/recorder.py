@@ -31,11 +31,11 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+from curvvae_proto.messages import ControllerState
 from mcap.reader import make_reader
 
 from curvvae import artifact
 from curvvae.latent_search import stored_tilt_latents
-from curvvae_proto.messages import ControllerState
 from services.model_server.config import DEFAULT_MODELS_DIR
 from services.recorder.recordings import TIP_TOLERANCE_MM, read, replay
 from services.system.send import Execution, latent_text, planner_subscribed, put_latent

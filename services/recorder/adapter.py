@@ -5,23 +5,25 @@
   <prefix>/model/<m>/info, <prefix>/model/<m>/trajectory, <prefix>/planner/plan
                                                            queried once an execution's hold ends
 
-Subscriber callbacks only stamp a sample and queue it; one thread decodes and writes (core.Recorder), so
-Zenoh's threads are never held up by the disk. The queries at the end of a hold run in their own thread and
-hand their replies to the writer through the same queue.
+Subscriber callbacks only stamp a sample and append it to a deque; one thread decodes and writes
+(core.Recorder), so Zenoh's threads are never held up by the disk. The writer takes what has gathered
+every few milliseconds rather than waking for each sample: at a thousand samples a second, a wake-up per
+sample (a condition variable, the GIL handed back and forth) would cost more than the writing. The
+queries at the end of a hold run in their own thread and hand their replies to the writer the same way.
 """
 
 from __future__ import annotations
 
+import collections
 import logging
-import queue
 import threading
 import time
 
 import numpy as np
 import zenoh
-
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import TrajectoryRequest
+
 from services.runtime.session import undeclare_all
 
 from .core import Execution, Recorder
@@ -31,12 +33,13 @@ log = logging.getLogger("curvvae.recorder")
 
 _FINISH, _QUERIED = object(), object()
 MAX_BACKLOG = 200_000  # ~3 min of every stream; past it samples are dropped and counted
+WRITER_PERIOD_S = 0.005
 
 
 class RecorderAdapter:
     def __init__(self, session, recorder_factory, settings, events, metrics, keys) -> None:
         self.session, self.settings, self.events, self.metrics, self.keys = session, settings, events, metrics, keys
-        self._q: queue.Queue = queue.Queue(MAX_BACKLOG)
+        self._q: collections.deque = collections.deque()  # append and popleft are atomic: no lock
         self._stop = threading.Event()
         self.recorder: Recorder = recorder_factory(self._event, self._hold_ended)
         self._counted = dict(self.recorder.stats)
@@ -55,30 +58,29 @@ class RecorderAdapter:
         self.events.emit(level, code, message, details)
 
     def _on_sample(self, sample) -> None:
-        try:
-            self._q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding),
-                                time.time_ns(), time.monotonic()))
-        except queue.Full:
+        if len(self._q) >= MAX_BACKLOG:
             self.metrics.dropped.inc()
+            return
+        self._q.append((str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns(),
+                        time.monotonic()))
 
     # --- the writer thread ---------------------------------------------------------------------------
 
     def _run(self) -> None:
         rec = self.recorder
         next_tick = 0.0
+        q = self._q
         while not self._stop.is_set():
             try:
-                item = self._q.get(timeout=0.1)
-            except queue.Empty:
-                item = None
-            try:
-                if item is not None:
-                    self._apply(item)
+                for _ in range(min(len(q), 2000)):  # what has gathered (a round at most 2 s of the streams)
+                    self._apply(q.popleft())
                 now = time.monotonic()
                 if now >= next_tick:
                     next_tick = now + 0.1
-                    rec.tick(now if self._q.empty() else None)
+                    rec.tick(None if q else now)
                     self._update_metrics()
+                if not q:
+                    time.sleep(WRITER_PERIOD_S)
             except OSError as e:  # the disk: say so once per problem, keep the service up
                 self.events.fault("recording_failed", f"could not write a recording: {e}", error=str(e))
                 time.sleep(1.0)
@@ -117,7 +119,7 @@ class RecorderAdapter:
             if s[name] > c[name]:
                 metric.inc(s[name] - c[name])
         self._counted = dict(s)
-        backlog = self._q.qsize()
+        backlog = len(self._q)
         self.metrics.backlog.set(backlog)
         now = time.monotonic()
         if backlog > 2000 and now - self._behind_logged > 10.0:  # the CPU it needs goes elsewhere
@@ -145,7 +147,7 @@ class RecorderAdapter:
 
     def _ask_all(self, ex: Execution) -> None:
         try:
-            put = self._q.put
+            put = self._q.append
             cmd, rep = ex.command, ex.report
             if ex.kind == "latent":
                 model = str(rep.get("model") or cmd.get("model") or "")
@@ -167,7 +169,7 @@ class RecorderAdapter:
                     put((_QUERIED, ex, "planner/plan", self._ask(self.keys.planner_plan, payload,
                                                                   zenoh.Encoding(encoding) if encoding else None)))
         finally:
-            self._q.put((_FINISH, ex))
+            self._q.append((_FINISH, ex))
 
     def close(self) -> None:
         undeclare_all(self._subs)
@@ -177,8 +179,8 @@ class RecorderAdapter:
         # what is still queued goes in, then the files are finished
         while True:
             try:
-                item = self._q.get_nowait()
-            except queue.Empty:
+                item = self._q.popleft()
+            except IndexError:
                 break
             try:
                 self._apply(item)

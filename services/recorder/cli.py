@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -80,9 +79,9 @@ def run_show(args) -> int:
 
 
 def run_replay(args) -> int:
-    from services.runtime.session import StartupError, open_session
-
     from curvvae_proto.keys import KEYS
+
+    from services.runtime.session import StartupError, open_session
 
     from .recordings import RecordingError, ReplayRefused, replay
 

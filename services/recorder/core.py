@@ -23,7 +23,6 @@ from __future__ import annotations
 import base64
 import dataclasses
 import datetime
-import io
 import json
 import logging
 import os
@@ -35,11 +34,10 @@ from typing import Any
 
 import msgspec
 import numpy as np
-from mcap.writer import CompressionType, Writer
-
 from curvvae_proto.baseline import parse_fork_command
 from curvvae_proto.codec import ProtoError
-from curvvae_proto.messages import BaselineCommand, ControllerState, Event, JointTrajectory, LatentCommand
+from curvvae_proto.messages import BaselineCommand, ControllerState, Event, JointTrajectory
+from mcap.writer import CompressionType, Writer
 
 from .figures import planned_tips, tip_figures
 from .scene import ArmScene

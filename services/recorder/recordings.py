@@ -27,10 +27,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from curvvae_proto.messages import JointTrajectory, PlanReply, RobotState, TrajectoryReply
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
-
-from curvvae_proto.messages import JointTrajectory, PlanReply, RobotState, TrajectoryReply
 
 from .core import EXECUTION_METADATA
 from .figures import GOALS, SETTLE_S, planned_tips, tip_figures
@@ -424,6 +423,7 @@ def replay(path: Path, session, keys, timeout_s: float, tolerance_mm: float, que
            ask=None) -> dict[str, Any]:
     """Send the recorded command again, follow it, and compare (module docstring). Raises ReplayRefused."""
     from curvvae_proto.messages import BaselineCommand, ErrorReply, LatentCommand, ModelInfo, TrajectoryRequest
+
     from services.system.send import Execution, baseline_text, latent_text, planner_subscribed, put_latent
 
     rec = read(path)
@@ -431,7 +431,6 @@ def replay(path: Path, session, keys, timeout_s: float, tolerance_mm: float, que
     ask = ask or (lambda k, payload=None: _ask(session, k, payload, query_timeout_s))
     recorded_info = rec.first("/model/info")
     new_id = f"{(record['command'].get('command_id') or 'replay')[:100]}-replay-{uuid.uuid4().hex[:6]}"
-    report = rec.report()
     if key == "fork/latent":
         cmd = LatentCommand.from_dict(record["command"])
         if recorded_info is None:

@@ -22,7 +22,6 @@ from typing import Any
 
 import msgspec
 import numpy as np
-
 from curvvae_proto import messages as M
 from curvvae_proto.codec import Message
 from curvvae_proto.keys import Keys

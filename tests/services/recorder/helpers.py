@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 
 import numpy as np
+from curvvae_proto.messages import ControllerState, Event, JointTrajectory, RobotEffort, RobotState
 
 from curvvae.robot.gen3 import HOME_Q_RAD
-from curvvae_proto.messages import ControllerState, Event, JointTrajectory, RobotEffort, RobotState
 
 Q0 = np.array(HOME_Q_RAD)
 

@@ -6,9 +6,9 @@ import json
 from pathlib import Path
 
 import pytest
+from curvvae_proto.messages import ModelInfo, RobotState
 from mcap.reader import make_reader
 
-from curvvae_proto.messages import ModelInfo, RobotState
 from services.recorder.core import EXECUTION_METADATA, Recorder, RecorderConfig, RecorderError
 
 from .helpers import Clock, execution

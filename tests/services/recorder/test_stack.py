@@ -14,19 +14,17 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
+from curvvae_proto.codec import ProtoError
+from curvvae_proto.messages import ControllerState, Event, RobotState
 from mcap.reader import make_reader
 from mcap.records import Channel as McapChannel
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 
-from curvvae_proto.codec import ProtoError
-from curvvae_proto.messages import ControllerState, Event, RobotState
 from services.recorder.recordings import TIP_TOLERANCE_MM, ReplayRefused, read, replay
 from services.system.send import Execution, latent_text, planner_subscribed, put_latent
 from services.system.stack import Stack, free_offset
