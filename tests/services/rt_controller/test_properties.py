@@ -74,10 +74,12 @@ def test_the_state_check_flags_exactly_the_implausible_states(q, dq):
 
 def _trajectory(rng: np.random.Generator, n: int) -> PreparedTrajectory:
     """Waypoints inside the position limits, spaced in time so that no joint needs more than its speed limit."""
-    q = np.where(BOUNDED, rng.uniform(np.where(BOUNDED, LO, -1), np.where(BOUNDED, HI, 1), (n, NJ)),
-                 rng.uniform(-6.0, 6.0, (n, NJ)))
+    # near a random pose (a trajectory across the whole range would be tens of seconds of ticks)
+    centre = rng.uniform(np.where(BOUNDED, LO, -4.0), np.where(BOUNDED, HI, 4.0))
+    q = np.where(BOUNDED, np.clip(centre + rng.uniform(-0.5, 0.5, (n, NJ)), LO, HI),
+                 centre + rng.uniform(-0.5, 0.5, (n, NJ)))
     steps = np.abs(np.diff(q, axis=0, prepend=q[:1])) / VMAX  # seconds each joint needs between waypoints
-    dt = steps.max(axis=1) * rng.uniform(1.0, 3.0, n) + rng.uniform(0.01, 0.2, n)
+    dt = steps.max(axis=1) * rng.uniform(1.0, 1.5, n) + rng.uniform(0.01, 0.2, n)
     return PreparedTrajectory("p", q, np.cumsum(dt))
 
 
