@@ -237,8 +237,9 @@ def _sweep(st: _Stages, x_max: np.ndarray) -> np.ndarray:
 
     Backward, K_k = min(x_max_k, min_j K_{k+1} a_j + b_j) over stage k's back lines (K at the end is 0):
     the largest x from which the end, at rest, is still reachable. Forward from rest, x_{k+1} =
-    max(0, min(K_{k+1}, min_j x_k a_j + b_j)) over its forward lines. In C (_native.c, `sweep`): the same
-    operations in the same order; its Python statement is the test oracle (test_timing.py).
+    max(0, min(K_{k+1}, min_j x_k a_j + b_j)) over its forward lines. In C (_native.c, `sweep`); the tests
+    hold its result to these properties (rest to rest, under the limit curve, every stage feasible both ways,
+    no point raisable alone), not to a second copy of the code.
     """
     x = np.empty(len(x_max))
     _native.sweep(x_max=np.ascontiguousarray(x_max, dtype=np.float64), back_a=st.back.a, back_b=st.back.b,
