@@ -48,8 +48,9 @@ def add_system_commands(sub) -> None:
     up.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for every service")
     up.add_argument("--no-console", dest="console", action="store_false",
                     help="without the latent console (the web page on 127.0.0.1:8470 + the port offset)")
-    up.add_argument("--recordings", type=Path, default=Path("runs/recordings"),
-                    help="the recorder's folder: one MCAP file per execution (curvvae recordings list)")
+    up.add_argument("--recordings", type=Path, default=None,
+                    help="the recorder's folder: one MCAP file per execution (curvvae recordings list); default: "
+                         "recordings beside the log folder (runs/recordings)")
     up.add_argument("--no-recorder", dest="recorder", action="store_false", help="without the recorder")
     up.add_argument("--live-port", type=int, default=0, help="the recorder serves its channels live to the "
                     "Foxglove app (WebSocket, loopback) on this port (0: off)")
@@ -135,7 +136,8 @@ def run_up(args) -> int:
     stack = Stack(port_offset=offset, metrics_base_port=args.metrics_base_port, log_dir=args.log_dir,
                   log_level=args.log_level, args={"sim_robot": ["--mode", args.sim_mode],
                                                   "recorder": ["--live-port", str(args.live_port)]},
-                  console=args.console, recorder=args.recorder, recordings_dir=args.recordings)
+                  console=args.console, recorder=args.recorder,
+                  recordings_dir=args.recordings or args.log_dir.parent / "recordings")
     stopping = []
     old = {s: signal.signal(s, lambda *_: stopping.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0

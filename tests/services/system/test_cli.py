@@ -32,7 +32,7 @@ def _commands(register) -> set[str]:
 def test_the_command_line_has_the_librarys_commands_and_the_systems():
     library, system = _commands(add_library_commands), _commands(add_system_commands)
     assert {"data", "train", "evaluate", "pipeline", "plot", "analyse", "latent-search", "sweep", "import"} == library
-    assert {"up", "send", "demo", "query", "trials"} == system
+    assert {"up", "send", "demo", "query", "trials", "recordings", "replay"} == system
     (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
     assert set(sub.choices) == library | system
 

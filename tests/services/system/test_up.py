@@ -126,7 +126,7 @@ def test_a_killed_up_takes_its_services_with_it(tmp_path):
                 break
         assert "try:" in out, out
         children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
-        assert len(children) == 4, out
+        assert len(children) == 5, out  # the four services and the recorder
     finally:
         proc.kill()
         proc.wait(timeout=10)
