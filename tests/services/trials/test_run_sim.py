@@ -153,6 +153,8 @@ def _check_record(plan, r: dict) -> None:
     assert r["trajectory_id"] == r["command_id"]
     report_strategy = r["planner_report"].get("strategy")
     assert report_strategy == ("learned" if s.learned else s.name), r["planner_report"]
+    # the stack's recorder: the record names the execution's MCAP file
+    assert r["recording"].endswith(f"_{r['command_id']}.mcap") and Path(r["recording"]).is_file(), r["recording"]
     after = r["after"]
     assert after["placement"] == placed["placement"]
     assert r["timings"]["hold_s"] >= 5.0
