@@ -110,8 +110,8 @@ ext_modules = [
     # does not depend on what the compiler fuses
     _module("services.rt_controller._tick", "services/rt_controller/_tick.c",
             ["-O2", "-ffp-contract=off", "-fno-math-errno"], ("m",)),
-    # the planner's inverse kinematics (services/planner/ik.py) and the time law's sweeps (timing.py: no FMA
-    # contraction, so they compute what their Python statement computes to the last bit)
+    # the planner's inverse kinematics (services/planner/ik.py) and the time law's sweeps (timing.py): no FMA
+    # contraction, so a plan's doubles do not depend on what the compiler fuses (a replayed command plans the same)
     _module("services.planner._native", "services/planner/_native.c", ["-O2", "-ffp-contract=off", "-fno-math-errno"],
             ("m",)),
     # the training and decoding kernels, baseline build (fused.py)
