@@ -6,3 +6,5 @@ evaluation and self-describing artifacts.
 """
 
 __version__ = "0.1.0"
+# what every `curvvae` command exits with on bad input, after printing `error: <what was wrong>`
+EXIT_USAGE = 2

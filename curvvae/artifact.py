@@ -60,6 +60,9 @@ from curvvae.data.demos import DataError, Normaliser
 from curvvae.model import FAMILIES, LatentModel
 from curvvae.models.pca import PCA, PCAConfig
 from curvvae.models.vae import VAE, VAEConfig
+# where latent_stats come from: the model's own training latents, or the VAE prior N(0, I); one vocabulary
+# on disk and on the wire
+from curvvae_proto.messages import LATENT_STATS_SOURCES
 
 FORMAT = "curvvae.artifact/1"
 WEIGHTS = "model.safetensors"
@@ -67,8 +70,6 @@ META = "model.json"
 CURVE_PNG = "loss_curve.png"
 FOLDER_MODE = 0o755  # every artifact folder and file, whatever the umask (module docstring)
 FILE_MODE = 0o644
-# where latent_stats come from: the model's own training latents, or the VAE prior N(0, I)
-LATENT_STATS_SOURCES = ("training", "prior")
 
 
 class ArtifactError(ValueError):

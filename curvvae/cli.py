@@ -38,16 +38,17 @@ import sys
 import time
 from pathlib import Path
 
-from curvvae import artifact
+from curvvae import EXIT_USAGE, artifact
 from curvvae.artifact import ArtifactError
 from curvvae.data.cli import add_data_commands, output_file
 from curvvae.data.demos import DataError, DemoSet
-from curvvae.evaluate import Split, evaluate
+from curvvae.data.synth import SynthConfig
+from curvvae.evaluate import POSE_TRAIN_POINTS, TEST_FRACTION, Split, evaluate
 from curvvae.fit import fit, save_fit
+from curvvae.models.vae import VAEConfig
 from curvvae.sweep_cli import add_sweep_command
 from curvvae.train import TrainConfig
 
-EXIT_USAGE = 2
 EXIT_UNREACHED = 1  # latent-search: a target tilt the model cannot reach (--store: none the planner executes)
 USER_ERRORS = (DataError, ArtifactError, ValueError, OSError, FloatingPointError)
 DETERMINISTIC_HELP = "the same weights bit for bit on every CPU and any number of cores (slower; docs/reproduction.md)"
@@ -68,21 +69,29 @@ def _hidden(text: str) -> tuple[int, ...]:
     return widths
 
 
+def _sci(x: float) -> str:
+    """A weight as the paper writes it: 1e-3, not 0.001."""
+    mantissa, exponent = f"{x:e}".split("e")
+    return f"{float(mantissa):g}e{int(exponent)}"
+
+
 def _add_model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--setting", choices=("trajectory", "pose"), default="trajectory",
                    help="trajectory model g(z, t) (default) or the pose model of Fig. 4")
-    p.add_argument("--beta", type=float, default=None, help="KL weight (default 1e-3)")
-    p.add_argument("--gamma", type=float, default=None, help="curvature weight, curvvae only (default 1e-3)")
-    p.add_argument("--latent-dim", type=int, default=3)
-    p.add_argument("--hidden", type=_hidden, default=(1000,), help="hidden widths, e.g. 1000 or 500,500")
-    p.add_argument("--batches", type=int, default=3000)
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--beta", type=float, default=None, help=f"KL weight (default {_sci(VAEConfig.beta)})")
+    p.add_argument("--gamma", type=float, default=None,
+                   help=f"curvature weight, curvvae only (default {_sci(VAEConfig.gamma)})")
+    p.add_argument("--latent-dim", type=int, default=VAEConfig.latent_dim)
+    p.add_argument("--hidden", type=_hidden, default=VAEConfig.hidden, help="hidden widths, e.g. 1000 or 500,500")
+    p.add_argument("--batches", type=int, default=TrainConfig.batches)
+    p.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
+    p.add_argument("--lr", type=float, default=TrainConfig.lr)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--test-fraction", type=float, default=0.2,
+    p.add_argument("--test-fraction", type=float, default=TEST_FRACTION,
                    help="trajectory setting: share of demonstrations held out for testing")
-    p.add_argument("--train-points", type=int, default=200, help="pose setting: poses drawn for training")
-    p.add_argument("--fused", choices=("auto", "on", "off"), default="auto",
+    p.add_argument("--train-points", type=int, default=POSE_TRAIN_POINTS,
+                   help="pose setting: poses drawn for training")
+    p.add_argument("--fused", choices=("auto", "on", "off"), default=TrainConfig.fused,
                    help="fused C training kernels (auto: for the one-hidden-layer VAEs they run; off: autograd)")
     p.add_argument("--deterministic", action="store_true", help=DETERMINISTIC_HELP)
 
@@ -108,9 +117,9 @@ def add_library_commands(sub) -> None:
 
     pl = sub.add_parser("pipeline", help="synthesise -> clean -> train curvvae, betavae, pca -> evaluate")
     pl.add_argument("--out", type=Path, default=Path("runs/pipeline"))
-    pl.add_argument("--subjects", type=int, default=12)
+    pl.add_argument("--subjects", type=int, default=SynthConfig.subjects)
     pl.add_argument("--data-seed", type=int, default=0)
-    pl.add_argument("--batches", type=int, default=3000)
+    pl.add_argument("--batches", type=int, default=TrainConfig.batches)
     pl.add_argument("--seed", type=int, default=0)
     pl.add_argument("--deterministic", action="store_true", help=DETERMINISTIC_HELP)
     pl.add_argument("--quiet", action="store_true")

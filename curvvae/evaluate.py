@@ -20,6 +20,9 @@ import numpy as np
 from curvvae.data.demos import DataError, DemoSet
 from curvvae.model import LatentModel
 
+TEST_FRACTION = 0.2  # trajectory setting: share of demonstrations held out for testing
+POSE_TRAIN_POINTS = 200  # pose setting (Fig. 4): poses drawn for training, the others are the test set
+
 
 @dataclass
 class Split:
@@ -39,8 +42,8 @@ class Split:
                    seed=int(d["seed"]))
 
 
-def make_split(demos: DemoSet, setting: str, seed: int = 0, test_fraction: float = 0.2,
-               train_points: int = 200) -> Split:
+def make_split(demos: DemoSet, setting: str, seed: int = 0, test_fraction: float = TEST_FRACTION,
+               train_points: int = POSE_TRAIN_POINTS) -> Split:
     rng = np.random.default_rng(seed)
     if setting == "pose":
         total = demos.poses.shape[0] * demos.poses.shape[1]

@@ -15,7 +15,7 @@ import numpy as np
 
 from curvvae import artifact
 from curvvae.data.demos import DemoSet
-from curvvae.evaluate import Split, evaluate, make_split, split_data
+from curvvae.evaluate import POSE_TRAIN_POINTS, TEST_FRACTION, Split, evaluate, make_split, split_data
 from curvvae.model import LatentModel
 from curvvae.models.pca import PCA, PCAConfig
 from curvvae.models.vae import VAEConfig
@@ -53,10 +53,10 @@ def latent_stats(model: LatentModel, demos: DemoSet, split: Split) -> dict:
             "per": "demonstration" if model.is_trajectory_model else "pose"}
 
 
-def fit(demos: DemoSet, family: str, setting: str = "trajectory", *, latent_dim: int = 3,
-        beta: float | None = None, gamma: float | None = None, hidden: tuple[int, ...] = (1000,),
-        train: TrainConfig | None = None, split: Split | None = None, test_fraction: float = 0.2,
-        train_points: int = 200, progress: bool = True) -> FitResult:
+def fit(demos: DemoSet, family: str, setting: str = "trajectory", *, latent_dim: int = VAEConfig.latent_dim,
+        beta: float | None = None, gamma: float | None = None, hidden: tuple[int, ...] = VAEConfig.hidden,
+        train: TrainConfig | None = None, split: Split | None = None, test_fraction: float = TEST_FRACTION,
+        train_points: int = POSE_TRAIN_POINTS, progress: bool = True) -> FitResult:
     """Train one model. family: curvvae | betavae | pca; setting: trajectory | pose."""
     train = train or TrainConfig()
     split = split or make_split(demos, setting, seed=train.seed, test_fraction=test_fraction,
@@ -77,11 +77,11 @@ def fit(demos: DemoSet, family: str, setting: str = "trajectory", *, latent_dim:
                 raise ValueError(f"a beta-VAE has no curvature term: gamma must be 0, got {gamma}")
             gamma = 0.0
         else:
-            gamma = 1e-3 if gamma is None else gamma
+            gamma = VAEConfig.gamma if gamma is None else gamma
             if not gamma > 0:
                 raise ValueError(f"a CurvVAE needs gamma > 0 (gamma = 0 is the beta-VAE), got {gamma}")
         cfg = VAEConfig(data_dim=demos.dim, latent_dim=latent_dim, hidden=tuple(hidden), time_input=time_input,
-                        beta=1e-3 if beta is None else beta, gamma=gamma)
+                        beta=VAEConfig.beta if beta is None else beta, gamma=gamma)
         result = train_vae(cfg, train, x_train, demos.t if time_input else None, progress=progress)
         net, curve, fused = result.model, result.curve, result.fused
         ran_on = (result.kernel_variant, result.threads)

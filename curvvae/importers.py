@@ -64,10 +64,10 @@ PUBLISHED = {
 
 # The authors' layout: input_dim 7 (+1 time), latent_dim 3, one hidden layer of 1000 ReLUs,
 # trained with beta = gamma = 1e-3 (the model folder's name and model_args.p).
-DATA_DIM, LATENT_DIM, HIDDEN = 7, 3, 1000
+AUTHORS_DATA_DIM, AUTHORS_LATENT_DIM, AUTHORS_HIDDEN = 7, 3, 1000
 BETA = GAMMA = 1e-3
-N_TIMES = 64  # sample i of 64 has t = i / 64
-TIME_SCALE = (N_TIMES - 1) / N_TIMES  # t = u * 63/64 for the project's u = i / 63
+AUTHORS_N_TIMES = 64  # sample i of 64 has t = i / 64
+TIME_SCALE = (AUTHORS_N_TIMES - 1) / AUTHORS_N_TIMES  # t = u * 63/64 for the project's u = i / 63
 
 # x_norm = (x - mean) * scale, from the authors' notebooks' recorded outputs
 AUTHORS_MEAN = (0.00227658, -0.00117697, 0.01217820, -0.04935249, 0.37343377, -0.89429268, -0.01921521)
@@ -77,11 +77,13 @@ AUTHORS_QUAT_RATIO = 0.16
 
 # name -> shape, in the order of the authors' state dict description
 AUTHORS_TENSORS = {
-    "all_emb_layers.0.weight": (HIDDEN, DATA_DIM + 1), "all_emb_layers.0.bias": (HIDDEN,),
-    "fcmu.weight": (LATENT_DIM, HIDDEN), "fcmu.bias": (LATENT_DIM,),
-    "fclogvar.weight": (LATENT_DIM, HIDDEN), "fclogvar.bias": (LATENT_DIM,),
-    "all_recon_layers.0.weight": (HIDDEN, LATENT_DIM + 1), "all_recon_layers.0.bias": (HIDDEN,),
-    "all_recon_layers.1.weight": (DATA_DIM, HIDDEN), "all_recon_layers.1.bias": (DATA_DIM,),
+    "all_emb_layers.0.weight": (AUTHORS_HIDDEN, AUTHORS_DATA_DIM + 1),
+    "all_emb_layers.0.bias": (AUTHORS_HIDDEN,),
+    "fcmu.weight": (AUTHORS_LATENT_DIM, AUTHORS_HIDDEN), "fcmu.bias": (AUTHORS_LATENT_DIM,),
+    "fclogvar.weight": (AUTHORS_LATENT_DIM, AUTHORS_HIDDEN), "fclogvar.bias": (AUTHORS_LATENT_DIM,),
+    "all_recon_layers.0.weight": (AUTHORS_HIDDEN, AUTHORS_LATENT_DIM + 1),
+    "all_recon_layers.0.bias": (AUTHORS_HIDDEN,),
+    "all_recon_layers.1.weight": (AUTHORS_DATA_DIM, AUTHORS_HIDDEN), "all_recon_layers.1.bias": (AUTHORS_DATA_DIM,),
 }
 
 
@@ -177,14 +179,15 @@ def to_vae(tensors: dict[str, torch.Tensor]) -> VAE:
         w[:, column] *= TIME_SCALE  # float64, then one rounding to float32
         return w.to(torch.float32)
 
-    cfg = VAEConfig(data_dim=DATA_DIM, latent_dim=LATENT_DIM, hidden=(HIDDEN,), time_input=True, beta=BETA, gamma=GAMMA)
+    cfg = VAEConfig(data_dim=AUTHORS_DATA_DIM, latent_dim=AUTHORS_LATENT_DIM, hidden=(AUTHORS_HIDDEN,), time_input=True,
+                    beta=BETA, gamma=GAMMA)
     net = VAE(cfg)
     net.load_state_dict({
-        "encoder.0.weight": time_scaled(tensors["all_emb_layers.0.weight"], DATA_DIM),  # input (x, t)
+        "encoder.0.weight": time_scaled(tensors["all_emb_layers.0.weight"], AUTHORS_DATA_DIM),  # input (x, t)
         "encoder.0.bias": tensors["all_emb_layers.0.bias"],
         "encoder.2.weight": torch.cat([tensors["fcmu.weight"], tensors["fclogvar.weight"]]),  # rows: mu, logvar
         "encoder.2.bias": torch.cat([tensors["fcmu.bias"], tensors["fclogvar.bias"]]),
-        "decoder.0.weight": time_scaled(tensors["all_recon_layers.0.weight"], LATENT_DIM),  # input (z, t)
+        "decoder.0.weight": time_scaled(tensors["all_recon_layers.0.weight"], AUTHORS_LATENT_DIM),  # input (z, t)
         "decoder.0.bias": tensors["all_recon_layers.0.bias"],
         "decoder.2.weight": tensors["all_recon_layers.1.weight"],
         "decoder.2.bias": tensors["all_recon_layers.1.bias"],
@@ -290,12 +293,12 @@ def import_authors(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, *,
                                  "components 0.895901498102276)",
             },
         },
-        "training": {"by": source.repository, "beta": BETA, "gamma": GAMMA, "latent_dim": LATENT_DIM,
-                     "hidden": [HIDDEN], "trained": published["trained"] if same else None,
+        "training": {"by": source.repository, "beta": BETA, "gamma": GAMMA, "latent_dim": AUTHORS_LATENT_DIM,
+                     "hidden": [AUTHORS_HIDDEN], "trained": published["trained"] if same else None,
                      **({} if same else {"note": "settings of the published checkpoint's layout, assumed"})},
-        "data": {"description": published["data"] if same else None, "n_times": N_TIMES,
+        "data": {"description": published["data"] if same else None, "n_times": AUTHORS_N_TIMES,
                  "n_demonstrations": 155 if same else None},
-        "latent_stats": prior_latent_stats(LATENT_DIM),
+        "latent_stats": prior_latent_stats(AUTHORS_LATENT_DIM),
     }
     path = artifact.save(model, out_dir, meta, extra_files={"LICENSE.txt": licence_bytes})
     return ImportResult(path=path, sha256=digest, published_sha256=None if published is None else published["sha256"],

@@ -16,10 +16,9 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from curvvae import EXIT_USAGE
 from curvvae.data.demos import DataError, DemoSet
 from curvvae.sweep import CSV_NAME, FIGURE_NAME, PAPER_LRS, SUMMARY_NAME, SweepConfig, run_sweep
-
-EXIT_USAGE = 2
 
 # flag -> SweepConfig field, for the flags that override the budget (None: not given)
 _OVERRIDES = ("batches", "seeds", "betas", "gammas", "lrs", "pca_dims", "curvvae_beta", "curv_step",
@@ -42,7 +41,8 @@ def add_sweep_command(subparsers) -> argparse.ArgumentParser:
     sw.add_argument("--lrs", type=float, nargs="+", metavar="LR",
                     help=f"learning rates (default {' '.join(f'{v:g}' for v in d.lrs)}; "
                          f"paper {' '.join(f'{v:g}' for v in PAPER_LRS)})")
-    sw.add_argument("--pca-dims", type=int, nargs="*", metavar="D", help="PCA latent dims (default 0 1 2 3)")
+    sw.add_argument("--pca-dims", type=int, nargs="*", metavar="D",
+                    help=f"PCA latent dims (default {' '.join(map(str, d.pca_dims))})")
     sw.add_argument("--curvvae-beta", type=float, help=f"beta of the CurvVAE rows (default {d.curvvae_beta:g})")
     sw.add_argument("--curv-step", type=float, help=f"finite-difference step in latent units (default {d.curv_step:g})")
     sw.add_argument("--train-points", type=int, help=f"poses drawn for training (default {d.train_points})")

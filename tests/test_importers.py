@@ -29,7 +29,7 @@ PAPER_LATENTS = [(0.0, -1.2, 0.1), (0.0, -2.3, -1.5), (0.0, -3.4, -3.1)]
 def authors_state_dict() -> dict[str, torch.Tensor]:
     """The shipped artifact's weights in the authors' layout and time convention."""
     w = load_file(str(SHIPPED / artifact.WEIGHTS))
-    L, D = importers.LATENT_DIM, importers.DATA_DIM
+    L, D = importers.AUTHORS_LATENT_DIM, importers.AUTHORS_DATA_DIM
 
     def unscaled(weight, column):
         weight = weight.to(torch.float64).clone()

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .demos import FORK_POSE_KINDS, FORK_POSE_NAMES, DataError, DemoSet
+from .demos import FORK_POSE_KINDS, FORK_POSE_NAMES, DataError, DemoSet, Normaliser
 from .geometry import canonical_hemisphere, quat_normalize
 from .raw import REFERENCE_FORK_QUAT, Recording, read_dataset
 
@@ -85,7 +85,7 @@ class CleaningConfig:
     # steps 8-9
     n_samples: int = 64
     xy_anchor: str = "max_force"  # "max_force" (paper text) or "lowest" (authors' notebooks)
-    quat_ratio: float = 0.16
+    quat_ratio: float = Normaliser.quat_ratio
 
     def __post_init__(self) -> None:
         if self.xy_anchor not in ("max_force", "lowest"):

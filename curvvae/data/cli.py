@@ -14,11 +14,12 @@ import sys
 import time
 from pathlib import Path
 
+from curvvae import EXIT_USAGE
+
 from .clean import CleaningConfig, clean_dataset
 from .demos import DataError
-from .synth import synthesize
-
-EXIT_DATA_ERROR = 2
+from .raw import Recording
+from .synth import SynthConfig, synthesize
 
 
 def output_file(path: Path | None) -> Path | None:
@@ -43,7 +44,7 @@ def add_data_commands(subparsers) -> argparse.ArgumentParser:
 
     synth = sub.add_parser("synth", help="write synthetic raw recordings (the real dataset's format) + truth.json")
     synth.add_argument("out_dir", type=Path)
-    synth.add_argument("--subjects", type=int, default=12)
+    synth.add_argument("--subjects", type=int, default=SynthConfig.subjects)
     synth.add_argument("--seed", type=int, default=0)
     synth.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     synth.set_defaults(func=run_synth)
@@ -51,7 +52,7 @@ def add_data_commands(subparsers) -> argparse.ArgumentParser:
     clean = sub.add_parser("clean", help="clean raw recordings into a DemoSet (.npz)")
     clean.add_argument("raw_dir", type=Path)
     clean.add_argument("-o", "--output", type=Path, default=Path("clean.npz"))
-    clean.add_argument("--food", default="banana")
+    clean.add_argument("--food", default=Recording.food)
     clean.add_argument("--json", action="store_true", help="last line: a one-line JSON summary")
     clean.set_defaults(func=run_clean)
     return data
@@ -59,7 +60,7 @@ def add_data_commands(subparsers) -> argparse.ArgumentParser:
 
 def _error(e: Exception) -> int:
     print(f"error: {e}", file=sys.stderr)
-    return EXIT_DATA_ERROR
+    return EXIT_USAGE
 
 
 def run_synth(args: argparse.Namespace) -> int:

@@ -57,7 +57,7 @@ from .clean import (
 )
 from .demos import DataError
 from .geometry import quat_from_axis_angle, quat_multiply, quat_normalize, quat_slerp, rotate
-from .raw import PRONGS_FORK, REFERENCE_FORK_QUAT, tip_pose_to_marker, write_recording
+from .raw import PRONGS_FORK, REFERENCE_FORK_QUAT, Recording, tip_pose_to_marker, write_recording
 
 TRUTH_FORMAT = "curvvae.synth-truth/1"
 _DEG = math.pi / 180.0
@@ -77,7 +77,7 @@ class SynthConfig:
 
     subjects: int = 12
     seed: int = 0
-    food: str = "banana"
+    food: str = Recording.food
     rate_hz: float = 120.0
     trials_per_subject: tuple[int, int] = (18, 22)  # inclusive range
     left_to_right_subjects: int = 1

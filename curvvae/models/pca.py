@@ -13,11 +13,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from curvvae.data.demos import FORK_POSE_NAMES
+from curvvae.models import LATENT_DIM
+
 
 @dataclass
 class PCAConfig:
-    data_dim: int = 7  # D
-    latent_dim: int = 3
+    data_dim: int = len(FORK_POSE_NAMES)  # D
+    latent_dim: int = LATENT_DIM
     time_input: bool = True  # True: whole trajectories; False: single poses
     n_times: int = 64  # T, trajectory setting only
 

@@ -21,13 +21,16 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from curvvae.data.demos import FORK_POSE_NAMES
+from curvvae.models import LATENT_DIM
+
 
 @dataclass
 class VAEConfig:
     """Architecture and loss weights. Defaults are the paper's trajectory model."""
 
-    data_dim: int = 7  # D: pose dimension (xyz + quaternion for the fork)
-    latent_dim: int = 3  # paper: 3
+    data_dim: int = len(FORK_POSE_NAMES)  # D: pose dimension (xyz + quaternion for the fork)
+    latent_dim: int = LATENT_DIM  # paper: 3
     hidden: tuple[int, ...] = (1000,)  # hidden widths of encoder and decoder; paper: one layer of 1000 ReLUs
     time_input: bool = True  # True: g(z, t) trajectory model; False: pose model g(z)
     beta: float = 1e-3  # weight of the KL term

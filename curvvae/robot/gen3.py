@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from curvvae.data.raw import PRONG_BEND_RAD, PRONGS_FORK
+from curvvae_proto.messages import N_JOINTS
 
-N_JOINTS = 7
 JOINT_NAMES = tuple(f"joint_{i}" for i in range(1, N_JOINTS + 1))
 TIP_FRAME = "fork_tip"
 BASE_FRAME = "base_link"

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+from curvvae.evaluate import POSE_TRAIN_POINTS
 from curvvae.models.vae import VAEConfig
 from curvvae.train import TrainConfig
 
@@ -34,13 +35,13 @@ class SweepConfig:
     lrs: tuple[float, ...] = (1e-4,)  # subset of PAPER_LRS; paper: all three
     curvvae_beta: float = 1e-5
     pca_dims: tuple[int, ...] = (0, 1, 2, 3)
-    latent_dim: int = 3
+    latent_dim: int = VAEConfig.latent_dim
     hidden: int = 1000
-    batch_size: int = 256
-    curv_samples: int = 512
+    batch_size: int = TrainConfig.batch_size
+    curv_samples: int = VAEConfig.curv_samples
     curv_step: float = 0.5  # the Fig. 4 notebook's epsilon_scale, fixed
     curv_step_jitter: tuple[float, float] = (1.0, 1.0)
-    train_points: int = 200
+    train_points: int = POSE_TRAIN_POINTS
     split_seed: int = 1  # the notebook's np.random.seed(1) (its generator differs: another 200 points)
     units: str = "paper"  # "paper" | "project" (see curvvae.sweep.training)
     trainer: str = "auto"  # "auto" | "ensemble" | "sequential"

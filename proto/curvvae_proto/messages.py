@@ -34,7 +34,7 @@ __all__ = [
     "TRIAL_STEPS", "TRIAL_ANSWERS", "TRIAL_ANSWER_SOURCES", "TrialPrompt", "TrialAnswer",
     "MAX_LATENTS", "WAYPOINTS_RANGE", "N_WAYPOINTS", "DURATION_S_DEFAULT", "SEARCH_TILT_TOL_DEG",
     "SEARCH_AZIMUTH_TOL_DEG", "SEARCH_LEVEL_TOL_DEG", "SEARCH_BOUND", "SNAPSHOT_MIN_PX", "SNAPSHOT_DEFAULT_PX",
-    "SNAPSHOT_MAX_PX", "FOOD_JITTER_MAX_M",
+    "SNAPSHOT_MAX_PX", "FOOD_JITTER_MAX_M", "DEFAULT_MODEL",
 ]
 
 N_JOINTS = 7  # Kinova Gen3, 7 DoF
@@ -66,6 +66,9 @@ SEARCH_TILT_TOL_DEG, SEARCH_AZIMUTH_TOL_DEG, SEARCH_LEVEL_TOL_DEG, SEARCH_BOUND 
 # a snapshot's size (px): the least a request may ask for, the size it gets by default, the most (width, height)
 SNAPSHOT_MIN_PX, SNAPSHOT_DEFAULT_PX, SNAPSHOT_MAX_PX = 16, (320, 240), (1920, 1080)
 FOOD_JITTER_MAX_M = 0.05  # the farthest a place request may ask the slice to land from the mark
+# the model a request that names none ("") is decoded with, unless the planner's or the model server's
+# settings name another: the shipped CurvVAE
+DEFAULT_MODEL = "curvvae"
 
 
 @message
