@@ -17,8 +17,11 @@ True, False, None, "", ()) say too little to be the same quantity: booleans, emp
 none) are left out, and 1 counts only under names of two or more words (`tilt_tol_deg = 1.0`). A flag
 stands where the function that adds it stands (`--bound` of `_add_latent_commands` is a latent's bound).
 
-The settings, the wire and the service cores declare each default once; the duplicates the walk still
-finds elsewhere are listed in ELSEWHERE, which may only shrink.
+Nothing is exempt. The flags take their defaults from the configs they fill (`default=TrainConfig.batch_size`),
+the settings from the service cores and the wire, the library from the wire where both state a value (the
+arm's joint count), and the tools from the service they drive. The published checkpoint's dimensions in
+curvvae/importers.py are facts about that file and are named as the authors' (`AUTHORS_LATENT_DIM`), apart
+from the project's defaults that happen to equal them.
 """
 
 from __future__ import annotations
@@ -190,79 +193,9 @@ def tree_declarations() -> list[Declaration]:
             for d in declarations(p.read_text(), str(p.relative_to(REPO)))]
 
 
-# Found by this walk outside the settings, the wire and the service cores they configure, and left to the
-# code that owns them: the learning side's flags and configs (curvvae/cli.py, train.py, models/, sweep/, data/),
-# the authors' architecture (importers.py), the tools' exit codes and timeouts, the arm's joint count and the
-# latent-stats sources the library states beside the wire, the served model's name (the planner asks for it by
-# name, the model server serves it by default). Each goes from this list when its code takes the value from
-# one owner; nothing may join it.
-ELSEWHERE = {
-    "curvvae/artifact.py LATENT_STATS_SOURCES = proto/curvvae_proto/messages.py LATENT_STATS_SOURCES",
-    "curvvae/cli.py --batch-size = curvvae/sweep/grid.py batch_size",
-    "curvvae/cli.py --batch-size = curvvae/train.py batch_size",
-    "curvvae/cli.py --batches = curvvae/train.py batches",
-    "curvvae/cli.py --fused = curvvae/train.py fused",
-    "curvvae/cli.py --hidden = curvvae/models/vae.py hidden",
-    "curvvae/cli.py --latent-dim = curvvae/importers.py LATENT_DIM",
-    "curvvae/cli.py --latent-dim = curvvae/models/pca.py latent_dim",
-    "curvvae/cli.py --latent-dim = curvvae/models/vae.py latent_dim",
-    "curvvae/cli.py --latent-dim = curvvae/sweep/grid.py latent_dim",
-    "curvvae/cli.py --lr = curvvae/train.py lr",
-    "curvvae/cli.py --subjects = curvvae/data/cli.py --subjects",
-    "curvvae/cli.py --subjects = curvvae/data/synth.py subjects",
-    "curvvae/cli.py --train-points = curvvae/sweep/grid.py train_points",
-    "curvvae/cli.py EXIT_USAGE = curvvae/sweep_cli.py EXIT_USAGE",
-    "curvvae/cli.py EXIT_USAGE = services/recorder/cli.py EXIT_USAGE",
-    "curvvae/cli.py EXIT_USAGE = services/system/cli.py EXIT_USAGE",
-    "curvvae/cli.py EXIT_USAGE = services/trials/cli.py EXIT_USAGE",
-    "curvvae/data/clean.py quat_ratio = curvvae/data/demos.py quat_ratio",
-    "curvvae/data/cli.py --food = curvvae/data/raw.py food",
-    "curvvae/data/cli.py --food = curvvae/data/synth.py food",
-    "curvvae/data/cli.py --subjects = curvvae/data/synth.py subjects",
-    "curvvae/data/raw.py food = curvvae/data/synth.py food",
-    "curvvae/importers.py DATA_DIM = curvvae/models/pca.py data_dim",
-    "curvvae/importers.py DATA_DIM = curvvae/models/vae.py data_dim",
-    "curvvae/importers.py HIDDEN = curvvae/sweep/grid.py hidden",
-    "curvvae/importers.py LATENT_DIM = curvvae/models/pca.py latent_dim",
-    "curvvae/importers.py LATENT_DIM = curvvae/models/vae.py latent_dim",
-    "curvvae/importers.py LATENT_DIM = curvvae/sweep/grid.py latent_dim",
-    "curvvae/importers.py N_TIMES = curvvae/models/pca.py n_times",
-    "curvvae/models/pca.py data_dim = curvvae/models/vae.py data_dim",
-    "curvvae/models/pca.py latent_dim = curvvae/models/vae.py latent_dim",
-    "curvvae/models/pca.py latent_dim = curvvae/sweep/grid.py latent_dim",
-    "curvvae/models/vae.py curv_samples = curvvae/sweep/grid.py curv_samples",
-    "curvvae/models/vae.py latent_dim = curvvae/sweep/grid.py latent_dim",
-    "curvvae/robot/gen3.py N_JOINTS = proto/curvvae_proto/messages.py N_JOINTS",
-    "curvvae/sweep/grid.py batch_size = curvvae/train.py batch_size",
-    "curvvae/sweep_cli.py EXIT_USAGE = services/recorder/cli.py EXIT_USAGE",
-    "curvvae/sweep_cli.py EXIT_USAGE = services/system/cli.py EXIT_USAGE",
-    "curvvae/sweep_cli.py EXIT_USAGE = services/trials/cli.py EXIT_USAGE",
-    "services/model_server/core.py default_model = services/planner/config.py model",
-    "services/recorder/cli.py --timeout = services/system/cli.py --timeout",
-    "services/recorder/cli.py --timeout = services/trials/cli.py --timeout",
-    "services/recorder/cli.py --timeout = services/trials/runner.py timeout_s",
-    "services/recorder/cli.py EXIT_USAGE = services/system/cli.py EXIT_USAGE",
-    "services/recorder/cli.py EXIT_USAGE = services/trials/cli.py EXIT_USAGE",
-    "services/recorder/core.py hold_s = services/trials/judge.py HOLD_S",
-    "services/sim_robot/config.py jitter_m = services/trials/plan.py JITTER_M",
-    "services/system/cli.py --metrics-base-port = services/system/stack.py METRICS_BASE_PORT",
-    "services/system/cli.py --timeout = services/trials/cli.py --timeout",
-    "services/system/cli.py --timeout = services/trials/runner.py timeout_s",
-    "services/system/cli.py EXIT_USAGE = services/trials/cli.py EXIT_USAGE",
-    "services/trials/cli.py --timeout = services/trials/runner.py timeout_s",
-}
-
-
-def _key(a: Declaration, b: Declaration) -> str:
-    return f"{a.file} {a.name} = {b.file} {b.name}"
-
-
 def test_no_default_is_declared_twice():
-    found = {_key(a, b): f"{a}  <->  {b}" for a, b in pairs(tree_declarations())}
-    new = sorted(v for k, v in found.items() if k not in ELSEWHERE)
-    assert not new, "declared twice (take the value from one owner):\n" + "\n".join(new)
-    gone = sorted(ELSEWHERE - found.keys())
-    assert not gone, "no longer declared twice, so take them out of ELSEWHERE:\n" + "\n".join(gone)
+    found = sorted(duplicates(tree_declarations()))
+    assert not found, "declared twice (take the value from one owner):\n" + "\n".join(found)
 
 
 @pytest.mark.parametrize("path, owner_ref, literal, name, other", [
@@ -274,6 +207,13 @@ def test_no_default_is_declared_twice():
      "duration_s", "proto/curvvae_proto/messages.py"),
     ("services/rt_controller/config.py", "setting(CORE.stale_timeout_s,", "setting(0.010,",
      "stale_timeout_s", "services/rt_controller/core.py"),
+    ("curvvae/cli.py", "default=TrainConfig.batch_size", "default=256", "--batch-size", "curvvae/train.py"),
+    ("curvvae/robot/gen3.py", "from curvvae_proto.messages import N_JOINTS\n", "N_JOINTS = 7\n",
+     "N_JOINTS", "proto/curvvae_proto/messages.py"),
+    ("services/planner/config.py", "setting(DEFAULT_MODEL,", 'setting("curvvae",',
+     "model", "proto/curvvae_proto/messages.py"),
+    ("services/trials/cli.py", "default=RunConfig.timeout_s", "default=90.0",
+     "--timeout", "services/trials/runner.py"),
 ])
 def test_a_duplicate_planted_in_a_copy_of_the_tree_is_found(path, owner_ref, literal, name, other):
     """The duplicates the settings and the wire had, put back into a copy of one file, are found again."""

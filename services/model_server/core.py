@@ -46,8 +46,8 @@ from curvvae.model import LatentModel
 from curvvae.models import fused
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import (MAX_LATENTS, FLAG_OUTSIDE_DISTRIBUTION, FLAG_OUTSIDE_PRIOR, FLAG_OUTSIDE_RANGE,
-                                    LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList, TrajectoryReply,
-                                    TrajectoryRequest)
+                                    DEFAULT_MODEL, LatentSearchReply, LatentSearchRequest, ModelInfo, ModelList,
+                                    TrajectoryReply, TrajectoryRequest)
 
 
 log = logging.getLogger(__name__)
@@ -222,7 +222,7 @@ class ModelStore:
 
 @dataclass(frozen=True)
 class ServiceConfig:  # the defaults of the settings that set it (config.py)
-    default_model: str = "curvvae"
+    default_model: str = DEFAULT_MODEL
     ood_mahalanobis: float = OOD_MAHALANOBIS  # flag latents farther than this from the training latents
     ood_prior_mahalanobis: float = OOD_PRIOR_MAHALANOBIS  # ... from N(0, I), for "prior" latent_stats
     max_latents: int = MAX_LATENTS  # per request: the most the wire allows

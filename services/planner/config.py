@@ -6,7 +6,7 @@ import dataclasses
 import math
 from typing import Literal
 
-from curvvae_proto.messages import DURATION_S_DEFAULT, N_WAYPOINTS, WAYPOINTS_RANGE
+from curvvae_proto.messages import DEFAULT_MODEL, DURATION_S_DEFAULT, N_WAYPOINTS, WAYPOINTS_RANGE
 from services.runtime.config import ServiceSettings, setting
 from services.runtime.robot import RobotSettings
 
@@ -30,7 +30,7 @@ class PlannerSettings(ServiceSettings):
 
     name: str = setting("planner", help="service name: liveliness key, event key and metric prefix")
     robot: RobotSettings = setting(default_factory=RobotSettings, help="the arm's description (fork mounting)")
-    model: str = setting("curvvae", help="model used when a command names none")
+    model: str = setting(DEFAULT_MODEL, help="model used when a command names none")
     n_waypoints: int = setting(N_WAYPOINTS, help="fork-tip waypoints asked of the model server",
                                min=WAYPOINTS_RANGE[0], max=WAYPOINTS_RANGE[1])
     duration_s: float = setting(DURATION_S_DEFAULT, help="duration of the learned motion when a command gives "

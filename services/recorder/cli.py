@@ -11,13 +11,13 @@ import json
 import sys
 from pathlib import Path
 
+from curvvae import EXIT_USAGE
 from services.runtime.client import add_client_arguments, client_settings, unanswered
 from services.runtime.config import ConfigError
+from services.trials.runner import RunConfig  # a replay is allowed what a trial's execution is
 
 from .config import RecorderSettings
 from .recordings import TIP_TOLERANCE_MM
-
-EXIT_USAGE = 2
 
 
 def add_recordings_commands(sub) -> None:
@@ -39,7 +39,7 @@ def add_recordings_commands(sub) -> None:
     rp.add_argument("file", type=Path)
     rp.add_argument("--tolerance-mm", type=float, default=TIP_TOLERANCE_MM,
                     help=f"executed fork-tip paths may differ by this RMS (default {TIP_TOLERANCE_MM} mm)")
-    rp.add_argument("--timeout", type=float, default=90.0, help="seconds allowed for the execution")
+    rp.add_argument("--timeout", type=float, default=RunConfig.timeout_s, help="seconds allowed for the execution")
     rp.add_argument("--json", action="store_true", help="print a one-line JSON summary last")
     add_client_arguments(rp)
     rp.set_defaults(func=run_replay)

@@ -38,6 +38,7 @@ from curvvae_proto.baseline import parse_fork_command
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import BaselineCommand, ControllerState, Event, JointTrajectory
 from mcap.writer import CompressionType, Writer
+from services.trials.judge import HOLD_S
 
 from .figures import planned_tips, tip_figures
 from .scene import ArmScene
@@ -66,7 +67,7 @@ class RecorderConfig:
     exclude: tuple[str, ...] = ()  # topics left out, e.g. "/robot/effort"
     compression: str = "zstd"
     chunk_bytes: int = 256 << 10  # what a kill -9 can lose at most, per file
-    hold_s: float = 5.0  # recorded after the motion ends
+    hold_s: float = HOLD_S  # recorded after the motion ends: the hold a trial is judged over
     plan_timeout_s: float = 10.0  # a command that becomes no trajectory in this long ends its file
     max_execution_s: float = 600.0
     rolling_s: float = 300.0

@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from curvvae import __version__
+from curvvae import EXIT_USAGE, __version__
 from curvvae.cli import add_library_commands
 from services.planner.config import PlannerSettings
 from services.recorder.cli import add_recordings_commands
@@ -31,15 +31,16 @@ from services.runtime.client import PORT_OFFSET, add_client_arguments, client_se
 from services.runtime.config import ConfigError, ServiceSettings
 from services.sim_robot.config import SimRobotSettings
 from services.trials.cli import add_trials_command
+from services.trials.runner import RunConfig
 
-EXIT_USAGE = 2
+from .stack import METRICS_BASE_PORT
 
 
 def add_system_commands(sub) -> None:
     up = sub.add_parser("up", help="start model server, sim robot, rt controller, planner, the latent console and the "
                                    "recorder on this machine")
     add_client_arguments(up, only=PORT_OFFSET)
-    up.add_argument("--metrics-base-port", type=int, default=9460,
+    up.add_argument("--metrics-base-port", type=int, default=METRICS_BASE_PORT,
                     help="metrics on base+1..base+6 (model server, sim, controller, planner, console, recorder); 0 = "
                          "any free port")
     up.add_argument("--log-dir", type=Path, default=Path("runs/up"), help="one log file per service")
@@ -83,7 +84,8 @@ def add_system_commands(sub) -> None:
     demo.add_argument("--models-dir", type=Path, default=None, help="artifact folder (default: the shipped models)")
     demo.add_argument("--tilts", type=float, nargs="+", default=None,
                       help="start tilts (deg) among the model's stored ones (default: all of them)")
-    demo.add_argument("--timeout", type=float, default=90.0, help="seconds allowed for start-up and each execution")
+    demo.add_argument("--timeout", type=float, default=RunConfig.timeout_s,
+                      help="seconds allowed for start-up and each execution")
     demo.add_argument("--json", action="store_true")
     demo.set_defaults(func=run_demo)
 

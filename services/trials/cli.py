@@ -16,13 +16,12 @@ import signal
 import sys
 from pathlib import Path
 
+from curvvae import EXIT_USAGE
 from services.runtime.client import add_client_arguments
 
 from .judge import HOLD_S
 from .plan import JITTER_M, PLATES, STRATEGIES, TRIALS_PER_STRATEGY
-from .runner import JUDGES, SIM
-
-EXIT_USAGE = 2
+from .runner import JUDGES, SIM, RunConfig
 
 SIM_NOTE = ("Judged by the sim: a trial succeeds when the sim's food state says the slice is on the fork "
             f"{HOLD_S:g} s after the motion ended. These rates are a property of the simulator's acquisition "
@@ -67,8 +66,8 @@ def add_trials_command(sub) -> None:
     run.add_argument("--retries", type=int, default=1, help="more attempts for a trial that could not be "
                      "judged (a controller fault, say) (default 1)")
     run.add_argument("--limit", type=int, default=None, help="stop after this many attempts (the rest resumes)")
-    run.add_argument("--timeout", type=float, default=90.0, help="seconds allowed for one execution and for "
-                     "the stack to start")
+    run.add_argument("--timeout", type=float, default=RunConfig.timeout_s,
+                     help="seconds allowed for one execution and for the stack to start")
     run.add_argument("--json", action="store_true", help="print the report's summary as one JSON line last")
     add_client_arguments(run)
     run.set_defaults(func=run_run)

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from curvvae_proto.messages import PLATE_PRESETS
+from services.sim_robot.config import FoodSettings
 
 FORMAT = "curvvae-trials-plan"
 VERSION = 1
@@ -43,8 +44,8 @@ TRIALS_PER_STRATEGY = 25
 STRATEGIES = ("curvvae-30", "curvvae-45", "curvvae-60", "betavae-45", "pca-45", "baseline-75", "baseline-45")
 BASELINE_PREFIX = "baseline-"
 # where the slice goes: the marked spot plus a uniform offset of up to this much in x and y (a person's
-# placement; the paper places slices "on a marked location")
-JITTER_M = 0.005
+# placement; the paper places slices "on a marked location"): the sim's own default for a place request
+JITTER_M = FoodSettings.jitter_m
 
 _LATENT_NAME = re.compile(r"(?P<model>[A-Za-z0-9_.\-]+?)-(?P<tilt>\d+(?:\.\d+)?)")
 
