@@ -10,7 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.system.demo import GOALS, SETTLE_S
+# how closely a free-running execution must follow its plan to count as done: the tines have to land on
+# a 3 cm slice where the plan puts them (docs/reproduction.md, section 5); the demo's table and a recording's
+# figures are judged by the same goals
+GOALS = {"rms_mm": 5.0, "max_mm": 10.0, "rms_deg": 3.0, "final_mm": 2.0}
+SETTLE_S = 0.5  # after the last waypoint's time, before the final error is read
 
 __all__ = ["tip_figures", "GOALS", "SETTLE_S", "planned_tips"]
 

@@ -27,11 +27,7 @@ import numpy as np
 
 from curvvae_proto.codec import ProtoError
 from curvvae_proto.messages import ControllerState, JointTrajectory, RobotState, Snapshot
-
-# how closely a free-running execution must follow its plan to count as done: the tines have to land on
-# a 3 cm slice where the plan puts them (docs/reproduction.md, section 5)
-GOALS = {"rms_mm": 5.0, "max_mm": 10.0, "rms_deg": 3.0, "final_mm": 2.0}
-SETTLE_S = 0.5  # after the last waypoint's time, before the final error is read
+from services.recorder.figures import GOALS, SETTLE_S
 
 
 @dataclasses.dataclass
