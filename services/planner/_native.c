@@ -4,16 +4,16 @@
  * serial chain of revolute joints about their local z axes (the Gen3's seven), warm-started waypoint by
  * waypoint.
  *
- * One implementation of ik.py's algorithm, step for step (its docstring; the numpy statement of it is the
- * test oracle, tests/services/planner/ik_oracle.py): the chain's forward kinematics and its tip Jacobian in
+ * One implementation of ik.py's algorithm, step for step (its docstring; the tests hold it to damped least
+ * squares stated with Pinocchio's Jacobian, tests/services/planner/ik_oracle.py, within tolerances): the chain's forward kinematics and its tip Jacobian in
  * base axes (Pinocchio's LOCAL_WORLD_ALIGNED), the rotation error log3(R_target R^T), the 6x6 damped system
  * solved by Cholesky, the step limit, the joints pinned at their margins, the null-space pull to mid-range
  * and the give-up rule. Python hands it the chain (Kinematics.chain()) and the precomputed per-joint limits;
  * the buffers are float64, C order, checked by ik.py.
  *
  * sweep (services/planner/timing.py, _sweep): the backward and forward passes of the time-optimal path
- * parameterisation over the stages' lines, the same multiplications, additions and comparisons in the same
- * order as the Python statement it replaced (no FMA contraction: -std=c11), so the same doubles come out.
+ * parameterisation over the stages' lines (timing.py's docstring states them; no FMA contraction, so the
+ * same doubles come out whatever the compiler fuses).
  */
 #include "native.h"
 
