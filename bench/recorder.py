@@ -31,14 +31,13 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
-from curvvae_proto.messages import ControllerState
 from mcap.reader import make_reader
 
 from curvvae import artifact
 from curvvae.latent_search import stored_tilt_latents
 from services.model_server.config import DEFAULT_MODELS_DIR
 from services.recorder.recordings import TIP_TOLERANCE_MM, read, replay
-from services.system.send import Execution, latent_text, planner_subscribed, put_latent
+from services.system.send import Execution, controller_holds, latent_text, planner_subscribed, put_latent
 from services.system.stack import METRICS_BASE_PORT, Stack, free_offset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -76,26 +75,14 @@ def _period_figures(before, after) -> tuple[int, float]:
     return over_4ms, p99 * 1e6
 
 
-def _wait_holding(session, keys, timeout_s: float = 60.0) -> None:
-    got: list[bytes] = []
-    sub = session.declare_subscriber(keys.controller_state, lambda s: got.append(s.payload.to_bytes()))
-    try:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if got and ControllerState.decode(got[-1]).mode in ("HOLD", "IDLE"):
-                return
-            time.sleep(0.05)
-    finally:
-        sub.undeclare()
-
-
 def _executions(session, st: Stack, latents: list, seconds: float, every_s: float, tag: str) -> list[dict]:
     out, i = [], 0
     t_end = time.monotonic() + seconds
     while time.monotonic() + every_s * 0.5 < t_end:
         slot = time.monotonic()
         cid = f"bench-{tag}-{i}"
-        _wait_holding(session, st.keys)
+        if not controller_holds(session, 60.0, st.keys):
+            raise SystemExit("the controller does not hold within 60 s")
         with Execution(session, cid, st.keys) as ex:
             planner_subscribed(session, 5.0, st.keys)
             ex.mark_sent()

@@ -424,7 +424,8 @@ def replay(path: Path, session, keys, timeout_s: float, tolerance_mm: float, que
     """Send the recorded command again, follow it, and compare (module docstring). Raises ReplayRefused."""
     from curvvae_proto.messages import BaselineCommand, ErrorReply, LatentCommand, ModelInfo, TrajectoryRequest
 
-    from services.system.send import Execution, baseline_text, latent_text, planner_subscribed, put_latent
+    from services.system.send import (Execution, baseline_text, controller_holds, latent_text, planner_subscribed,
+                                      put_latent)
 
     rec = read(path)
     key, record = rec.command()
@@ -468,7 +469,9 @@ def replay(path: Path, session, keys, timeout_s: float, tolerance_mm: float, que
         with Execution(session, new_id, keys) as ex:
             if not planner_subscribed(session, 5.0, keys, key=getattr(keys, key.replace("/", "_"))):
                 raise ReplayRefused("no planner is subscribed to " + key + ": is the stack up?")
-            _wait_holding(session, keys, 30.0)
+            if not controller_holds(session, 30.0, keys):
+                raise ReplayRefused("the controller does not hold within 30 s (an arm that moves, or no controller): "
+                                    "nothing was sent")
             ex.mark_sent()
             put_latent(session, text, keys, key=getattr(keys, key.replace("/", "_")))
             outcome = ex.wait(timeout_s)
@@ -508,23 +511,6 @@ def _ask(session, key: str, payload: bytes | None, timeout_s: float) -> tuple[bo
             return False, r.err.payload.to_bytes()
         time.sleep(0.2)
     return None
-
-
-def _wait_holding(session, keys, timeout_s: float) -> None:
-    from curvvae_proto.messages import ControllerState
-
-    got: list[bytes] = []
-    sub = session.declare_subscriber(keys.controller_state, lambda s: got.append(s.payload.to_bytes()))
-    try:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if got and ControllerState.decode(got[-1]).mode in ("HOLD", "IDLE"):
-                return
-            time.sleep(0.05)
-        raise ReplayRefused(f"the controller does not hold within {timeout_s:g} s (an arm that moves, or no "
-                            "controller): nothing was sent")
-    finally:
-        sub.undeclare()
 
 
 class Written:

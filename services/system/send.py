@@ -74,6 +74,22 @@ def planner_subscribed(session, timeout_s: float, keys: Keys = KEYS, key: str | 
     return True
 
 
+def controller_holds(session, timeout_s: float, keys: Keys = KEYS) -> bool:
+    """Whether the controller's latest state is HOLD or IDLE within `timeout_s` (the planner refuses a command
+    while the arm moves)."""
+    got: list[bytes] = []
+    sub = session.declare_subscriber(keys.controller_state, lambda s: got.append(s.payload.to_bytes()))
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if got and ControllerState.decode(got[-1]).mode in ("HOLD", "IDLE"):
+                return True
+            time.sleep(0.05)
+        return False
+    finally:
+        sub.undeclare()
+
+
 @dataclasses.dataclass
 class Outcome:
     ok: bool

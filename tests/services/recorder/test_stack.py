@@ -19,14 +19,14 @@ from pathlib import Path
 
 import pytest
 from curvvae_proto.codec import ProtoError
-from curvvae_proto.messages import ControllerState, Event, RobotState
+from curvvae_proto.messages import Event, RobotState
 from mcap.reader import make_reader
 from mcap.records import Channel as McapChannel
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 
 from services.recorder.recordings import TIP_TOLERANCE_MM, ReplayRefused, read, replay
-from services.system.send import Execution, latent_text, planner_subscribed, put_latent
+from services.system.send import Execution, controller_holds, latent_text, planner_subscribed, put_latent
 from services.system.stack import Stack, free_offset
 
 LATENT = [0.315, -0.013, -0.442]  # the system test's good latent: it executes from where it ends, too
@@ -85,17 +85,7 @@ def _execute(st, session, command_id: str, timeout_s: float = 90.0, during=None)
 
 def _hold(session, st: Stack, timeout_s: float = 30.0) -> None:
     """Until the controller holds (the planner refuses a latent while the arm moves)."""
-    got = []
-    sub = session.declare_subscriber(st.keys.controller_state, lambda s: got.append(s.payload.to_bytes()))
-    try:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if got and ControllerState.decode(got[-1]).mode in ("HOLD", "IDLE"):
-                return
-            time.sleep(0.05)
-        raise AssertionError("the controller does not hold")
-    finally:
-        sub.undeclare()
+    assert controller_holds(session, timeout_s, st.keys), "the controller does not hold"
 
 
 def _finished(directory: Path, command_id: str, timeout_s: float = 300.0) -> Path:
