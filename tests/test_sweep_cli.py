@@ -136,14 +136,15 @@ def test_ctrl_c_stops_the_workers_at_once_keeps_finished_rows_and_the_rerun_resu
 
     out_dir = tmp_path / "sweep"
     argv = [str(Path(sys.executable).with_name("curvvae")), "sweep", "--data", str(clean_npz), "--out", str(out_dir),
-            "--batches", "4000", "--seeds", "1", "--betas", "1e-3", "1e-2", "--gammas", "--lrs", "1e-4",
+            "--batches", "40000", "--seeds", "1", "--betas", "1e-3", "1e-2", "--gammas", "--lrs", "1e-4",
             "--pca-dims", "3", "--trainer", "sequential", "--workers", "2", "--quiet"]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
         while not (out_dir / CSV_NAME).exists() and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(1.0)  # the CSV comes after the pool is up: the workers are training (seconds per model)
+        time.sleep(1.0)  # the CSV comes after the pool is up: the workers are training (tens of seconds per model)
+        assert proc.poll() is None, "the sweep ended before it could be interrupted"
         proc.send_signal(signal.SIGINT)
         t0 = time.monotonic()
         _, err = proc.communicate(timeout=30)
