@@ -138,7 +138,10 @@ def test_ctrl_c_stops_the_workers_at_once_keeps_finished_rows_and_the_rerun_resu
     argv = [str(Path(sys.executable).with_name("curvvae")), "sweep", "--data", str(clean_npz), "--out", str(out_dir),
             "--batches", "40000", "--seeds", "1", "--betas", "1e-3", "1e-2", "--gammas", "--lrs", "1e-4",
             "--pca-dims", "3", "--trainer", "sequential", "--workers", "2", "--quiet"]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT as a terminal's Ctrl-C finds it: a test run started in the background (`pytest &` in a script)
+    # inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 60
         while not (out_dir / CSV_NAME).exists() and time.monotonic() < deadline:
