@@ -163,8 +163,10 @@ def _leg(level: str, threads: int):
                                                               f"({needs.get(level)})"))
 
 
+# the AVX-512 build is compared where the CPU runs it (x86-64-v4 is not this project's test machines')
 @pytest.mark.parametrize("variant,threads", [_leg("baseline", 2), _leg("baseline", 3), _leg("x86-64-v3", 1),
-                                             _leg("x86-64-v3", 2), _leg("x86-64-v4", 2)])
+                                             _leg("x86-64-v3", 2),
+                                             *([_leg("x86-64-v4", 2)] if "x86-64-v4" in RUNNABLE else [])])
 @pytest.mark.parametrize("time_input", [True, False])
 def test_deterministic_mode_trains_the_same_bits_on_every_build_and_thread_count(time_input, variant, threads):
     want, _ = _steps(time_input, variant="baseline", threads=1, deterministic=True)
